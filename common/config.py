@@ -1,0 +1,457 @@
+"""Launch configs: YAML files in ``launch_configs/`` loaded into frozen dataclasses.
+
+Every key carries its unit in ``metadata["doc"]``. Frames: the world frame is the square
+area ``[0, size] x [0, size]`` with x east, y north, angles in radians counter-clockwise from
+x. Loading rejects unknown keys (with a "did you mean" suggestion), wrong types and bad
+values with a one-line :class:`ConfigError` naming the file and the key; the CLI turns that
+into exit code 2 before anything starts.
+
+Pure module: no transport, viewer or plotting imports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+LAUNCH_DIR = Path(__file__).resolve().parents[1] / "launch_configs"
+DEFAULT_CONFIG = LAUNCH_DIR / "default.yaml"
+
+# Densest packing of equal discs in the plane: pi / (2 sqrt 3).
+_DISC_PACKING = math.pi / (2.0 * math.sqrt(3.0))
+
+
+class ConfigError(ValueError):
+    """A bad launch config: the message is one line naming the file and the key."""
+
+
+def _k(default: Any, doc: str) -> Any:
+    """A config key with its default and its documentation (unit first)."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata={"doc": doc})
+    return field(default=default, metadata={"doc": doc})
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    size: float = _k(20.0, "m; side length of the square area [0, size]^2")
+    obstacles: int = _k(4, "count; polygonal obstacles (triangles and rectangles)")
+    rectangle_fraction: float = _k(0.5, "fraction in [0, 1]; share of obstacles that are rectangles")
+    obstacle_edge_mean: float = _k(2.0, "m; mean obstacle edge length (normal distribution)")
+    obstacle_edge_std: float = _k(0.5, "m; std of obstacle edge length")
+    obstacle_angle_std: float = _k(
+        0.2, "rad; std of a triangle's corner angle around 60 deg (rectangles keep 90 deg)"
+    )
+    landmarks: int = _k(30, "count; extra free landmarks beyond area and obstacle corners")
+    min_landmark_separation: float = _k(1.0, "m; minimum distance between any two landmarks")
+    placement_tries: int = _k(2000, "count; attempts per object before placement fails")
+
+
+@dataclass(frozen=True)
+class RobotsConfig:
+    count: int = _k(5, "count; robots in the team")
+    speed: float = _k(0.5, "m/s; constant forward speed of every robot")
+    start_distance_min: float = _k(
+        0.0, "m; minimum distance between any two starts (0 = may start together)"
+    )
+    start_distance_max: float = _k(
+        3.0, "m; maximum distance of every start from the first start (0 = together)"
+    )
+    clearance: float = _k(0.3, "m; minimum distance of a start from any obstacle or wall")
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    dt: float = _k(1.0, "s; duration of one step")
+    steering_std: float = _k(0.3, "rad/s; std of the random-walk change of steering rate per step")
+    max_steering_rate: float = _k(0.8, "rad/s; bound on |steering rate|")
+    odometry_sigma_xy: float = _k(0.05, "m; std of odometry translation noise per step, per axis")
+    odometry_sigma_theta: float = _k(0.01, "rad; std of odometry heading noise per step")
+
+
+@dataclass(frozen=True)
+class ExplorationConfig:
+    radius: float | None = _k(
+        None, "m or null; a robot never leaves this disc around its start (null = unbounded)"
+    )
+    circle_bias: float = _k(
+        0.0, "1/s; steering gain toward the tangent of a circle around the start (0 = none)"
+    )
+
+
+@dataclass(frozen=True)
+class SensingConfig:
+    range: float = _k(5.0, "m; maximum range of landmark detection")
+    fov: float | None = _k(None, "rad or null; full field of view centred on heading (null = 360)")
+    sigma_range: float = _k(0.05, "m; std of range noise")
+    sigma_bearing: float = _k(0.02, "rad; std of bearing noise")
+    line_of_sight: bool = _k(True, "bool; obstacles block detection")
+
+
+@dataclass(frozen=True)
+class CommsConfig:
+    range: float = _k(10.0, "m; maximum distance of a link")
+    line_of_sight: bool = _k(True, "bool; obstacles cut links")
+    drop_probability: float = _k(0.0, "probability in [0, 1); each message dropped independently")
+    delay_steps: int = _k(0, "steps; delivery delay of every message")
+    byte_budget: int | None = _k(
+        None, "bytes or null; per link and step, messages beyond it wait (null = unlimited)"
+    )
+    max_message_bytes: int = _k(
+        16_000_000, "bytes; any message larger than this is rejected on decode"
+    )
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    known_start: bool = _k(
+        False, "bool; prior of the first pose at the true start (all frames = world frame)"
+    )
+    condense_every: int = _k(1, "steps; rebuild the condensed map every this many steps")
+    prior_sigma_xy: float = _k(1e-3, "m; std of the prior on the first pose")
+    prior_sigma_theta: float = _k(1e-3, "rad; std of the prior on the first pose")
+    association_gate: float = _k(
+        9.21, "chi2 (2 dof); Mahalanobis gate of local nearest-neighbour association"
+    )
+    new_landmark_gate: float = _k(
+        25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
+    )
+
+
+@dataclass(frozen=True)
+class NeighborhoodConfig:
+    k: int = _k(4, "count; at most K robots' condensed maps in a neighborhood (own included)")
+    refresh_every: int = _k(1, "steps; re-solve the neighborhood map every this many steps")
+    max_iterations: int = _k(20, "count; Levenberg-Marquardt iterations per refresh")
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    mode: str = _k("unlabeled", "unlabeled | known; known = truth ids (oracle, ablations only)")
+    match_min_landmarks: int = _k(
+        4, "count; correspondences needed before two robots' maps are fused"
+    )
+    match_tolerance: float = _k(0.3, "m; side-length tolerance of constellation triangles")
+    match_chi2: float = _k(9.21, "chi2 (2 dof); per-landmark gate of a hypothesized transform")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    steps: int = _k(100, "steps; length of the run")
+    seed: int = _k(0, "integer; the scenario seed, fixes every estimate")
+
+
+@dataclass(frozen=True)
+class Config:
+    world: WorldConfig = field(default_factory=WorldConfig)
+    robots: RobotsConfig = field(default_factory=RobotsConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    sensing: SensingConfig = field(default_factory=SensingConfig)
+    comms: CommsConfig = field(default_factory=CommsConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    neighborhood: NeighborhoodConfig = field(default_factory=NeighborhoodConfig)
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def replace(self, **sections: Any) -> Config:
+        """A copy with whole sections replaced (``cfg.replace(run=RunConfig(steps=5))``)."""
+        return dataclasses.replace(self, **sections)
+
+    def with_overrides(self, overrides: dict[str, Any], source: str = "--set") -> Config:
+        """A validated copy with dotted keys (``{"neighborhood.k": 8}``) replaced."""
+        raw = to_dict(self)
+        _apply_overrides(raw, overrides, source)
+        return from_dict(raw, source)
+
+
+SECTIONS: dict[str, type] = {
+    f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.fields(Config)
+}
+
+
+def key_doc(section: str, key: str) -> str:
+    """The documentation string (unit first) of ``section.key``."""
+    cls = SECTIONS[section]
+    return next(f.metadata["doc"] for f in dataclasses.fields(cls) if f.name == key)
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """Plain nested dict of a config (what ``config.yaml`` of a run holds)."""
+    return dataclasses.asdict(cfg)
+
+
+def dump(cfg: Config, path: Path) -> None:
+    """Write the resolved config as YAML (written beside every run's outputs)."""
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a launch config (default: ``launch_configs/default.yaml``), apply overrides.
+
+    Raises ConfigError with a one-line message naming the file and the key.
+    """
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.exists() and not path.is_absolute() and (LAUNCH_DIR / path).exists():
+        path = LAUNCH_DIR / path
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        where = f" (line {line + 1})" if line is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections")
+    raw = _resolve_base(raw, path, seen=(path.resolve(),))
+    cfg = from_dict(raw, str(path))
+    if overrides:
+        raw = to_dict(cfg)
+        _apply_overrides(raw, overrides, f"{path} --set")
+        cfg = from_dict(raw, str(path))
+    return cfg
+
+
+def _resolve_base(raw: dict, path: Path, seen: tuple[Path, ...]) -> dict:
+    """Merge ``base: other.yaml`` (relative to this file): this file's keys win."""
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: base: expected a file name, got {base!r}")
+    bpath = (path.parent / base).resolve()
+    if bpath in seen:
+        raise ConfigError(f"{path}: base: {base} includes itself")
+    try:
+        braw = yaml.safe_load(bpath.read_text()) or {}
+    except OSError:
+        raise ConfigError(f"{path}: base: cannot read {bpath}") from None
+    except yaml.YAMLError:
+        raise ConfigError(f"{path}: base: {bpath} is not valid YAML") from None
+    if not isinstance(braw, dict):
+        raise ConfigError(f"{bpath}: top level must be a mapping of sections")
+    braw = _resolve_base(braw, bpath, seen + (bpath,))
+    merged = {k: dict(v) if isinstance(v, dict) else v for k, v in braw.items()}
+    for section, body in raw.items():
+        if isinstance(body, dict) and isinstance(merged.get(section), dict):
+            merged[section].update(body)
+        else:
+            merged[section] = body
+    return merged
+
+
+def parse_set(items: list[str] | None) -> dict[str, Any]:
+    """Parse ``--set section.key=value`` items; values are YAML scalars (``null``, ``8``)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set {item}: expected section.key=value")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item}: value is not a YAML scalar") from None
+    return out
+
+
+def _suggest(name: str, options: list[str]) -> str:
+    close = difflib.get_close_matches(name, options, n=1, cutoff=0.5)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _apply_overrides(raw: dict, overrides: dict[str, Any], source: str) -> None:
+    for dotted, value in overrides.items():
+        section, _, key = dotted.partition(".")
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"{source}: unknown section '{section}'{_suggest(section, list(SECTIONS))}"
+            )
+        raw.setdefault(section, {})[key] = value
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; ints are accepted for floats."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)][0]
+        return _coerce(value, inner, where)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(f"{where}: must be finite, got {value!r}")
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    raise ConfigError(f"{where}: unsupported type {tp}")  # pragma: no cover
+
+
+def from_dict(raw: dict[str, Any], source: str = "<config>") -> Config:
+    """Build and validate a Config from a nested dict."""
+    sections: dict[str, Any] = {}
+    for name, body in raw.items():
+        if name not in SECTIONS:
+            raise ConfigError(f"{source}: unknown section '{name}'{_suggest(name, list(SECTIONS))}")
+        if body is None:
+            body = {}
+        if not isinstance(body, dict):
+            raise ConfigError(f"{source}: {name}: expected a mapping of keys")
+        cls = SECTIONS[name]
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for key, value in body.items():
+            if key not in hints:
+                raise ConfigError(
+                    f"{source}: unknown key '{name}.{key}'{_suggest(key, list(hints))}"
+                )
+            kwargs[key] = _coerce(value, hints[key], f"{source}: {name}.{key}")
+        sections[name] = cls(**kwargs)
+    cfg = Config(**sections)
+    validate(cfg, source)
+    return cfg
+
+
+def _check(ok: bool, source: str, key: str, why: str) -> None:
+    if not ok:
+        raise ConfigError(f"{source}: {key}: {why}")
+
+
+def landmark_capacity(world: WorldConfig) -> int:
+    """Upper bound on landmarks the area can hold at the minimum separation (disc packing)."""
+    sep = world.min_landmark_separation
+    if sep <= 0:
+        return 10**9
+    # Each landmark owns a disc of radius sep/2; the discs fit in the area grown by sep/2.
+    side = world.size + sep
+    return int(_DISC_PACKING * side * side / (math.pi * (sep / 2.0) ** 2))
+
+
+def planned_landmarks(world: WorldConfig) -> int:
+    """Landmarks a world of this config places: 4 area corners, obstacle corners, extras.
+
+    Obstacle corners are counted as rectangles (4 each), the larger case.
+    """
+    return 4 + 4 * world.obstacles + world.landmarks
+
+
+def validate(cfg: Config, source: str = "<config>") -> None:
+    """Reject values that cannot make a world; one line naming file and key."""
+    w, r, m, e, s, c = cfg.world, cfg.robots, cfg.motion, cfg.exploration, cfg.sensing, cfg.comms
+    a, n, asc, run = cfg.agent, cfg.neighborhood, cfg.association, cfg.run
+    _check(w.size > 0, source, "world.size", f"must be > 0 m, got {w.size}")
+    _check(w.obstacles >= 0, source, "world.obstacles", f"must be >= 0, got {w.obstacles}")
+    _check(w.landmarks >= 0, source, "world.landmarks", f"must be >= 0, got {w.landmarks}")
+    _check(0 <= w.rectangle_fraction <= 1, source, "world.rectangle_fraction", "must be in [0, 1]")
+    _check(w.obstacle_edge_mean > 0, source, "world.obstacle_edge_mean", "must be > 0 m")
+    _check(w.obstacle_edge_std >= 0, source, "world.obstacle_edge_std", "must be >= 0 m")
+    _check(w.obstacle_angle_std >= 0, source, "world.obstacle_angle_std", "must be >= 0 rad")
+    _check(w.min_landmark_separation >= 0, source, "world.min_landmark_separation", "must be >= 0 m")
+    _check(w.placement_tries > 0, source, "world.placement_tries", "must be > 0")
+    cap = landmark_capacity(w)
+    need = planned_landmarks(w)
+    _check(
+        need <= cap,
+        source,
+        "world.landmarks",
+        f"{need} landmarks (4 area corners + up to {4 * w.obstacles} obstacle corners + "
+        f"{w.landmarks} free) cannot be placed {w.min_landmark_separation} m apart in a "
+        f"{w.size} m square (at most {cap})",
+    )
+    _check(r.count > 0, source, "robots.count", f"must be > 0, got {r.count}")
+    _check(r.speed >= 0, source, "robots.speed", f"must be >= 0 m/s, got {r.speed}")
+    _check(r.start_distance_min >= 0, source, "robots.start_distance_min", "must be >= 0 m")
+    _check(r.start_distance_max >= 0, source, "robots.start_distance_max", "must be >= 0 m")
+    _check(r.clearance >= 0, source, "robots.clearance", "must be >= 0 m")
+    _check(
+        r.start_distance_max >= r.start_distance_min or r.count == 1,
+        source,
+        "robots.start_distance_max",
+        f"{r.start_distance_max} m is less than robots.start_distance_min "
+        f"{r.start_distance_min} m",
+    )
+    if r.count > 1 and r.start_distance_min > 0:
+        # Starts are discs of radius d_min/2 inside the area and inside the start disc.
+        reach = min(w.size, 2 * r.start_distance_max + r.start_distance_min)
+        side = min(w.size - 2 * r.clearance, reach) + r.start_distance_min
+        cap_r = int(_DISC_PACKING * side * side / (math.pi * (r.start_distance_min / 2) ** 2))
+        _check(
+            r.count <= cap_r,
+            source,
+            "robots.count",
+            f"{r.count} robots cannot start {r.start_distance_min} m apart within "
+            f"{r.start_distance_max} m of each other in a {w.size} m square (at most {cap_r})",
+        )
+    _check(
+        2 * r.clearance < w.size, source, "robots.clearance", "leaves no free space in the area"
+    )
+    _check(m.dt > 0, source, "motion.dt", f"must be > 0 s, got {m.dt}")
+    _check(m.steering_std >= 0, source, "motion.steering_std", "must be >= 0 rad/s")
+    _check(m.max_steering_rate >= 0, source, "motion.max_steering_rate", "must be >= 0 rad/s")
+    _check(m.odometry_sigma_xy > 0, source, "motion.odometry_sigma_xy", "must be > 0 m")
+    _check(m.odometry_sigma_theta > 0, source, "motion.odometry_sigma_theta", "must be > 0 rad")
+    _check(
+        e.radius is None or e.radius > 0, source, "exploration.radius", "must be > 0 m or null"
+    )
+    _check(e.circle_bias >= 0, source, "exploration.circle_bias", "must be >= 0")
+    _check(s.range > 0, source, "sensing.range", f"must be > 0 m, got {s.range}")
+    _check(
+        s.fov is None or 0 < s.fov <= 2 * math.pi, source, "sensing.fov", "must be in (0, 2 pi]"
+    )
+    _check(s.sigma_range > 0, source, "sensing.sigma_range", "must be > 0 m")
+    _check(s.sigma_bearing > 0, source, "sensing.sigma_bearing", "must be > 0 rad")
+    _check(c.range > 0, source, "comms.range", f"must be > 0 m, got {c.range}")
+    _check(0 <= c.drop_probability < 1, source, "comms.drop_probability", "must be in [0, 1)")
+    _check(c.delay_steps >= 0, source, "comms.delay_steps", "must be >= 0")
+    _check(
+        c.byte_budget is None or c.byte_budget > 0, source, "comms.byte_budget", "must be > 0"
+    )
+    _check(c.max_message_bytes > 0, source, "comms.max_message_bytes", "must be > 0")
+    _check(a.condense_every >= 1, source, "agent.condense_every", "must be >= 1 step")
+    _check(a.prior_sigma_xy > 0, source, "agent.prior_sigma_xy", "must be > 0 m")
+    _check(a.prior_sigma_theta > 0, source, "agent.prior_sigma_theta", "must be > 0 rad")
+    _check(a.association_gate > 0, source, "agent.association_gate", "must be > 0")
+    _check(
+        a.new_landmark_gate >= a.association_gate,
+        source,
+        "agent.new_landmark_gate",
+        "must be >= agent.association_gate",
+    )
+    _check(n.k >= 1, source, "neighborhood.k", f"must be >= 1, got {n.k}")
+    _check(n.refresh_every >= 1, source, "neighborhood.refresh_every", "must be >= 1 step")
+    _check(n.max_iterations >= 1, source, "neighborhood.max_iterations", "must be >= 1")
+    _check(
+        asc.mode in ("unlabeled", "known"),
+        source,
+        "association.mode",
+        f"must be 'unlabeled' or 'known', got {asc.mode!r}",
+    )
+    _check(asc.match_min_landmarks >= 3, source, "association.match_min_landmarks", "must be >= 3")
+    _check(asc.match_tolerance > 0, source, "association.match_tolerance", "must be > 0 m")
+    _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
+    _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
+    _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")

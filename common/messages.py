@@ -1,0 +1,301 @@
+"""Every message schema of ddfsim and the one codec (MessagePack via msgspec).
+
+Schemas are msgspec Structs, decoded against their type, so a decode validates types and
+rejects unknown fields. On top of that :func:`decode` checks the schema version, array
+shapes and dtypes, finiteness, the sender against the robot id of the key, and the size cap.
+Any failure raises :class:`MessageError` with a one-line reason naming the field; callers
+drop the message, count it in ``messages_rejected`` and go on.
+
+Numpy arrays travel as :class:`Array` (raw little-endian bytes, dtype, shape), checked
+before ``np.frombuffer``. Never pickle.
+
+Frames and units: a robot's *own frame* is the frame of its first pose (its start); poses
+are ``[x m, y m, theta rad]``; bearings are radians counter-clockwise from the robot's
+heading, ranges metres.
+
+Pure module.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TypeVar
+
+import msgspec
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<i4": np.int32}
+
+
+class MessageError(ValueError):
+    """A message that fails decoding or validation; the text names the field."""
+
+
+class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A numpy array on the wire: little-endian dtype string, shape, raw bytes."""
+
+    dtype: str
+    shape: tuple[int, ...]
+    data: bytes
+
+    @staticmethod
+    def of(a: Any, dtype: str = "<f8") -> Array:
+        arr = np.ascontiguousarray(np.asarray(a, dtype=np.dtype(dtype)))
+        return Array(dtype=dtype, shape=tuple(int(s) for s in arr.shape), data=arr.tobytes())
+
+    def numpy(self, field: str = "array") -> np.ndarray:
+        """The array, after checking dtype, shape against byte length, and finiteness."""
+        if self.dtype not in _DTYPES:
+            raise MessageError(f"{field}: unsupported dtype {self.dtype!r}")
+        if any(s < 0 for s in self.shape):
+            raise MessageError(f"{field}: negative shape {self.shape}")
+        itemsize = np.dtype(self.dtype).itemsize
+        if math.prod(self.shape) * itemsize != len(self.data):
+            raise MessageError(
+                f"{field}: shape {self.shape} x {itemsize} B != {len(self.data)} B of data"
+            )
+        arr = np.frombuffer(self.data, dtype=np.dtype(self.dtype)).reshape(self.shape)
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise MessageError(f"{field}: non-finite values")
+        return arr
+
+
+class Odometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Relative motion from the previous pose, in the previous pose's body frame."""
+
+    dx: float  # m, forward
+    dy: float  # m, left
+    dtheta: float  # rad
+    sigma_xy: float  # m, std per axis
+    sigma_theta: float  # rad
+
+
+class CondensedMap(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A robot's local map with every pose marginalized: a Gaussian on its landmarks.
+
+    In the robot's own frame. ``landmark_ids``: (n,) int64 local ids; ``lin_point``:
+    (n, 2) m, the linearization point; ``information_upper``: the upper triangle (row
+    major, diagonal included) of the 2n x 2n information matrix over
+    ``[l0.x, l0.y, l1.x, ...]``; ``information_vector``: (2n,) at the linearization point
+    (the Gaussian is ``exp(-1/2 d' H d + eta' d)`` in the deviation ``d`` from it).
+    """
+
+    robot: int
+    version: int  # the step it was made
+    landmark_ids: Array
+    lin_point: Array
+    information_upper: Array
+    information_vector: Array
+
+
+class MapMessage(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Robot-to-robot payload: condensed maps (own and relayed) for one contact."""
+
+    sender: int
+    to: int
+    step: int
+    maps: list[CondensedMap]
+
+
+class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="step_input"):
+    """World -> agent for step k: what the robot sensed and what reached it.
+
+    ``measurements``: (m, 2) float64 ``[bearing rad, range m]`` in the robot's body frame
+    at step k. ``landmark_ids``: (m,) int64 truth ids, present only in the
+    ``association: known`` oracle mode. ``odometry`` is None at step 0. ``start`` is the
+    true start pose ``[x, y, theta]`` only when ``agent.known_start`` is on.
+    """
+
+    v: int
+    robot: int
+    step: int
+    odometry: Odometry | None
+    measurements: Array
+    sigma_bearing: float
+    sigma_range: float
+    contacts: list[int]
+    delivered: list[MapMessage]
+    landmark_ids: Array | None = None
+    start: list[float] | None = None
+
+
+class Outgoing(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="outgoing"):
+    """Agent -> world: the messages a robot sends at step k, one per contact."""
+
+    v: int
+    robot: int
+    step: int
+    messages: list[MapMessage]
+
+
+class Metrics(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Per-step metrics an agent reports (times are wall seconds: measurement only)."""
+
+    local_landmarks: int = 0
+    neighborhood_robots: int = 0
+    neighborhood_landmarks: int = 0
+    correspondences: int = 0
+    neighborhood_iterations: int = 0
+    neighborhood_time_s: float = 0.0
+    local_time_s: float = 0.0
+    condense_time_s: float = 0.0
+    bytes_in: int = 0
+    messages_in: int = 0
+    cache_size: int = 0
+
+
+class NeighborhoodLandmark(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One landmark of the neighborhood map, in the reporting robot's own frame.
+
+    ``members``: the ``[robot, local id]`` pairs fused into it (correspondences).
+    ``xy`` m, ``cov`` the 2x2 covariance (row major, m^2).
+    """
+
+    members: list[tuple[int, int]]
+    xy: tuple[float, float]
+    cov: tuple[float, float, float, float]
+
+
+class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="report"):
+    """Agent -> world after step k (the barrier).
+
+    ``associations``: (m,) int64, the local landmark id each of this step's measurements
+    was given (-1 = discarded). ``local_ids`` (n,) / ``local_xy`` (n, 2): the local map in
+    the robot's own frame. ``neighborhood``: the neighborhood map at its last refresh.
+    ``transforms``: for each other robot j in the neighborhood, ``[j, x, y, theta]``, the
+    pose of j's frame in this robot's frame.
+    """
+
+    v: int
+    robot: int
+    step: int
+    metrics: Metrics
+    associations: Array
+    local_ids: Array
+    local_xy: Array
+    neighborhood: list[NeighborhoodLandmark]
+    transforms: list[tuple[int, float, float, float, float]] = []
+    pose: tuple[float, float, float] | None = None
+
+
+class Control(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="control"):
+    """World -> all: ``start`` (with the config as YAML text) or ``stop``."""
+
+    v: int
+    command: str
+    run: str
+    config_yaml: str = ""
+
+
+Message = StepInput | Outgoing | StepReport | Control
+T = TypeVar("T", StepInput, Outgoing, StepReport, Control)
+
+_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """The one encoder: MessagePack bytes of a schema Struct."""
+    return _encoder.encode(msg)
+
+
+def _check_arrays(obj: Any, path: str) -> None:
+    """Walk a decoded message and validate every Array and float on the way."""
+    if isinstance(obj, Array):
+        obj.numpy(path)
+        return
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            raise MessageError(f"{path}: non-finite value")
+        return
+    if isinstance(obj, msgspec.Struct):
+        for name in obj.__struct_fields__:
+            _check_arrays(getattr(obj, name), f"{path}.{name}" if path else name)
+    elif isinstance(obj, (list, tuple)):
+        for i, item in enumerate(obj):
+            _check_arrays(item, f"{path}[{i}]")
+
+
+def _check_condensed(cm: CondensedMap, path: str) -> None:
+    ids = cm.landmark_ids.numpy(f"{path}.landmark_ids")
+    n = ids.shape[0] if ids.ndim == 1 else -1
+    if ids.ndim != 1 or ids.dtype.kind != "i":
+        raise MessageError(f"{path}.landmark_ids: expected (n,) integers")
+    if len(set(ids.tolist())) != n:
+        raise MessageError(f"{path}.landmark_ids: duplicate ids")
+    if cm.lin_point.numpy(f"{path}.lin_point").shape != (n, 2):
+        raise MessageError(f"{path}.lin_point: expected shape ({n}, 2)")
+    m = 2 * n
+    if cm.information_upper.numpy(f"{path}.information_upper").shape != (m * (m + 1) // 2,):
+        raise MessageError(f"{path}.information_upper: expected {m * (m + 1) // 2} values")
+    if cm.information_vector.numpy(f"{path}.information_vector").shape != (m,):
+        raise MessageError(f"{path}.information_vector: expected shape ({m},)")
+
+
+def _check_map_message(mm: MapMessage, path: str, sender: int | None) -> None:
+    if sender is not None and mm.sender != sender:
+        raise MessageError(f"{path}.sender: {mm.sender} does not match key robot {sender}")
+    for i, cm in enumerate(mm.maps):
+        _check_condensed(cm, f"{path}.maps[{i}]")
+
+
+def decode(
+    data: bytes,
+    kind: type[T],
+    *,
+    robot: int | None = None,
+    max_bytes: int | None = None,
+) -> T:
+    """Decode and validate one message of schema ``kind``.
+
+    ``robot``: the robot id the key names; the message's robot (and every map message's
+    sender) must equal it. ``max_bytes``: the size cap. Raises MessageError.
+    """
+    if max_bytes is not None and len(data) > max_bytes:
+        raise MessageError(f"size: {len(data)} B over the cap of {max_bytes} B")
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.msgpack.Decoder(kind)
+    try:
+        msg = dec.decode(data)
+    except msgspec.ValidationError as exc:
+        raise MessageError(f"{kind.__name__}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise MessageError(f"{kind.__name__}: malformed MessagePack: {exc}") from None
+    if msg.v != SCHEMA_VERSION:
+        raise MessageError(f"{kind.__name__}.v: version {msg.v}, expected {SCHEMA_VERSION}")
+    if robot is not None and hasattr(msg, "robot") and msg.robot != robot:
+        raise MessageError(f"{kind.__name__}.robot: {msg.robot} does not match key robot {robot}")
+    _check_arrays(msg, kind.__name__)
+    if isinstance(msg, Outgoing):
+        for i, mm in enumerate(msg.messages):
+            _check_map_message(mm, f"Outgoing.messages[{i}]", msg.robot)
+    elif isinstance(msg, StepInput):
+        if msg.measurements.numpy().shape[1:] != (2,) or msg.measurements.numpy().ndim != 2:
+            raise MessageError("StepInput.measurements: expected shape (m, 2)")
+        if msg.landmark_ids is not None:
+            if msg.landmark_ids.numpy().shape != (msg.measurements.shape[0],):
+                raise MessageError("StepInput.landmark_ids: one id per measurement expected")
+        for i, mm in enumerate(msg.delivered):
+            _check_map_message(mm, f"StepInput.delivered[{i}]", None)
+    return msg
+
+
+# --- condensed-map helpers (pure numpy) ------------------------------------------------
+
+
+def pack_upper(h: np.ndarray) -> np.ndarray:
+    """Upper triangle (row major, diagonal included) of a symmetric matrix."""
+    iu = np.triu_indices(h.shape[0])
+    return h[iu]
+
+
+def unpack_upper(u: np.ndarray, m: int) -> np.ndarray:
+    """The symmetric m x m matrix from :func:`pack_upper`'s output."""
+    h = np.zeros((m, m))
+    iu = np.triu_indices(m)
+    h[iu] = u
+    h.T[iu] = u
+    return h

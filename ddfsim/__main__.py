@@ -1,0 +1,5 @@
+import sys
+
+from ddfsim.cli import main
+
+sys.exit(main())

@@ -1,0 +1,77 @@
+"""The ``ddfsim`` command line: thin entry points over library functions.
+
+Each sub-command lives in its own module ``ddfsim/cmd_<name>.py`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``. Known errors map to exit codes here and
+only here: a bad config is exit code 2 with its one-line message, before anything starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from common.config import ConfigError
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "scenario": ("ddfsim.cmd_scenario", "draw a scenario (and true trajectories) to PNG + JSON"),
+    "run": ("ddfsim.cmd_run", "run a full experiment: world, agents, scoring, outputs"),
+}
+
+EXIT_CONFIG = 2
+
+
+def add_world_arguments(p: argparse.ArgumentParser, config_optional: bool = False) -> None:
+    """The arguments every command that runs a world takes: CONFIG, --set, --seed, --steps."""
+    if config_optional:
+        p.add_argument("config", nargs="?", default=None, help="launch config YAML "
+                       "(default: launch_configs/default.yaml)")
+    else:
+        p.add_argument("config", help="launch config YAML (a path, or a name in launch_configs/)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config key (repeatable), e.g. --set neighborhood.k=8")
+    p.add_argument("--seed", type=int, default=None, help="scenario seed (overrides run.seed)")
+    p.add_argument("--steps", type=int, default=None, help="steps (overrides run.steps)")
+
+
+def load_config(args: argparse.Namespace):
+    """The resolved config of a command: file, then --set, then --seed / --steps."""
+    from common import config as cfgmod
+
+    overrides = cfgmod.parse_set(getattr(args, "set", None))
+    if getattr(args, "seed", None) is not None:
+        overrides["run.seed"] = args.seed
+    if getattr(args, "steps", None) is not None:
+        overrides["run.steps"] = args.steps
+    return cfgmod.load(args.config, overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ddfsim", description="Decentralized SLAM (DDF-SAM) experiments over Zenoh."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_module=mod)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._module.run(args) or 0)
+    except ConfigError as exc:
+        print(f"ddfsim {args.command}: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        print(f"ddfsim {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

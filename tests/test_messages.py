@@ -1,0 +1,148 @@
+"""The codec: round trips are exact, every malformed input is rejected with a reason."""
+
+import msgspec
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import (
+    SCHEMA_VERSION,
+    Array,
+    CondensedMap,
+    MapMessage,
+    MessageError,
+    Metrics,
+    Outgoing,
+    StepInput,
+    StepReport,
+    decode,
+    encode,
+    pack_upper,
+    unpack_upper,
+)
+
+
+def _cmap(robot=1, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(2 * n, 2 * n))
+    h = a @ a.T + np.eye(2 * n)
+    return CondensedMap(
+        robot=robot,
+        version=7,
+        landmark_ids=Array.of(np.arange(n), "<i8"),
+        lin_point=Array.of(rng.normal(size=(n, 2))),
+        information_upper=Array.of(pack_upper(h)),
+        information_vector=Array.of(rng.normal(size=2 * n)),
+    )
+
+
+def _outgoing(robot=1):
+    return Outgoing(
+        v=SCHEMA_VERSION,
+        robot=robot,
+        step=3,
+        messages=[MapMessage(sender=robot, to=2, step=3, maps=[_cmap(robot), _cmap(4, 2)])],
+    )
+
+
+def test_round_trip_is_exact():
+    out = _outgoing()
+    back = decode(encode(out), Outgoing, robot=1)
+    assert back == out
+    h = unpack_upper(back.messages[0].maps[0].information_upper.numpy(), 6)
+    assert np.allclose(h, h.T)
+
+
+@given(st.integers(1, 12), st.integers(0, 10_000))
+@settings(max_examples=30, deadline=None)
+def test_pack_unpack_upper(m, seed):
+    a = np.random.default_rng(seed).normal(size=(m, m))
+    h = a + a.T
+    assert np.array_equal(unpack_upper(pack_upper(h), m), h)
+
+
+def _raw(msg):
+    return msgspec.to_builtins(msg)
+
+
+BAD_CASES = {
+    "garbage": b"\x93\xff\x00garbage",
+    "truncated": encode(_outgoing())[:-7],
+    "empty": b"",
+    "wrong version": encode(_outgoing()).replace(b"\xa1v\x01", b"\xa1v\x63", 1),
+    "huge length claim": b"\xdb\xff\xff\xff\xff",
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_CASES))
+def test_malformed_rejected(name):
+    with pytest.raises(MessageError):
+        decode(BAD_CASES[name], Outgoing, robot=1)
+
+
+def test_spoofed_sender_rejected():
+    with pytest.raises(MessageError, match="does not match key robot"):
+        decode(encode(_outgoing(robot=1)), Outgoing, robot=2)
+    out = _outgoing()
+    forged = Outgoing(
+        v=out.v, robot=1, step=3,
+        messages=[MapMessage(sender=5, to=2, step=3, maps=[])],
+    )
+    with pytest.raises(MessageError, match="sender"):
+        decode(encode(forged), Outgoing, robot=1)
+
+
+def test_oversize_rejected():
+    data = encode(_outgoing())
+    with pytest.raises(MessageError, match="cap"):
+        decode(data, Outgoing, robot=1, max_bytes=len(data) - 1)
+
+
+def test_unknown_field_rejected():
+    raw = _raw(_outgoing())
+    raw["extra"] = 1
+    with pytest.raises(MessageError):
+        decode(msgspec.msgpack.encode(raw), Outgoing, robot=1)
+
+
+def test_bad_arrays_rejected():
+    cm = _cmap()
+    bad_shape = msgspec.structs.replace(
+        cm, lin_point=Array(dtype="<f8", shape=(3, 3), data=cm.lin_point.data)
+    )
+    nan = msgspec.structs.replace(cm, information_vector=Array.of(np.full(6, np.nan)))
+    wrong_dim = msgspec.structs.replace(cm, information_vector=Array.of(np.zeros(5)))
+    bad_dtype = msgspec.structs.replace(cm, lin_point=Array(dtype="|O", shape=(1,), data=b"x"))
+    for bad in (bad_shape, nan, wrong_dim, bad_dtype):
+        msg = Outgoing(v=SCHEMA_VERSION, robot=1, step=0,
+                       messages=[MapMessage(sender=1, to=2, step=0, maps=[bad])])
+        with pytest.raises(MessageError):
+            decode(encode(msg), Outgoing, robot=1)
+
+
+def test_wrong_type_rejected():
+    raw = _raw(_outgoing())
+    raw["step"] = "three"
+    with pytest.raises(MessageError, match="step"):
+        decode(msgspec.msgpack.encode(raw), Outgoing, robot=1)
+
+
+def test_step_input_and_report_round_trip():
+    si = StepInput(
+        v=SCHEMA_VERSION, robot=0, step=0, odometry=None,
+        measurements=Array.of(np.zeros((2, 2))), sigma_bearing=0.02, sigma_range=0.05,
+        contacts=[1], delivered=[], landmark_ids=Array.of([3, 4], "<i8"),
+    )
+    assert decode(encode(si), StepInput, robot=0) == si
+    with pytest.raises(MessageError, match="one id per measurement"):
+        decode(encode(msgspec.structs.replace(si, landmark_ids=Array.of([3], "<i8"))),
+               StepInput, robot=0)
+    rep = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(local_landmarks=2),
+        associations=Array.of([0, 1], "<i8"), local_ids=Array.of([0, 1], "<i8"),
+        local_xy=Array.of(np.ones((2, 2))), neighborhood=[],
+    )
+    assert decode(encode(rep), StepReport, robot=0) == rep
+    with pytest.raises(MessageError):
+        decode(encode(rep), StepInput, robot=0)

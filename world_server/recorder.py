@@ -1,0 +1,237 @@
+"""Run outputs, written by the world process: it alone knows truth and scores.
+
+Files in the run folder:
+
+- ``config.yaml``: the resolved config.
+- ``metrics.csv``: one row per step and robot (columns: :data:`METRIC_COLUMNS`).
+- ``summary.json``: run-level results (see :meth:`Recorder.finish`).
+- ``final_estimates.json``: per robot, its final neighborhood landmarks (members, [x, y]
+  in its own frame, full precision) and the frame transform to the world used to score it.
+  Only estimates: two runs of one seed give identical files whatever the mode.
+
+Extra sinks (the Rerun recording) get every step through ``sinks``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from common import config as cfgmod
+from common.config import Config
+from common.messages import StepReport
+from world_server.scoring import CentralizedReference, Scorer, landmark_rmse
+
+METRIC_COLUMNS = [
+    "step",
+    "robot",
+    "local_landmarks",
+    "neighborhood_robots",
+    "neighborhood_landmarks",
+    "correspondences",
+    "neighborhood_iterations",
+    "neighborhood_time_s",
+    "local_time_s",
+    "condense_time_s",
+    "bytes_in",
+    "messages_in",
+    "cache_size",
+    "rmse_local_m",
+    "rmse_neighborhood_m",
+    "nees_neighborhood",
+    "rmse_centralized_m",
+]
+
+
+class Sink(Protocol):
+    def record_step(self, ws, reports: dict[int, StepReport], scores: dict, rows: list) -> None: ...
+
+    def finish(self, summary: dict) -> None: ...
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _mean(xs) -> float:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+class Recorder:
+    """Scores each step and writes the run folder.
+
+    ``centralized_every``: steps between per-step centralized RMSE rows (the final batch
+    solve always runs); 0 = only at the end.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        out_dir: Path,
+        world,
+        mode: str,
+        centralized_every: int = 10,
+        sinks: list[Sink] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.mode = mode
+        self.world = world
+        scen = world.scenario
+        self.truth = np.asarray(scen.landmarks, float)
+        self.scorer = Scorer(self.truth, cfg.agent.known_start)
+        self.central = CentralizedReference(
+            scen.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta
+        )
+        self.centralized_every = centralized_every
+        self.sinks = list(sinks or [])
+        self.extra: dict[str, Any] = {}
+        cfgmod.dump(cfg, self.out / "config.yaml")
+        self._csv_file = open(self.out / "metrics.csv", "w", newline="")  # noqa: SIM115
+        self._csv = csv.writer(self._csv_file)
+        self._csv.writerow(METRIC_COLUMNS)
+        self.last_reports: dict[int, StepReport] = {}
+        self.neighborhood_times: list[float] = []
+        self.steps = 0
+
+    def record_step(self, ws, reports: dict[int, StepReport], inbound: dict, live: set) -> None:
+        """Score one step's reports and append the metrics rows."""
+        cfg = self.cfg
+        for rid in range(cfg.robots.count):
+            self.central.add(
+                rid,
+                ws.step,
+                ws.odometry[rid],
+                ws.measurements[rid],
+                ws.truth_ids[rid],
+                cfg.sensing.sigma_bearing,
+                cfg.sensing.sigma_range,
+            )
+        c_rmse = float("nan")
+        last = ws.step == cfg.run.steps - 1
+        if self.centralized_every and (ws.step % self.centralized_every == 0 or last):
+            self.central.update()
+            c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=True)
+        scores = {}
+        rows = []
+        for rid in sorted(reports):
+            rep = reports[rid]
+            self.scorer.observe(rid, ws.truth_ids[rid], rep)
+        for rid in sorted(reports):
+            rep = reports[rid]
+            sc = self.scorer.score(rid, rep)
+            scores[rid] = sc
+            m = rep.metrics
+            nbytes, nmsgs = inbound.get(rid, (0, 0))
+            row = [
+                ws.step,
+                rid,
+                m.local_landmarks,
+                m.neighborhood_robots,
+                m.neighborhood_landmarks,
+                m.correspondences,
+                m.neighborhood_iterations,
+                f"{m.neighborhood_time_s:.6f}",
+                f"{m.local_time_s:.6f}",
+                f"{m.condense_time_s:.6f}",
+                nbytes,
+                nmsgs,
+                m.cache_size,
+                _fmt(sc.rmse_local_m),
+                _fmt(sc.rmse_neighborhood_m),
+                _fmt(sc.nees_neighborhood),
+                _fmt(c_rmse),
+            ]
+            rows.append(row)
+            self._csv.writerow(row)
+            if m.neighborhood_time_s > 0:
+                self.neighborhood_times.append(m.neighborhood_time_s)
+            self.last_reports[rid] = rep
+        self.steps = ws.step + 1
+        for sink in self.sinks:
+            sink.record_step(ws, reports, scores, rows)
+
+    def finish(self, counters, dead_since: dict[int, int], wall_s: float, setup_s: float) -> dict:
+        """Final centralized solve, summary.json and final_estimates.json."""
+        self._csv_file.close()
+        est = self.central.solve()
+        central = self.central.landmarks(est)
+        c_rmse = landmark_rmse(central, self.truth, fit=True)
+        # Centralized error restricted to each robot's final neighborhood landmarks.
+        per_robot_c = []
+        final: dict[str, Any] = {"robots": {}}
+        for rid, rep in sorted(self.last_reports.items()):
+            sc = self.scorer.last.get(rid)
+            truths = set()
+            for nl in rep.neighborhood:
+                for r, lid in nl.members:
+                    t = self.scorer.truth_of(r, lid)
+                    if t is not None:
+                        truths.add(t)
+                        break
+            sub = {t: central[t] for t in truths if t in central}
+            per_robot_c.append(landmark_rmse(sub, self.truth, fit=True))
+            final["robots"][str(rid)] = {
+                "step": rep.step,
+                "frame_to_world": list(sc.transform) if sc else None,
+                "alignment": sc.alignment if sc else "none",
+                "landmarks": [
+                    {"members": [list(m) for m in nl.members], "xy": list(nl.xy)}
+                    for nl in rep.neighborhood
+                ],
+                "transforms": [list(t) for t in rep.transforms],
+            }
+        last = [self.scorer.last[r] for r in sorted(self.scorer.last)]
+        cp, cr = self.scorer.correspondence_scores()
+        lp, lr = self.scorer.association_scores()
+        times = np.asarray(self.neighborhood_times) if self.neighborhood_times else np.zeros(1)
+        summary = {
+            "robots": self.cfg.robots.count,
+            "steps": self.steps,
+            "seed": self.cfg.run.seed,
+            "mode": self.mode,
+            "wall_s": wall_s,
+            "setup_s": setup_s,
+            "association": self.cfg.association.mode,
+            "alignment": last[0].alignment if last else "none",
+            "landmark_rmse_m": {
+                "local": _finite(_mean(s.rmse_local_m for s in last)),
+                "neighborhood": _finite(_mean(s.rmse_neighborhood_m for s in last)),
+                "centralized": _finite(c_rmse),
+                "centralized_on_neighborhood": _finite(_mean(per_robot_c)),
+            },
+            "nees_neighborhood": _finite(_mean(s.nees_neighborhood for s in last)),
+            "correspondences": {"precision": cp, "recall": cr},
+            "local_association": {"precision": lp, "recall": lr},
+            "bytes_delivered": counters.bytes_delivered,
+            "messages_delivered": counters.messages_delivered,
+            "messages_dropped": counters.messages_dropped,
+            "messages_rejected": counters.messages_rejected,
+            "messages_no_link": counters.messages_no_link,
+            "neighborhood_time_s": {
+                "p50": float(np.percentile(times, 50)),
+                "p95": float(np.percentile(times, 95)),
+                "max": float(times.max()),
+            },
+            "dead_robots": sorted(dead_since),
+            "dead_since": {str(k): v for k, v in sorted(dead_since.items())},
+        }
+        summary.update(self.extra)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (self.out / "final_estimates.json").write_text(
+            json.dumps(final, indent=1, sort_keys=True)
+        )
+        for sink in self.sinks:
+            sink.finish(summary)
+        return summary
+
+
+def _fmt(x: float) -> str:
+    return "" if x is None or not math.isfinite(x) else f"{x:.6f}"

@@ -1,0 +1,333 @@
+"""Scoring, world side: only the world knows truth, so only it grades the agents.
+
+What is scored and how (all distances in metres, world frame unless said otherwise):
+
+- *Truth of a local landmark*: every measurement the world produced carries a truth id;
+  each StepReport says which local id the agent gave each of its measurements. A local
+  landmark's truth is the majority truth id of the measurements assigned to it.
+- *Frame alignment*: with ``agent.known_start`` every robot frame is the world frame
+  (alignment ``known_start``). Otherwise each robot's frame is aligned by a least-squares
+  rigid 2D fit (rotation + translation, no scale) of its neighborhood map (which contains
+  its own landmarks) onto truth (alignment ``rigid_fit``). The same transform scores the
+  local and the neighborhood map of that robot.
+- *Landmark RMSE*: root mean square of the aligned position errors over the map's
+  landmarks with a truth.
+- *NEES*: mean over neighborhood landmarks of ``e' P^-1 e`` (2 dof: 2.0 when consistent),
+  with ``e`` the error in the robot's frame and ``P`` its reported covariance.
+- *Local association precision / recall*: pair counting over one robot's measurements
+  (the standard clustering measure): a pair with the same truth and the same local id is a
+  true positive, same local id but different truth a false positive, same truth but
+  different (or discarded) local id a false negative.
+- *Correspondence precision / recall*: over the (robot, local id) members of each
+  neighborhood: a pair of members from different robots that the agent fused into one
+  landmark is asserted; it is right when both have the same truth. Recall counts the pairs
+  with the same truth among all members of the neighborhood.
+- *Centralized reference*: all robots' raw odometry and measurements with true
+  associations in one gtsam graph, kept incrementally with ISAM2 and finished by one batch
+  Levenberg-Marquardt solve; the gauge is a prior on robot 0's true start only (the others'
+  starts get a 1 km prior, so robots no landmark ties together stay solvable): no information
+  the agents lack, beyond knowing every association.
+
+Pure module (numpy, gtsam).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from common.messages import StepReport
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R and translation t with ``dst ~= R @ src + t`` (2D, no scale).
+
+    Needs at least two non-coincident points; with fewer returns the identity.
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    if len(src) < 2:
+        return np.eye(2), (dst - src).mean(axis=0) if len(src) else np.zeros(2)
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    h = (src - ms).T @ (dst - md)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r = vt.T @ np.diag([1.0, d]) @ u.T
+    return r, md - r @ ms
+
+
+def pose_of(r: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
+    """``[x, y, theta]`` of a 2D rigid transform."""
+    return float(t[0]), float(t[1]), float(np.arctan2(r[1, 0], r[0, 0]))
+
+
+def _pairs(counts: np.ndarray) -> float:
+    counts = np.asarray(counts, float)
+    return float((counts * (counts - 1) / 2).sum())
+
+
+@dataclass
+class RobotScore:
+    """One robot's scores at one step."""
+
+    rmse_local_m: float = float("nan")
+    rmse_neighborhood_m: float = float("nan")
+    nees_neighborhood: float = float("nan")
+    transform: tuple[float, float, float] = (0.0, 0.0, 0.0)  # robot frame in world [x, y, th]
+    alignment: str = "none"
+
+
+@dataclass
+class Scorer:
+    """Grades agents' reports against truth, step by step.
+
+    ``landmarks``: (L, 2) true landmark positions; ``known_start``: frames equal the world.
+    """
+
+    landmarks: np.ndarray
+    known_start: bool
+    # robot -> local id -> truth id -> count
+    _counts: dict[int, dict[int, dict[int, int]]] = field(
+        default_factory=lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(int)))
+    )
+    _labels: dict[int, dict[int, int]] = field(default_factory=dict)
+    # robot -> (truth id, local id or -1) of every measurement, for association scores
+    _pairs_log: dict[int, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
+    last: dict[int, RobotScore] = field(default_factory=dict)
+    last_corr: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+
+    def observe(self, robot: int, truth_ids: np.ndarray, report: StepReport) -> None:
+        """Record which local id the agent gave each measurement of this step."""
+        assoc = report.associations.numpy()
+        truth_ids = np.asarray(truth_ids, dtype=np.int64)
+        if assoc.shape != truth_ids.shape:
+            raise ValueError(
+                f"robot {robot} step {report.step}: {assoc.shape[0]} associations for "
+                f"{truth_ids.shape[0]} measurements"
+            )
+        counts = self._counts[robot]
+        changed = set()
+        for t, a in zip(truth_ids.tolist(), assoc.tolist(), strict=True):
+            if a >= 0:
+                counts[a][t] += 1
+                changed.add(a)
+        labels = self._labels.setdefault(robot, {})
+        for a in changed:
+            c = counts[a]
+            # Majority; ties to the lowest truth id, so the label never depends on order.
+            labels[a] = min(c, key=lambda t: (-c[t], t))
+        self._pairs_log[robot].append(np.stack([truth_ids, assoc], axis=1))
+
+    def truth_of(self, robot: int, local_id: int) -> int | None:
+        return self._labels.get(robot, {}).get(int(local_id))
+
+    def score(self, robot: int, report: StepReport) -> RobotScore:
+        """RMSEs and NEES of this report's maps (after :meth:`observe` of the same step)."""
+        labels = self._labels.get(robot, {})
+        ids = report.local_ids.numpy()
+        xy = report.local_xy.numpy()
+        # Neighborhood landmarks with a truth: the truth of the first labelled member.
+        n_xy, n_cov, n_truth = [], [], []
+        for nl in report.neighborhood:
+            t = None
+            for r, lid in nl.members:
+                t = self._labels.get(r, {}).get(lid)
+                if t is not None:
+                    break
+            if t is not None:
+                n_xy.append(nl.xy)
+                n_cov.append(nl.cov)
+                n_truth.append(t)
+        out = RobotScore()
+        if self.known_start:
+            rot, trans, out.alignment = np.eye(2), np.zeros(2), "known_start"
+        else:
+            if len(n_truth) >= 3:
+                src, dst = np.asarray(n_xy), self.landmarks[np.asarray(n_truth)]
+            else:
+                sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
+                src = xy[sel]
+                dst = self.landmarks[[labels[int(ids[i])] for i in sel]] if sel else src
+            if len(src) < 3:
+                self.last[robot] = out
+                return out
+            rot, trans = rigid_fit(src, dst)
+            out.alignment = "rigid_fit"
+        out.transform = pose_of(rot, trans)
+        sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
+        if sel:
+            est = xy[sel] @ rot.T + trans
+            tru = self.landmarks[[labels[int(ids[i])] for i in sel]]
+            out.rmse_local_m = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
+        if n_truth:
+            nxy = np.asarray(n_xy)
+            tru = self.landmarks[np.asarray(n_truth)]
+            err_w = nxy @ rot.T + trans - tru
+            out.rmse_neighborhood_m = float(np.sqrt(np.mean(np.sum(err_w**2, axis=1))))
+            # Error in the robot's frame, where the covariance is expressed.
+            err_r = err_w @ rot
+            cov = np.asarray(n_cov).reshape(-1, 2, 2)
+            sol = np.linalg.solve(cov, err_r[:, :, None])[:, :, 0]
+            out.nees_neighborhood = float(np.mean(np.sum(err_r * sol, axis=1)))
+        self.last[robot] = out
+        self.last_corr[robot] = self.correspondence_counts(report)
+        return out
+
+    def correspondence_counts(self, report: StepReport) -> tuple[int, int, int]:
+        """(asserted pairs, right asserted pairs, true pairs) of this neighborhood."""
+        asserted = right = 0
+        by_truth: dict[int, dict[int, int]] = defaultdict(lambda: defaultdict(int))
+        for nl in report.neighborhood:
+            truths = [(r, self._labels.get(r, {}).get(lid)) for r, lid in nl.members]
+            for a in range(len(truths)):
+                for b in range(a + 1, len(truths)):
+                    if truths[a][0] != truths[b][0]:
+                        asserted += 1
+                        right += truths[a][1] is not None and truths[a][1] == truths[b][1]
+            for r, t in truths:
+                if t is not None:
+                    by_truth[t][r] += 1
+        true_pairs = 0
+        for per_robot in by_truth.values():
+            c = np.asarray(list(per_robot.values()), float)
+            # Pairs across different robots only.
+            true_pairs += int((c.sum() ** 2 - (c**2).sum()) / 2)
+        return asserted, int(right), true_pairs
+
+    def association_scores(self) -> tuple[float, float]:
+        """Local association (precision, recall) by pair counting, pooled over robots."""
+        tp = fp_tp = fn_tp = 0.0
+        for logs in self._pairs_log.values():
+            if not logs:
+                continue
+            pairs = np.concatenate(logs)
+            truth, local = pairs[:, 0], pairs[:, 1]
+            kept = local >= 0
+            _, cell = np.unique(pairs[kept], axis=0, return_counts=True)
+            _, per_local = np.unique(local[kept], return_counts=True)
+            _, per_truth = np.unique(truth, return_counts=True)
+            tp += _pairs(cell)
+            fp_tp += _pairs(per_local)
+            fn_tp += _pairs(per_truth)
+        precision = tp / fp_tp if fp_tp else 1.0
+        recall = tp / fn_tp if fn_tp else 1.0
+        return precision, recall
+
+    def correspondence_scores(self) -> tuple[float, float]:
+        """Correspondence (precision, recall) over every robot's last neighborhood."""
+        asserted = sum(c[0] for c in self.last_corr.values())
+        right = sum(c[1] for c in self.last_corr.values())
+        true = sum(c[2] for c in self.last_corr.values())
+        return (right / asserted if asserted else 1.0), (right / true if true else 1.0)
+
+
+class CentralizedReference:
+    """All robots' raw measurements with true associations, in one gtsam graph.
+
+    Poses ``X(robot, step)`` and landmarks ``L(truth id)`` in the world frame. Kept with
+    ISAM2 so a per-step estimate is cheap; :meth:`solve` finishes with one batch
+    Levenberg-Marquardt solve of the whole graph.
+    """
+
+    def __init__(self, starts: np.ndarray, prior_sigma_xy: float, prior_sigma_theta: float):
+        self.starts = np.asarray(starts, float)
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self.isam = gtsam.ISAM2()
+        self._last_pose: dict[int, gtsam.Pose2] = {}
+        self._seen: set[int] = set()
+        self._prior = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([prior_sigma_xy, prior_sigma_xy, prior_sigma_theta])
+        )
+        self._loose = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, np.pi]))
+
+    @staticmethod
+    def pose_key(robot: int, step: int) -> int:
+        return gtsam.symbol("x", robot * 10_000_000 + step)
+
+    @staticmethod
+    def landmark_key(truth: int) -> int:
+        return gtsam.symbol("l", truth)
+
+    def _add(self, factor) -> None:
+        self.graph.add(factor)
+        self._new_graph.add(factor)
+
+    def _insert(self, key: int, value) -> None:
+        self.values.insert(key, value)
+        self._new_values.insert(key, value)
+
+    def add(
+        self,
+        robot: int,
+        step: int,
+        odometry,
+        measurements: np.ndarray,
+        truth_ids: np.ndarray,
+        sigma_bearing: float,
+        sigma_range: float,
+    ) -> None:
+        """Add one robot's step: its odometry (None at its first step) and measurements."""
+        key = self.pose_key(robot, step)
+        if robot not in self._last_pose:
+            start = gtsam.Pose2(*self.starts[robot])
+            self._add(gtsam.PriorFactorPose2(key, start, self._prior if robot == 0 else self._loose))
+            pose = start
+        else:
+            odo = gtsam.Pose2(odometry.dx, odometry.dy, odometry.dtheta)
+            noise = gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([odometry.sigma_xy, odometry.sigma_xy, odometry.sigma_theta])
+            )
+            self._add(gtsam.BetweenFactorPose2(self.pose_key(robot, step - 1), key, odo, noise))
+            pose = self._last_pose[robot].compose(odo)
+        self._insert(key, pose)
+        self._last_pose[robot] = pose
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
+        for (bearing, rng), t in zip(np.asarray(measurements), np.asarray(truth_ids), strict=True):
+            lk = self.landmark_key(int(t))
+            if int(t) not in self._seen:
+                self._seen.add(int(t))
+                guess = pose.transformFrom(
+                    gtsam.Point2(rng * np.cos(bearing), rng * np.sin(bearing))
+                )
+                self._insert(lk, gtsam.Point2(guess))
+            self._add(gtsam.BearingRangeFactor2D(key, lk, gtsam.Rot2(bearing), rng, noise))
+
+    def update(self) -> None:
+        """Fold the factors added since the last call into ISAM2."""
+        self.isam.update(self._new_graph, self._new_values)
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+
+    def landmarks(self, estimate: gtsam.Values | None = None) -> dict[int, np.ndarray]:
+        """Truth id -> estimated [x, y] (world frame) of every landmark anybody observed."""
+        est = estimate if estimate is not None else self.isam.calculateEstimate()
+        return {t: np.asarray(est.atPoint2(self.landmark_key(t))) for t in sorted(self._seen)}
+
+    def solve(self) -> gtsam.Values:
+        """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate."""
+        self.update()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(100)
+        params.setRelativeErrorTol(1e-10)
+        params.setAbsoluteErrorTol(1e-10)
+        init = self.isam.calculateEstimate() if self.graph.size() else self.values
+        return gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
+
+
+def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> float:
+    """RMSE of estimated landmarks (truth id -> xy) against truth, after a rigid fit if asked."""
+    if not est:
+        return float("nan")
+    ids = np.asarray(sorted(est))
+    xy = np.asarray([est[i] for i in ids])
+    tru = truth[ids]
+    if fit and len(ids) >= 3:
+        rot, trans = rigid_fit(xy, tru)
+        xy = xy @ rot.T + trans
+    return float(np.sqrt(np.mean(np.sum((xy - tru) ** 2, axis=1))))
