@@ -1,0 +1,99 @@
+"""Bad launch configs: each gives a one-line error naming the file and the key, and
+``ddfsim scenario BAD.yaml --out d`` exits with code 2 before writing anything."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common import config as cfgmod
+from ddfsim.cli import EXIT_CONFIG, main
+from world_server.scenario import make_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# (yaml text, key the message must name, extra text the message must hold, caught where)
+BAD = {
+    "negative_obstacles": ("world: {obstacles: -1}\n", "world.obstacles", ">= 0", "load"),
+    "negative_landmarks": ("world: {landmarks: -5}\n", "world.landmarks", ">= 0", "load"),
+    "negative_robots": ("robots: {count: -3}\n", "robots.count", "> 0", "load"),
+    "zero_sensing_range": ("sensing: {range: 0}\n", "sensing.range", "> 0", "load"),
+    "negative_comms_range": ("comms: {range: -2.5}\n", "comms.range", "> 0", "load"),
+    "landmarks_over_capacity": (
+        "world: {size: 5.0, landmarks: 500, min_landmark_separation: 1.0}\n",
+        "world.landmarks", "cannot be placed", "load",
+    ),
+    "landmarks_not_placeable": (
+        # Under the packing bound, beyond what random placement reaches.
+        "world: {size: 10.0, obstacles: 0, landmarks: 100, placement_tries: 300}\n",
+        "world.landmarks", "placed", "scenario",
+    ),
+    "robots_over_capacity": (
+        "robots: {count: 1000, start_distance_min: 2.0, start_distance_max: 10.0}\n",
+        "robots.count", "cannot start", "load",
+    ),
+    "robots_not_placeable": (
+        "robots: {count: 40, start_distance_min: 1.0, start_distance_max: 3.0}\n"
+        "world: {placement_tries: 300}\n",
+        "robots.count", "placed", "scenario",
+    ),
+    "unknown_key": ("world: {landmark: 5}\n", "world.landmark", "did you mean 'landmarks'",
+                    "load"),
+    "unknown_section": ("sensign: {range: 5}\n", "sensign", "did you mean 'sensing'", "load"),
+    "wrong_type": ("sensing: {range: far}\n", "sensing.range", "expected a number", "load"),
+}
+
+
+def _write(tmp_path: Path, name: str) -> Path:
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(BAD[name][0])
+    return path
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_config_one_line_error_names_file_and_key(tmp_path, name):
+    _, key, extra, where = BAD[name]
+    path = _write(tmp_path, name)
+    with pytest.raises(cfgmod.ConfigError) as info:
+        cfg = cfgmod.load(path)
+        assert where == "scenario", "load accepted a config it should reject"
+        make_scenario(cfg, source=str(path))
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith(str(path)), msg
+    assert key in msg and extra in msg, msg
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_cli_scenario_exits_2_on_bad_config(tmp_path, capsys, name):
+    _, key, _, _ = BAD[name]
+    path = _write(tmp_path, name)
+    out = tmp_path / "out"
+    assert main(["scenario", str(path), "--out", str(out)]) == EXIT_CONFIG
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and key in err[0]
+    assert not (out / "scenario.png").exists()
+
+
+def test_bad_set_override_exits_2(tmp_path, capsys):
+    path = tmp_path / "ok.yaml"
+    path.write_text("robots: {count: 2}\n")
+    rc = main(["scenario", str(path), "--out", str(tmp_path / "o"), "--set",
+               "sensing.rnage=3"])
+    assert rc == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "sensing.rnage" in err and "did you mean 'range'" in err
+
+
+def test_python_m_ddfsim_scenario_exit_code_2(tmp_path):
+    path = _write(tmp_path, "unknown_key")
+    proc = subprocess.run(
+        [sys.executable, "-m", "ddfsim", "scenario", str(path), "--out", str(tmp_path / "d")],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "world.landmark" in lines[0]
