@@ -1,7 +1,9 @@
 """Benchmark of the pure world: motion + odometry + sensing + links, paper_50-like scale.
 
-    python bench/bench_world.py [--steps 400] [--robots 50] [--repeat 3] [--unbounded]
+    python bench/bench_world.py [--config launch_configs/paper_50.yaml] [--steps 400]
+                                [--robots 50] [--repeat 3] [--unbounded]
 
+By default launch_configs/paper_50.yaml; with ``--config ''`` a built-in variant of
 50 robots in a 100 m square with 40 obstacles and 120 free landmarks, sensing range 8 m,
 comms range 20 m, exploration radius 10 m with circle bias 0.5 (``--unbounded``: no bound,
 no bias), 400 steps after step 0. Prints the scenario build time, the stepping time (best
@@ -22,7 +24,14 @@ from common.config import Config  # noqa: E402
 from world_server.world import World  # noqa: E402
 
 
-def paper_like(robots: int, unbounded: bool) -> Config:
+def paper_like(robots: int, unbounded: bool, config: str | None = None) -> Config:
+    if config:
+        from common.config import load
+
+        over = {"robots.count": robots}
+        if unbounded:
+            over.update({"exploration.radius": None, "exploration.circle_bias": 0.0})
+        return load(config, over)
     over = {
         "world.size": 100.0, "world.obstacles": 40, "world.landmarks": 120,
         "world.obstacle_edge_mean": 2.0, "robots.count": robots,
@@ -79,8 +88,10 @@ def main() -> int:
     ap.add_argument("--robots", type=int, default=50)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--unbounded", action="store_true")
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config to bench (default paper_50.yaml; '' = built-in)")
     args = ap.parse_args()
-    cfg = paper_like(args.robots, args.unbounded)
+    cfg = paper_like(args.robots, args.unbounded, args.config)
     runs = [run_once(cfg, args.steps) for _ in range(args.repeat)]
     build, stepping, meas, links = min(runs, key=lambda r: r[1])
     robot_steps = args.robots * (args.steps + 1)

@@ -17,6 +17,11 @@ from common.config import ConfigError
 COMMANDS: dict[str, tuple[str, str]] = {
     "scenario": ("ddfsim.cmd_scenario", "draw a scenario (and true trajectories) to PNG + JSON"),
     "run": ("ddfsim.cmd_run", "run a full experiment: world, agents, scoring, outputs"),
+    "router": ("ddfsim.cmd_router",
+               "run a Zenoh router (client sessions of world and agents connect to it)"),
+    "view": ("ddfsim.cmd_view", "open a run's Rerun recording (DIR/recording.rrd) in the viewer"),
+    "sweep": ("ddfsim.cmd_sweep", "run a parameter grid x seeds in parallel; table and figures"),
+    "plot": ("ddfsim.cmd_plot", "redraw the sweep figures (paper Fig. 3-6, accuracy) from DIR"),
 }
 
 EXIT_CONFIG = 2
@@ -47,21 +52,26 @@ def load_config(args: argparse.Namespace):
     return cfgmod.load(args.config, overrides)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``only`` the named command's module alone is imported (a broken or
+    slow-to-import command never costs another one)."""
     parser = argparse.ArgumentParser(
         prog="ddfsim", description="Decentralized SLAM (DDF-SAM) experiments over Zenoh."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=help_text, description=help_text)
-        mod.add_arguments(p)
-        p.set_defaults(_module=mod)
+        if only is None or name == only:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_module=mod)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    only = argv[0] if argv and argv[0] in COMMANDS else None
+    parser = build_parser(only)
     args = parser.parse_args(argv)
     try:
         return int(args._module.run(args) or 0)

@@ -7,7 +7,7 @@ world:
   obstacles: 40
   obstacle_edge_mean: 3.0
   obstacle_edge_std: 1.0
-  landmarks: 300
+  landmarks: 700
   min_landmark_separation: 1.5
 robots:
   count: 50
