@@ -150,6 +150,32 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class ReplayConfig:
+    dt: float = _k(0.2, "s; replay step: time between two steps of a dataset replay")
+    robots_as: str = _k(
+        "drop",
+        "drop | contact; a detection of another robot is dropped (drop), or dropped and "
+        "also links the two robots for that step (contact)",
+    )
+    compensate: bool = _k(
+        True,
+        "bool; re-express each detection at its step's time through the odometry between "
+        "its own time and the step's (false = taken as if made at the step's time)",
+    )
+    odometry_lag: float = _k(
+        0.0,
+        "s; commanded velocities take effect this long after their time stamp (actuation "
+        "lag of the robots; fit against Vicon: bench/measure_mrclam_noise.py)",
+    )
+    until: str = _k(
+        "truth",
+        "truth | odometry; end where the first robot's Vicon truth ends, or where the first "
+        "robot's odometry ends (a finished truth track holds its last pose; only for a robot "
+        "the odometry says stands still)",
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     world: WorldConfig = field(default_factory=WorldConfig)
     robots: RobotsConfig = field(default_factory=RobotsConfig)
@@ -161,6 +187,7 @@ class Config:
     neighborhood: NeighborhoodConfig = field(default_factory=NeighborhoodConfig)
     association: AssociationConfig = field(default_factory=AssociationConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
 
     def replace(self, **sections: Any) -> Config:
         """A copy with whole sections replaced (``cfg.replace(run=RunConfig(steps=5))``)."""
@@ -455,3 +482,18 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
     _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
     _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")
+    rp = cfg.replay
+    _check(rp.dt > 0, source, "replay.dt", f"must be > 0 s, got {rp.dt}")
+    _check(
+        rp.robots_as in ("drop", "contact"),
+        source,
+        "replay.robots_as",
+        f"must be 'drop' or 'contact', got {rp.robots_as!r}",
+    )
+    _check(rp.odometry_lag >= 0, source, "replay.odometry_lag", "must be >= 0 s")
+    _check(
+        rp.until in ("truth", "odometry"),
+        source,
+        "replay.until",
+        f"must be 'truth' or 'odometry', got {rp.until!r}",
+    )
