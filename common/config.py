@@ -124,6 +124,9 @@ class AgentConfig:
     new_landmark_gate: float = _k(
         25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
     )
+    robust_kernel: float | None = _k(
+        None, "whitened units or null; Huber threshold k on bearing-range factors (real data)"
+    )
 
 
 @dataclass(frozen=True)
@@ -467,6 +470,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         source,
         "agent.new_landmark_gate",
         "must be >= agent.association_gate",
+    )
+    _check(
+        a.robust_kernel is None or a.robust_kernel > 0, source, "agent.robust_kernel",
+        "must be > 0 or null",
     )
     _check(n.k >= 1, source, "neighborhood.k", f"must be >= 1, got {n.k}")
     _check(n.refresh_every >= 1, source, "neighborhood.refresh_every", "must be >= 1 step")

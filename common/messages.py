@@ -176,7 +176,7 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     local_ids: Array
     local_xy: Array
     neighborhood: list[NeighborhoodLandmark]
-    transforms: list[tuple[int, float, float, float, float]] = []
+    transforms: list[tuple[int, float, float, float]] = []
     pose: tuple[float, float, float] | None = None
 
 

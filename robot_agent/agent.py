@@ -1,0 +1,270 @@
+"""One robot's DDF-SAM agent: ``Agent.step(StepInput) -> (Outgoing, StepReport)``.
+
+A step (DESIGN.md, "One step", point 3):
+
+1. apply the delivered maps to the cache, in (sender, step) order, so arrival order
+   never matters;
+2. associate this step's measurements (nearest neighbour with a Mahalanobis gate, or truth
+   ids in the ``association: known`` oracle mode) and update local SAM (ISAM2);
+3. every ``agent.condense_every`` steps: condense the local map (every pose eliminated)
+   into the robot's own cache entry, version = step;
+4. every ``neighborhood.refresh_every`` steps: match the own map against cached maps
+   (constellations; re-matched only when either map changed), pick at most K-1 others
+   (:func:`~robot_agent.neighborhood.select_neighbors`), match the chosen others among
+   themselves (so landmarks two neighbours share but this robot never saw are fused too),
+   and solve the neighborhood graph warm-started from the previous solution;
+5. send each contact the cache entries it has not yet been sent (multi-hop gossip) and
+   report metrics, associations, the local map and the neighborhood map.
+
+Everything is a function of the inputs and the seed: ``run.seed`` and the robot id seed
+the one generator (hypothesis subsampling of map matching). The agent never sees truth
+except truth ids in the oracle mode and its true start with ``agent.known_start``.
+
+Pure module (``time.perf_counter`` only measures the reported times).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from common.config import Config
+from common.messages import (
+    SCHEMA_VERSION,
+    Array,
+    MapMessage,
+    Metrics,
+    NeighborhoodLandmark,
+    Outgoing,
+    StepInput,
+    StepReport,
+)
+from common.rng import generator
+from robot_agent.association import (
+    FrameLink,
+    KnownAssociator,
+    Match,
+    MatchParams,
+    associate_local,
+    match_known,
+    match_maps,
+)
+from robot_agent.cache import MapCache
+from robot_agent.condense import Condensed, condense, to_message
+from robot_agent.local_sam import LocalSAM
+from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve_neighborhood
+
+
+@dataclass
+class _MatchEntry:
+    """The last match attempt of two maps, keyed by the map versions it used."""
+
+    key: tuple[int, int]  # (version of map a, version of map b)
+    match: Match | None
+
+
+class Agent:
+    """The DDF-SAM agent of robot ``robot`` under config ``cfg``."""
+
+    def __init__(self, robot: int, cfg: Config) -> None:
+        self.robot = int(robot)
+        self.cfg = cfg
+        self.known_association = cfg.association.mode == "known"
+        self.known_frames = cfg.agent.known_start
+        self.sam: LocalSAM | None = None
+        self.cache = MapCache(self.robot)
+        self.known = KnownAssociator() if self.known_association else None
+        self.params = MatchParams.from_config(cfg.association)
+        self.rng = generator(cfg.run.seed, "agent_match", self.robot)
+        self.own: Condensed | None = None
+        self.neighborhood: NeighborhoodResult | None = None
+        self._matches: dict[tuple[int, int], _MatchEntry] = {}
+        self._transforms: dict[int, gtsam.Pose2] = {}  # last frame of robot j in ours
+        self.last_step = -1
+
+    # --- map matching --------------------------------------------------------------
+
+    def _match(self, a: Condensed, b: Condensed, prior: gtsam.Pose2 | None) -> Match | None:
+        """Match map b into map a (a's frame), cached by the two maps' versions."""
+        key = (int(a.robot), int(b.robot))
+        entry = self._matches.get(key)
+        versions = (int(a.version), int(b.version))
+        if entry is not None and entry.key == versions:
+            return entry.match
+        if self.known_association:
+            m = match_known(
+                a.ids, a.mean, a.covariance_blocks, b.ids, b.mean, b.covariance_blocks,
+                min_landmarks=self.params.min_landmarks,
+            )
+        elif self.known_frames:
+            m = match_maps(
+                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, self.params,
+                self.rng, known_transform=gtsam.Pose2(),
+            )
+        else:
+            if prior is None and entry is not None and entry.match is not None:
+                prior = entry.match.transform
+            m = match_maps(
+                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, self.params,
+                self.rng, prior=prior,
+            )
+        if m is not None and m.inliers < self.params.min_landmarks:
+            m = None
+        self._matches[key] = _MatchEntry(versions, m)
+        return m
+
+    def _refresh_neighborhood(self) -> NeighborhoodResult:
+        own = self.own
+        assert own is not None
+        cache = self.cache
+        matches: dict[int, Match] = {}
+        for r in cache.others():
+            cm = cache.decoded(r)
+            if cm is None or cm.size == 0:
+                continue
+            m = self._match(own, cm, None)
+            if m is not None:
+                matches[r] = m
+        chosen = select_neighbors(
+            self.robot,
+            {r: v for r, v in cache.versions().items() if r != self.robot},
+            {r: m.inliers for r, m in matches.items()},
+            self.cfg.neighborhood.k,
+            known_frames=self.known_frames,
+        )
+        others = [cache.decoded(r) for r in chosen]
+        links: list[FrameLink] = [
+            matches[r].link(self.robot, own.ids, r, cm.ids)
+            for r, cm in zip(chosen, others, strict=True)
+            if r in matches
+        ]
+        # Neighbours matched among themselves, from the frames composed through us.
+        for ia in range(len(chosen)):
+            for ib in range(ia + 1, len(chosen)):
+                ra, rb = chosen[ia], chosen[ib]
+                prior = None
+                if ra in matches and rb in matches:
+                    prior = matches[ra].transform.inverse().compose(matches[rb].transform)
+                m = self._match(others[ia], others[ib], prior)
+                if m is not None:
+                    links.append(m.link(ra, others[ia].ids, rb, others[ib].ids))
+        fixed = {r: gtsam.Pose2() for r in chosen} if self.known_frames else None
+        return solve_neighborhood(
+            own,
+            others,
+            links,
+            k=self.cfg.neighborhood.k,
+            fixed=fixed,
+            initial=self.neighborhood,
+            max_iterations=self.cfg.neighborhood.max_iterations,
+        )
+
+    # --- one step ------------------------------------------------------------------
+
+    def step(self, si: StepInput) -> tuple[Outgoing, StepReport]:
+        """Run step ``si.step`` and return the messages to send and the report."""
+        cfg = self.cfg
+        if si.step <= self.last_step:
+            raise ValueError(f"robot {self.robot}: step {si.step} after {self.last_step}")
+        self.last_step = si.step
+        self.cache.receive_all(si.delivered)
+        z = si.measurements.numpy("measurements")
+
+        t0 = time.perf_counter()
+        if self.sam is None:
+            self.sam = LocalSAM(
+                cfg.agent.prior_sigma_xy,
+                cfg.agent.prior_sigma_theta,
+                start=si.start if self.known_frames else None,
+                robust_kernel=cfg.agent.robust_kernel,
+            )
+        sam = self.sam
+        if self.known is not None:
+            assert si.landmark_ids is not None, "known association needs landmark ids"
+            ids = self.known(si.landmark_ids.numpy("landmark_ids")).ids
+        else:
+            ids = associate_local(
+                sam, si.odometry, z, si.sigma_bearing, si.sigma_range,
+                cfg.agent.association_gate, cfg.agent.new_landmark_gate,
+            ).ids
+        sam.update(si.step, si.odometry, z, ids, si.sigma_bearing, si.sigma_range)
+        local_time = time.perf_counter() - t0
+
+        condense_time = 0.0
+        if si.step % cfg.agent.condense_every == 0 or self.own is None:
+            t1 = time.perf_counter()
+            self.own = condense(
+                sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
+                ids=sam.landmark_ids, robot=self.robot, version=si.step,
+            )
+            self.cache.set_own(to_message(self.robot, si.step, self.own))
+            condense_time = time.perf_counter() - t1
+
+        nb_time = 0.0
+        iterations = 0
+        if si.step % cfg.neighborhood.refresh_every == 0 and self.own.size > 0:
+            t2 = time.perf_counter()
+            self.neighborhood = self._refresh_neighborhood()
+            nb_time = time.perf_counter() - t2
+            iterations = self.neighborhood.iterations
+
+        messages = []
+        for contact in si.contacts:
+            maps = self.cache.outgoing_for(contact)
+            if maps:
+                messages.append(
+                    MapMessage(sender=self.robot, to=int(contact), step=si.step, maps=maps)
+                )
+        out = Outgoing(v=SCHEMA_VERSION, robot=self.robot, step=si.step, messages=messages)
+
+        nb = self.neighborhood
+        if nb is not None:
+            nb_report = nb.report()
+            transforms = nb.report_transforms()
+        else:
+            nb_report, transforms = self._own_as_neighborhood(), []
+        pose = sam.pose()
+        metrics = Metrics(
+            local_landmarks=int(sam.landmark_ids.shape[0]),
+            neighborhood_robots=len(nb.robots) if nb is not None else 1,
+            neighborhood_landmarks=nb.landmarks if nb is not None else len(nb_report),
+            correspondences=nb.correspondences if nb is not None else 0,
+            neighborhood_iterations=int(iterations),
+            neighborhood_time_s=nb_time,
+            local_time_s=local_time,
+            condense_time_s=condense_time,
+            bytes_in=0,  # bytes are counted by the world, which sees the wire
+            messages_in=len(si.delivered),
+            cache_size=len(self.cache),
+        )
+        report = StepReport(
+            v=SCHEMA_VERSION,
+            robot=self.robot,
+            step=si.step,
+            metrics=metrics,
+            associations=Array.of(ids, "<i8"),
+            local_ids=Array.of(sam.landmark_ids, "<i8"),
+            local_xy=Array.of(sam.landmark_xy().reshape(-1, 2)),
+            neighborhood=nb_report,
+            transforms=transforms,
+            pose=(float(pose.x()), float(pose.y()), float(pose.theta())),
+        )
+        return out, report
+
+    def _own_as_neighborhood(self) -> list[NeighborhoodLandmark]:
+        """Before any neighborhood solve: the own condensed map, as the neighborhood."""
+        own = self.own
+        if own is None or own.size == 0:
+            return []
+        cov = own.covariance_blocks
+        return [
+            NeighborhoodLandmark(
+                members=[(self.robot, int(i))],
+                xy=(float(p[0]), float(p[1])),
+                cov=tuple(float(v) for v in c.reshape(4)),
+            )
+            for i, p, c in zip(own.ids.tolist(), own.mean, cov, strict=True)
+        ]

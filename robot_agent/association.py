@@ -1,0 +1,734 @@
+"""Data association: local (measurement -> landmark) and multi-robot (map <-> map).
+
+Local, unlabeled (:func:`associate_local`): each measurement is compared with the nearby
+landmarks of the local map by the Mahalanobis distance of its innovation in measurement
+space ``[bearing rad, range m]``. The innovation covariance is exact to first order:
+``S = J P J' + R`` with ``P`` the ISAM2 *joint* marginal of the predicted pose and the
+candidate landmarks (cross terms included) and ``R`` the measurement noise. Greedy
+assignment by increasing distance, each landmark at most once per step; a measurement
+with no landmark inside ``gate`` is a new landmark when every landmark is beyond
+``new_gate``, else it is discarded (-1: ambiguous). Local, known (:class:`KnownAssociator`):
+truth id -> local id.
+
+Multi-robot (:func:`match_maps`): find the landmarks two condensed maps share and the
+pose of B's frame in A's frame from the constellations alone. Triangles of nearby
+landmarks are indexed by their sorted side lengths; triangle pairs whose sides agree
+within ``tolerance`` give transform hypotheses; hypotheses are clustered, verified against
+the maps' covariances (chi2 gate), refined by a weighted rigid fit on their inliers and
+ranked (RANSAC style, a caller-given ``np.random.Generator`` makes it deterministic). A
+hypothesis' *quality* is its inliers minus its conflicts (landmarks that land within about
+a landmark separation of one of the other map's landmarks but fail the gate: a true
+overlap has almost none, a chance alignment collects them as fast as inliers). The best is
+accepted only with ``min_landmarks`` inliers, a quality of at least ``min_quality`` and a
+margin over the best *different* hypothesis, and few conflicts (see :class:`MatchParams`
+for the measured false-match rates behind the defaults). :func:`match_known` is the
+oracle (shared truth ids).
+
+Pure module (numpy and gtsam only; scipy is not a dependency of the project).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import gtsam
+import numpy as np
+
+from .local_sam import LocalSAM, measurement_points
+
+if TYPE_CHECKING:  # pragma: no cover
+    from common.messages import Odometry
+
+# ======================================================================================
+# Local association
+# ======================================================================================
+
+
+@dataclass(frozen=True)
+class LocalAssociation:
+    """Result of one step's local association.
+
+    ``ids`` (m,) int64: the local landmark id of each measurement (-1 = discarded);
+    ``is_new`` (m,) bool: the id is a new landmark; ``d2`` (m,): the smallest chi2 distance
+    to any candidate landmark (inf when there was none).
+    """
+
+    ids: np.ndarray
+    is_new: np.ndarray
+    d2: np.ndarray
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def associate_local(
+    sam: LocalSAM,
+    odometry: Odometry | None,
+    measurements: np.ndarray,
+    sigma_bearing: float,
+    sigma_range: float,
+    gate: float,
+    new_gate: float,
+    max_candidates: int = 6,
+) -> LocalAssociation:
+    """Nearest-neighbour association of unlabeled measurements before ``sam.update``.
+
+    ``measurements`` (m, 2) ``[bearing rad, range m]`` taken at the pose ``sam.predict(
+    odometry)``. ``gate`` / ``new_gate``: chi2 (2 dof) thresholds (``cfg.agent.
+    association_gate``, ``cfg.agent.new_landmark_gate``). ``max_candidates``: per
+    measurement, the landmarks nearest (Euclidean, own frame) to its implied position
+    whose joint covariance is fetched; the union is one ISAM2 joint-marginal query.
+    New landmarks get ids counting up from ``sam.next_landmark_id()``.
+    """
+    z = np.asarray(measurements, dtype=float).reshape(-1, 2)
+    m = z.shape[0]
+    ids = np.full(m, -1, dtype=np.int64)
+    is_new = np.zeros(m, dtype=bool)
+    best = np.full(m, np.inf)
+    lids = sam.landmark_ids
+    n = lids.shape[0]
+    if m == 0:
+        return LocalAssociation(ids, is_new, best)
+    if n == 0 or sam.last_step is None:
+        ids[:] = sam.next_landmark_id() + np.arange(m)
+        is_new[:] = True
+        return LocalAssociation(ids, is_new, best)
+
+    lxy = sam.landmark_xy()
+    pts = measurement_points(sam.predict(odometry), z)
+    dist2 = ((pts[:, None, :] - lxy[None, :, :]) ** 2).sum(-1)
+    k = min(int(max_candidates), n)
+    near = np.argpartition(dist2, k - 1, axis=1)[:, :k] if k < n else np.tile(np.arange(n), (m, 1))
+    cand = np.unique(near)
+    c = cand.shape[0]
+    pose, p = sam.predicted_joint_covariance(odometry, lids[cand])
+
+    # Predicted measurement h(x, l) = (bearing, range) of q = x^-1 l and its Jacobians.
+    th = pose.theta()
+    ct, st = np.cos(th), np.sin(th)
+    d = lxy[cand] - np.array([pose.x(), pose.y()])
+    qx = ct * d[:, 0] + st * d[:, 1]
+    qy = -st * d[:, 0] + ct * d[:, 1]
+    r2 = np.maximum(qx * qx + qy * qy, 1e-12)
+    r = np.sqrt(r2)
+    hz = np.empty((c, 2, 2))
+    hz[:, 0, 0], hz[:, 0, 1] = -qy / r2, qx / r2
+    hz[:, 1, 0], hz[:, 1, 1] = qx / r, qy / r
+    dpose = np.zeros((c, 2, 3))
+    dpose[:, 0, 0] = dpose[:, 1, 1] = -1.0
+    dpose[:, 0, 2], dpose[:, 1, 2] = qy, -qx
+    rt = np.array([[ct, st], [-st, ct]])
+    hx = hz @ dpose  # (c, 2, 3), pose tangent in the body frame (gtsam Pose2)
+    hl = hz @ rt  # (c, 2, 2)
+    pxx = p[:3, :3]
+    pxl = p[:3, 3:].reshape(3, c, 2).transpose(1, 0, 2)  # (c, 3, 2)
+    idx = np.arange(c)
+    pll = p[3:, 3:].reshape(c, 2, c, 2)[idx, :, idx, :]  # (c, 2, 2)
+    cross = hx @ pxl @ hl.transpose(0, 2, 1)
+    s = hx @ pxx @ hx.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1)
+    s += hl @ pll @ hl.transpose(0, 2, 1)
+    s[:, 0, 0] += sigma_bearing**2
+    s[:, 1, 1] += sigma_range**2
+    sinv = np.linalg.inv(s)
+
+    nu = np.empty((m, c, 2))
+    nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
+    nu[:, :, 1] = z[:, None, 1] - r[None, :]
+    d2 = np.einsum("mci,cij,mcj->mc", nu, sinv, nu)
+    best[:] = d2.min(axis=1)
+
+    # Greedy one-to-one assignment in increasing distance (deterministic tie-break by
+    # the stable sort over (measurement, candidate) order).
+    flat = np.argsort(d2, axis=None, kind="stable")
+    used_m = np.zeros(m, dtype=bool)
+    used_c = np.zeros(c, dtype=bool)
+    for f in flat.tolist():
+        i, j = divmod(f, c)
+        if d2[i, j] >= gate:
+            break
+        if used_m[i] or used_c[j]:
+            continue
+        used_m[i] = used_c[j] = True
+        ids[i] = lids[cand[j]]
+    nxt = sam.next_landmark_id()
+    for i in range(m):
+        if not used_m[i] and best[i] > new_gate:
+            ids[i] = nxt
+            is_new[i] = True
+            nxt += 1
+    return LocalAssociation(ids, is_new, best)
+
+
+class KnownAssociator:
+    """Oracle local association (``association.mode: known``): truth id -> local id.
+
+    ``identity=True`` (default) makes the local id *equal* the truth id, so condensed maps
+    carry truth ids and other robots can correspond landmarks by id (:func:`match_known`);
+    that is what the oracle mode is for. ``identity=False`` numbers landmarks 0, 1, ... in
+    order of first sighting instead.
+    """
+
+    def __init__(self, identity: bool = True) -> None:
+        self.identity = identity
+        self.mapping: dict[int, int] = {}
+
+    def __call__(self, truth_ids: np.ndarray | Sequence[int]) -> LocalAssociation:
+        t = np.asarray(truth_ids, dtype=np.int64).reshape(-1)
+        ids = np.empty_like(t)
+        is_new = np.zeros(t.shape[0], dtype=bool)
+        for k, tid in enumerate(t.tolist()):
+            lid = self.mapping.get(tid)
+            if lid is None:
+                lid = tid if self.identity else len(self.mapping)
+                self.mapping[tid] = lid
+                is_new[k] = True
+            ids[k] = lid
+        return LocalAssociation(ids, is_new, np.zeros(t.shape[0]))
+
+
+# ======================================================================================
+# Multi-robot association
+# ======================================================================================
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Parameters of :func:`match_maps` (the first three are ``cfg.association``)."""
+
+    min_landmarks: int = 4  # count; inliers needed (cfg.association.match_min_landmarks)
+    tolerance: float = 0.3  # m; side-length tolerance (cfg.association.match_tolerance)
+    chi2: float = 9.21  # chi2 2 dof; per-landmark gate (cfg.association.match_chi2)
+    neighbors: int = 6  # count; nearest neighbours of a landmark forming its triangles
+    min_side: float = 0.5  # m; shorter triangle sides carry no orientation information
+    max_side: float = 12.0  # m; longer sides mostly join landmarks seen far apart
+    max_hypotheses: int = 4000  # count; triangle pairs kept (random subset beyond)
+    max_verify: int = 400  # count; hypothesis clusters scored (batch, vectorized)
+    refine_top: int = 8  # count; best-scoring clusters refined and compared
+    # count; quality (inliers - conflicts) the best needs. Measured on 1400 random partial
+    # overlaps (tests' generator, 100-250 landmarks in 30 m x 30 m, 2-5 cm noise): with 4
+    # (the config's match_min_landmarks) 4 % of the matches claimed were chance alignments,
+    # with 5 0.6 %, with 6 none, while 98.5 % of the overlaps sharing >= 6 still matched.
+    min_quality: int = 6
+    margin: int = 2  # count; quality (inliers - conflicts) over the best different hypothesis
+    conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
+    # (about the world's minimum landmark separation: two true landmarks are never closer)
+    max_conflict_ratio: float = 0.2  # conflicts allowed per inlier
+    refine_iterations: int = 3  # count; fit-then-regate rounds per hypothesis
+    distinct_angle: float = 0.05  # rad; hypotheses farther apart than this are different
+    distinct_shift: float = 0.6  # m; ... or whose map centroid lands this far apart
+
+    @classmethod
+    def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
+        """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2)."""
+        return cls(
+            min_landmarks=int(assoc_cfg.match_min_landmarks),  # type: ignore[attr-defined]
+            tolerance=float(assoc_cfg.match_tolerance),  # type: ignore[attr-defined]
+            chi2=float(assoc_cfg.match_chi2),  # type: ignore[attr-defined]
+            **overrides,  # type: ignore[arg-type]
+        )
+
+
+@dataclass(frozen=True)
+class FrameLink:
+    """Correspondences between two robots' maps and the relative frame.
+
+    ``pairs`` (c, 2) int64 ``[local id in robot_a, local id in robot_b]``; ``transform``:
+    the pose of robot_b's frame in robot_a's frame (``p_a = transform.transformFrom(p_b)``).
+    """
+
+    robot_a: int
+    robot_b: int
+    pairs: np.ndarray
+    transform: gtsam.Pose2
+
+    def inverse(self) -> FrameLink:
+        return FrameLink(
+            self.robot_b, self.robot_a, self.pairs[:, ::-1].copy(), self.transform.inverse()
+        )
+
+
+@dataclass(frozen=True)
+class Match:
+    """A verified match of map B into map A.
+
+    ``pairs`` (c, 2) int64 row indices ``[row in A, row in B]``; ``transform``: pose of B's
+    frame in A's frame. ``inliers`` = c; ``runner_up``: quality (inliers minus conflicts,
+    at least 0) of the best hypothesis with a different transform (-1: no search was run,
+    e.g. a confirmed prior);
+    ``conflicts``: B landmarks within ``conflict_radius`` of an A landmark that failed the
+    gate; ``rms`` m: residual of the rigid fit; ``hypotheses``: hypotheses verified.
+    """
+
+    pairs: np.ndarray
+    transform: gtsam.Pose2
+    inliers: int
+    runner_up: int = -1
+    conflicts: int = 0
+    rms: float = 0.0
+    hypotheses: int = 0
+
+    def link(self, robot_a: int, ids_a: np.ndarray, robot_b: int, ids_b: np.ndarray) -> FrameLink:
+        """As local-id correspondences (``ids_*``: the maps' landmark ids by row)."""
+        ia = np.asarray(ids_a, dtype=np.int64)[self.pairs[:, 0]]
+        ib = np.asarray(ids_b, dtype=np.int64)[self.pairs[:, 1]]
+        return FrameLink(int(robot_a), int(robot_b), np.column_stack((ia, ib)), self.transform)
+
+
+@dataclass
+class _Hyp:
+    theta: float
+    t: np.ndarray
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    d2sum: float = 0.0
+    rms: float = 0.0
+    conflicts: int = 0
+
+    @property
+    def n(self) -> int:
+        return int(self.pairs.shape[0])
+
+    @property
+    def quality(self) -> int:
+        """Inliers minus conflicts: a chance alignment lands among the other map's
+        landmarks and collects conflicts as fast as inliers, a true overlap does not."""
+        return self.n - self.conflicts
+
+
+def _rot(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def rigid_fit(
+    a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
+    """Weighted least-squares rigid transform with ``a ~ R(theta) b + t``.
+
+    ``a``, ``b`` (k, 2) m; ``w`` (k,) weights (default 1). Returns ``(theta rad, t (2,))``.
+    Closed form (2-D Procrustes, no reflection).
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    w = np.ones(a.shape[0]) if w is None else np.asarray(w, dtype=float)
+    ws = w.sum()
+    ca = (w[:, None] * a).sum(0) / ws
+    cb = (w[:, None] * b).sum(0) / ws
+    a0, b0 = a - ca, b - cb
+    sxx = (w * (b0[:, 0] * a0[:, 0] + b0[:, 1] * a0[:, 1])).sum()
+    sxy = (w * (b0[:, 0] * a0[:, 1] - b0[:, 1] * a0[:, 0])).sum()
+    theta = float(np.arctan2(sxy, sxx))
+    return theta, ca - _rot(theta) @ cb
+
+
+def _triangles(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of nearby landmarks: vertices (t, 3) ordered by their opposite side's
+    length (shortest first) and the sorted side lengths (t, 3) m.
+
+    Memoized on the exact coordinates: an agent matches its own map against every cached
+    map, and a pool of agents in one process matches the same maps many times.
+    """
+    xy = np.ascontiguousarray(xy, dtype=float)
+    key = (xy.tobytes(), p.neighbors, p.min_side, p.max_side)
+    hit = _TRIANGLE_CACHE.get(key)
+    if hit is not None:
+        return hit
+    out = _triangles_uncached(xy, p)
+    for arr in out:
+        arr.setflags(write=False)
+    if len(_TRIANGLE_CACHE) >= _TRIANGLE_CACHE_SIZE:
+        _TRIANGLE_CACHE.pop(next(iter(_TRIANGLE_CACHE)))  # oldest first (insertion order)
+    _TRIANGLE_CACHE[key] = out
+    return out
+
+
+_TRIANGLE_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_TRIANGLE_CACHE_SIZE = 256
+
+
+def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
+    n = xy.shape[0]
+    if n < 3:
+        return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
+    d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
+    k = min(p.neighbors, n - 1)
+    order = np.argsort(d, axis=1, kind="stable")[:, 1 : k + 1]  # (n, k), self excluded
+    ju, lu = np.triu_indices(k, 1)
+    i = np.repeat(np.arange(n), ju.shape[0])
+    j = order[:, ju].reshape(-1)
+    l_ = order[:, lu].reshape(-1)
+    tri = np.unique(np.sort(np.column_stack((i, j, l_)), axis=1), axis=0)
+    s_opp = np.column_stack(
+        (d[tri[:, 1], tri[:, 2]], d[tri[:, 0], tri[:, 2]], d[tri[:, 0], tri[:, 1]])
+    )
+    rank = np.argsort(s_opp, axis=1, kind="stable")
+    sides = np.take_along_axis(s_opp, rank, axis=1)
+    verts = np.take_along_axis(tri, rank, axis=1)
+    ok = (sides[:, 0] >= p.min_side) & (sides[:, 2] <= p.max_side)
+    return verts[ok], sides[ok]
+
+
+def _triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (ia, ib) of triangles whose sorted sides agree within ``tol``.
+
+    A's triangles are binned on (longest, middle) side in cells of ``tol`` and sorted by
+    cell key; each B triangle looks up the 3 x 3 neighbouring cells by binary search.
+    """
+    if sa.shape[0] == 0 or sb.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    span = int(np.ceil(max(sa[:, 2].max(), sb[:, 2].max()) / tol)) + 3
+    ka = np.floor(sa[:, 2] / tol).astype(np.int64) * span + np.floor(sa[:, 1] / tol).astype(
+        np.int64
+    )
+    order = np.argsort(ka, kind="stable")
+    ks = ka[order]
+    b2 = np.floor(sb[:, 2] / tol).astype(np.int64)
+    b1 = np.floor(sb[:, 1] / tol).astype(np.int64)
+    ia_all, ib_all = [], []
+    for d2 in (-1, 0, 1):
+        for d1 in (-1, 0, 1):
+            q = (b2 + d2) * span + (b1 + d1)
+            lo = np.searchsorted(ks, q, "left")
+            hi = np.searchsorted(ks, q, "right")
+            cnt = hi - lo
+            tot = int(cnt.sum())
+            if tot == 0:
+                continue
+            ib = np.repeat(np.arange(sb.shape[0]), cnt)
+            start = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
+            ia_all.append(order[start + np.arange(tot)])
+            ib_all.append(ib)
+    if not ia_all:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ia = np.concatenate(ia_all)
+    ib = np.concatenate(ib_all)
+    ok = np.all(np.abs(sa[ia] - sb[ib]) <= tol, axis=1)
+    ia, ib = ia[ok], ib[ok]
+    key = np.lexsort((ia, ib))  # deterministic order, independent of the cell loop
+    return ia[key], ib[key]
+
+
+def _fit3(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorized unweighted rigid fits of (h, 3, 2) point triples: theta, t, rms."""
+    ca = pa.mean(1)
+    cb = pb.mean(1)
+    a0 = pa - ca[:, None, :]
+    b0 = pb - cb[:, None, :]
+    sxx = (b0[..., 0] * a0[..., 0] + b0[..., 1] * a0[..., 1]).sum(1)
+    sxy = (b0[..., 0] * a0[..., 1] - b0[..., 1] * a0[..., 0]).sum(1)
+    th = np.arctan2(sxy, sxx)
+    c, s = np.cos(th), np.sin(th)
+    rb = np.stack(
+        (
+            c[:, None] * b0[..., 0] - s[:, None] * b0[..., 1],
+            s[:, None] * b0[..., 0] + c[:, None] * b0[..., 1],
+        ),
+        axis=-1,
+    )
+    rms = np.sqrt(((rb - a0) ** 2).sum(-1).mean(1))
+    t = ca - np.stack((c * cb[:, 0] - s * cb[:, 1], s * cb[:, 0] + c * cb[:, 1]), axis=-1)
+    return th, t, rms
+
+
+def _inv2(s: np.ndarray) -> np.ndarray:
+    """Inverse of a stack (..., 2, 2) of symmetric positive definite matrices."""
+    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+    out = np.empty_like(s)
+    out[..., 0, 0] = s[..., 1, 1] / det
+    out[..., 1, 1] = s[..., 0, 0] / det
+    out[..., 0, 1] = -s[..., 0, 1] / det
+    out[..., 1, 0] = -s[..., 1, 0] / det
+    return out
+
+
+class _Maps:
+    """The two constellations with their covariances, and verification under a transform."""
+
+    def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
+        self.a = np.asarray(a, dtype=float).reshape(-1, 2)
+        self.b = np.asarray(b, dtype=float).reshape(-1, 2)
+        self.cov_a = np.asarray(cov_a, dtype=float).reshape(-1, 2, 2)
+        self.cov_b = np.asarray(cov_b, dtype=float).reshape(-1, 2, 2)
+        self.p = p
+
+    def score(self, th: np.ndarray, t: np.ndarray, inflate: float) -> np.ndarray:
+        """Inlier counts (one-to-one) of many hypotheses at once (h,), chunked in memory.
+
+        Same gate as :meth:`verify`; used to rank raw hypotheses before refining the best.
+        """
+        n, m = self.a.shape[0], self.b.shape[0]
+        out = np.zeros(th.shape[0], dtype=np.int64)
+        step = max(1, 1_000_000 // max(1, n * m))
+        a2 = (self.a**2).sum(-1)
+        # R C R' of a symmetric 2x2 C = [[p, q], [q, r]] in closed form (double angle).
+        cbp, cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
+        half_sum, half_dif = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
+        infl = inflate**2
+        for lo in range(0, th.shape[0], step):
+            thc = th[lo : lo + step]
+            c, s = np.cos(thc), np.sin(thc)
+            bx = c[:, None] * self.b[None, :, 0] - s[:, None] * self.b[None, :, 1]
+            by = s[:, None] * self.b[None, :, 0] + c[:, None] * self.b[None, :, 1]
+            bx += t[lo : lo + step, 0, None]
+            by += t[lo : lo + step, 1, None]
+            bt = np.stack((bx, by), -1)  # (h, m, 2)
+            dd = (bx * bx + by * by)[:, :, None] + a2[None, None, :] - 2.0 * (bt @ self.a.T)
+            nn = np.argmin(dd, axis=2)  # (h, m)
+            c2, s2 = (c * c - s * s)[:, None], (2 * s * c)[:, None]
+            sxx = half_sum + half_dif * c2 - cbq * s2 + self.cov_a[nn, 0, 0] + infl
+            syy = half_sum - half_dif * c2 + cbq * s2 + self.cov_a[nn, 1, 1] + infl
+            sxy = half_dif * s2 + cbq * c2 + self.cov_a[nn, 0, 1]
+            ux = bx - self.a[nn, 0]
+            uy = by - self.a[nn, 1]
+            d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
+            hh, mm = np.nonzero(d2 < self.p.chi2)
+            key = np.unique(hh * n + nn[hh, mm])  # one-to-one: distinct A landmarks
+            out[lo : lo + step] = np.bincount(key // n, minlength=thc.shape[0])
+        return out
+
+    def verify(self, theta: float, t: np.ndarray, inflate: float = 0.0) -> _Hyp:
+        """Gate every B landmark against its nearest A landmark under (theta, t).
+
+        One-to-one (an A landmark keeps its closest B); ``inflate`` m is added as an
+        isotropic std to the gate covariance (a raw triangle hypothesis is only as good
+        as its three noisy vertices).
+        """
+        rot = _rot(theta)
+        bt = self.b @ rot.T + t
+        dd = ((bt[:, None, :] - self.a[None, :, :]) ** 2).sum(-1)  # (m, n)
+        nn = np.argmin(dd, axis=1)
+        dist2 = dd[np.arange(bt.shape[0]), nn]
+        s = self.cov_a[nn] + rot @ self.cov_b @ rot.T
+        if inflate > 0:
+            s = s + (inflate**2) * np.eye(2)
+        nu = bt - self.a[nn]
+        d2 = np.einsum("mi,mij,mj->m", nu, _inv2(s), nu)
+        ok = d2 < self.p.chi2
+        # One-to-one: among B landmarks gated to the same A landmark keep the smallest d2.
+        cand = np.nonzero(ok)[0]
+        if cand.size:
+            o = cand[np.lexsort((d2[cand], nn[cand]))]
+            first = np.ones(o.size, dtype=bool)
+            first[1:] = nn[o][1:] != nn[o][:-1]
+            keep = np.sort(o[first])
+        else:
+            keep = cand
+        inlier = np.zeros(bt.shape[0], dtype=bool)
+        inlier[keep] = True
+        conflicts = int(np.count_nonzero(~inlier & (dist2 < self.p.conflict_radius**2)))
+        pairs = np.column_stack((nn[keep], keep)).astype(np.int64)
+        rms = float(np.sqrt(dist2[keep].mean())) if keep.size else 0.0
+        return _Hyp(theta, np.asarray(t, float), pairs, float(d2[keep].sum()), rms, conflicts)
+
+    def refine(self, h: _Hyp) -> _Hyp:
+        """Weighted rigid fit on the inliers, regate (strict), repeat until the set is stable.
+
+        The result is always gated strictly, whatever gate produced ``h``.
+        """
+        for _ in range(self.p.refine_iterations):
+            if h.n < 2:
+                break
+            ia, ib = h.pairs[:, 0], h.pairs[:, 1]
+            rot = _rot(h.theta)
+            s = self.cov_a[ia] + rot @ self.cov_b[ib] @ rot.T
+            w = 2.0 / np.maximum(np.trace(s, axis1=1, axis2=2), 1e-12)
+            th, t = rigid_fit(self.a[ia], self.b[ib], w)
+            nh = self.verify(th, t)
+            stable = np.array_equal(nh.pairs, h.pairs)
+            h = nh
+            if stable:
+                break
+        return h
+
+
+def _accept(best: _Hyp, runner: int, p: MatchParams) -> bool:
+    return (
+        best.n >= p.min_landmarks
+        and best.quality >= p.min_quality
+        and best.quality - max(runner, 0) >= p.margin
+        and best.conflicts <= p.max_conflict_ratio * best.n
+    )
+
+
+def _to_match(h: _Hyp, runner: int, hyps: int) -> Match:
+    return Match(
+        pairs=h.pairs,
+        transform=gtsam.Pose2(float(h.t[0]), float(h.t[1]), float(h.theta)),
+        inliers=h.n,
+        runner_up=runner,
+        conflicts=h.conflicts,
+        rms=h.rms,
+        hypotheses=hyps,
+    )
+
+
+def match_maps(
+    lm_a: np.ndarray,
+    cov_a: np.ndarray,
+    lm_b: np.ndarray,
+    cov_b: np.ndarray,
+    params: MatchParams,
+    rng: np.random.Generator,
+    *,
+    prior: gtsam.Pose2 | None = None,
+    known_transform: gtsam.Pose2 | None = None,
+) -> Match | None:
+    """Match constellation B (its own frame) into constellation A (its own frame).
+
+    ``lm_a`` (n, 2), ``lm_b`` (m, 2) m: landmark positions; ``cov_a`` (n, 2, 2),
+    ``cov_b`` (m, 2, 2) m^2: their marginal covariances (e.g.
+    ``Condensed.covariance_blocks``). ``rng``: the only randomness (subsampling of
+    hypotheses when there are more than ``params.max_hypotheses``).
+
+    ``prior``: a transform believed from an earlier match; it is verified and refined
+    first and, if it passes (inliers, conflicts), returned without a search (runner_up
+    -1): cheap tracking of a known match. ``known_transform``: frames are known (e.g.
+    ``known_start``): only gate under it; always returns a Match (possibly with no
+    pairs), transform unchanged.
+
+    Returns None unless the best hypothesis has ``min_landmarks`` inliers, a quality
+    (inliers - conflicts) of ``min_quality`` and ``margin`` over the best different
+    hypothesis, and at most ``max_conflict_ratio`` conflicts per inlier.
+    """
+    p = params
+    maps = _Maps(lm_a, cov_a, lm_b, cov_b, p)
+    if known_transform is not None:
+        h = maps.verify(
+            known_transform.theta(), np.array([known_transform.x(), known_transform.y()])
+        )
+        return Match(h.pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1)
+    if maps.a.shape[0] < p.min_landmarks or maps.b.shape[0] < p.min_landmarks:
+        return None
+    if prior is not None:
+        h = maps.refine(
+            maps.verify(prior.theta(), np.array([prior.x(), prior.y()]), inflate=p.tolerance / 2)
+        )
+        if _accept(h, 0, p):
+            return _to_match(h, -1, 1)
+
+    va, sa = _triangles(maps.a, p)
+    vb, sb = _triangles(maps.b, p)
+    ia, ib = _triangle_pairs(sa, sb, p.tolerance)
+    if ia.size == 0:
+        return None
+    if ia.size > p.max_hypotheses:
+        pick = np.sort(rng.choice(ia.size, size=p.max_hypotheses, replace=False))
+        ia, ib = ia[pick], ib[pick]
+    th, t, rms = _fit3(maps.a[va[ia]], maps.b[vb[ib]])
+    ok = rms <= p.tolerance
+    th, t, rms, ia, ib = th[ok], t[ok], rms[ok], ia[ok], ib[ok]
+    if th.size == 0:
+        return None
+
+    # Cluster hypotheses in (angle, where B's centroid lands in A): the centroid instead
+    # of B's origin keeps the translation free of the lever arm of the angle error.
+    cb = maps.b.mean(0)
+    land = (
+        np.column_stack(
+            (np.cos(th) * cb[0] - np.sin(th) * cb[1], np.sin(th) * cb[0] + np.cos(th) * cb[1])
+        )
+        + t
+    )
+    cell = np.column_stack(
+        (
+            np.floor(_wrap(th) / (2 * p.distinct_angle)),
+            np.floor(land / (2 * p.distinct_shift)),
+        )
+    ).astype(np.int64)
+    _, inv, votes = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    members = np.argsort(inv, kind="stable")  # hypotheses grouped by cluster
+    bounds = np.concatenate(([0], np.cumsum(votes)))
+    # Per cluster its best-fitting member (the cluster's representative for scoring).
+    rep_order = np.lexsort((rms, inv))
+    first = np.ones(rep_order.size, dtype=bool)
+    first[1:] = inv[rep_order][1:] != inv[rep_order][:-1]
+    reps = rep_order[first]  # reps[c] represents cluster c
+    by_votes = np.lexsort((rms[reps], -votes))[: p.max_verify]
+    # A strict-ish batch score of the top clusters; a true overlap both collects votes
+    # (many triangles agree) and scores high, a chance alignment rarely does both.
+    counts = np.zeros(reps.size, dtype=np.int64)
+    counts[by_votes] = maps.score(th[reps[by_votes]], t[reps[by_votes]], inflate=p.tolerance / 4)
+    if counts.max() < p.min_quality - 1:
+        # Measured: every accepted match had a raw count >= min_quality; one short of it
+        # is kept as margin. Most non-overlapping pairs stop here, before any refinement.
+        return None
+    by_score = by_votes[np.lexsort((np.arange(by_votes.size), -counts[by_votes]))]
+    queue = [
+        int(c) for pair in zip(by_votes.tolist(), by_score.tolist(), strict=True) for c in pair
+    ]
+
+    hyps: list[_Hyp] = []
+    lands: list[np.ndarray] = []
+
+    def near(theta: float, where: np.ndarray) -> bool:
+        for h, w in zip(hyps, lands, strict=True):
+            if (
+                abs(float(_wrap(np.array(theta - h.theta)))) <= p.distinct_angle
+                and float(np.linalg.norm(where - w)) <= p.distinct_shift
+            ):
+                return True
+        return False
+
+    tried: set[int] = set()
+    for c in queue:
+        if len(hyps) >= p.refine_top or len(tried) >= 3 * p.refine_top:
+            break
+        if c in tried or counts[c] < 3:
+            continue
+        tried.add(c)
+        r_ = int(reps[c])
+        if near(float(th[r_]), land[r_]):
+            continue
+        # Seed the refinement with every vertex correspondence the cluster's triangles
+        # agree on: with many votes that fit is already close to the final one.
+        mem = members[bounds[c] : bounds[c + 1]]
+        ta = va[ia[mem]].reshape(-1)
+        tb = vb[ib[mem]].reshape(-1)
+        th0, t0 = rigid_fit(maps.a[ta], maps.b[tb])
+        h = maps.refine(maps.verify(th0, t0, inflate=p.tolerance / 4))
+        if h.n >= 3 and not near(h.theta, _rot(h.theta) @ cb + h.t):
+            hyps.append(h)
+            lands.append(_rot(h.theta) @ cb + h.t)
+    if not hyps:
+        return None
+    hyps.sort(key=lambda h: (-h.quality, -h.n, h.d2sum))
+    best = hyps[0]
+    # hyps are pairwise distinct by construction: the runner-up is simply the second.
+    runner = max(hyps[1].quality, 0) if len(hyps) > 1 else 0
+    if not _accept(best, runner, p):
+        return None
+    return _to_match(best, runner, int(len(tried)))
+
+
+def match_known(
+    ids_a: np.ndarray,
+    lm_a: np.ndarray,
+    cov_a: np.ndarray,
+    ids_b: np.ndarray,
+    lm_b: np.ndarray,
+    cov_b: np.ndarray,
+    min_landmarks: int = 2,
+) -> Match | None:
+    """Oracle match: correspondences are the shared truth ids, transform a rigid fit.
+
+    ``ids_*``: truth ids by row (with :class:`KnownAssociator` the local ids are the
+    truth ids). The fit is weighted by ``2 / trace(cov_a + cov_b)``. None with fewer than
+    ``min_landmarks`` shared ids (2 fix a planar rigid transform).
+    """
+    ids_a = np.asarray(ids_a, dtype=np.int64)
+    ids_b = np.asarray(ids_b, dtype=np.int64)
+    _, ra, rb = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
+    if ra.size < max(2, min_landmarks):
+        return None
+    a = np.asarray(lm_a, dtype=float)[ra]
+    b = np.asarray(lm_b, dtype=float)[rb]
+    s = np.asarray(cov_a, dtype=float)[ra] + np.asarray(cov_b, dtype=float)[rb]
+    w = 2.0 / np.maximum(np.trace(s, axis1=1, axis2=2), 1e-12)
+    theta, t = rigid_fit(a, b, w)
+    res = a - (b @ _rot(theta).T + t)
+    pairs = np.column_stack((ra, rb)).astype(np.int64)
+    rms = float(np.sqrt((res**2).sum(1).mean()))
+    return Match(pairs, gtsam.Pose2(float(t[0]), float(t[1]), theta), int(ra.size), -1, 0, rms, 0)

@@ -1,0 +1,163 @@
+"""The map cache of one robot: the newest condensed map of every robot it has heard of.
+
+Entries arrive directly (from the origin robot) or relayed (a contact forwarding a map it
+cached). A newer version of a robot's map replaces the older one; an older or equal version
+is ignored. Each map holds only its origin robot's own measurements, so the neighborhood
+can be rebuilt from any subset of entries without double counting.
+
+Gossip bookkeeping, per contact: for each origin robot, the newest version that contact is
+known to have, because we sent it or because we received it from that contact. On
+contact, :meth:`MapCache.outgoing_for` returns every entry (own map included) newer than
+that, in origin order, and marks them as sent: so maps travel multi-hop, one hop per step
+of contact, and nothing is sent twice. A sent message that the link later drops is not
+resent until a newer version exists (every condense makes one).
+
+Deterministic: iteration and outgoing lists are sorted by origin robot id; a batch of
+delivered messages is applied in (sender, step) order, maps within in (robot, version)
+order (:meth:`MapCache.receive_all`).
+
+Pure module.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from common.messages import CondensedMap, MapMessage
+
+from .condense import Condensed, from_message
+
+
+class MapCache:
+    """Newest CondensedMap per origin robot, with per-contact gossip bookkeeping.
+
+    ``owner``: this robot's id; its own map goes in with :meth:`set_own` (or :meth:`offer`).
+    """
+
+    def __init__(self, owner: int) -> None:
+        self.owner = int(owner)
+        self._maps: dict[int, CondensedMap] = {}
+        self._decoded: dict[int, Condensed] = {}
+        # contact -> origin -> newest version that contact has (sent or received from it)
+        self._known: dict[int, dict[int, int]] = {}
+        self.accepted = 0
+        self.ignored = 0
+
+    # --- queries --------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._maps)
+
+    def __contains__(self, robot: int) -> bool:
+        return int(robot) in self._maps
+
+    def robots(self) -> list[int]:
+        """Origin robots with an entry, ascending (own included if set)."""
+        return sorted(self._maps)
+
+    def others(self) -> list[int]:
+        """Origin robots with an entry other than the owner, ascending."""
+        return [r for r in sorted(self._maps) if r != self.owner]
+
+    def get(self, robot: int) -> CondensedMap | None:
+        return self._maps.get(int(robot))
+
+    def version(self, robot: int) -> int | None:
+        cm = self._maps.get(int(robot))
+        return None if cm is None else cm.version
+
+    def versions(self) -> dict[int, int]:
+        """Origin robot -> cached version, in origin order."""
+        return {r: self._maps[r].version for r in sorted(self._maps)}
+
+    def decoded(self, robot: int) -> Condensed | None:
+        """The numpy form of an entry, decoded once per version (its derived quantities,
+        e.g. covariance blocks and square-root information, are cached on it)."""
+        r = int(robot)
+        cm = self._maps.get(r)
+        if cm is None:
+            return None
+        d = self._decoded.get(r)
+        if d is None or d.version != cm.version:
+            d = from_message(cm)
+            self._decoded[r] = d
+        return d
+
+    def known_to(self, contact: int) -> dict[int, int]:
+        """Origin -> newest version ``contact`` is known to have (a copy)."""
+        return dict(self._known.get(int(contact), {}))
+
+    # --- updates --------------------------------------------------------------------
+
+    def _mark(self, contact: int, origin: int, version: int) -> None:
+        known = self._known.setdefault(int(contact), {})
+        if known.get(origin, -1) < version:
+            known[origin] = version
+
+    def offer(self, cm: CondensedMap, from_contact: int | None = None) -> bool:
+        """Insert ``cm`` if it is newer than the cached entry of its robot.
+
+        ``from_contact``: the robot it was received from (None: made here). The contact
+        then is known to have this version, accepted or not. Returns whether the cache
+        changed.
+        """
+        origin = int(cm.robot)
+        if from_contact is not None:
+            self._mark(int(from_contact), origin, int(cm.version))
+        old = self._maps.get(origin)
+        if old is not None and old.version >= cm.version:
+            self.ignored += 1
+            return False
+        self._maps[origin] = cm
+        self._decoded.pop(origin, None)
+        self.accepted += 1
+        return True
+
+    def set_own(self, cm: CondensedMap) -> bool:
+        """Insert the owner's newest condensed map."""
+        if int(cm.robot) != self.owner:
+            raise ValueError(f"own map of robot {cm.robot} given to the cache of {self.owner}")
+        return self.offer(cm)
+
+    def receive(self, mm: MapMessage) -> int:
+        """Apply one delivered MapMessage; returns how many of its maps were accepted.
+
+        A map of the owner relayed back is ignored (the own map is always the newest).
+        """
+        n = 0
+        for cm in sorted(mm.maps, key=lambda c: (c.robot, c.version)):
+            if int(cm.robot) == self.owner:
+                self._mark(int(mm.sender), self.owner, int(cm.version))
+                continue
+            n += self.offer(cm, from_contact=int(mm.sender))
+        return n
+
+    def receive_all(self, messages: Iterable[MapMessage]) -> int:
+        """Apply a step's deliveries in (sender, step) order: arrival order never matters."""
+        return sum(self.receive(mm) for mm in sorted(messages, key=lambda m: (m.sender, m.step)))
+
+    def outgoing_for(self, contact: int, limit: int | None = None) -> list[CondensedMap]:
+        """Entries (own included) newer than what ``contact`` has, by origin; marks them sent.
+
+        The contact's own map is never sent back to it. ``limit``: at most this many maps
+        (the rest go on a later call; a byte budget is the caller's business).
+        """
+        c = int(contact)
+        known = self._known.setdefault(c, {})
+        out: list[CondensedMap] = []
+        for origin in sorted(self._maps):
+            if origin == c:
+                continue
+            cm = self._maps[origin]
+            if known.get(origin, -1) >= cm.version:
+                continue
+            out.append(cm)
+            known[origin] = cm.version
+            if limit is not None and len(out) >= limit:
+                break
+        return out
+
+    def forget(self, robot: int) -> None:
+        """Drop a robot's entry (e.g. a policy of forgetting the long-unheard)."""
+        self._maps.pop(int(robot), None)
+        self._decoded.pop(int(robot), None)

@@ -1,0 +1,308 @@
+"""Local smoothing and mapping of one robot: gtsam ISAM2 over poses and point landmarks.
+
+Frames and units: everything is in the robot's *own frame* (its first pose, prior at the
+origin) unless a known start is given, in which case the prior sits at that start and the
+own frame is the world frame. Poses are ``gtsam.Pose2`` (x m, y m, theta rad);
+landmarks ``Point2`` (m). Measurements are ``[bearing rad, range m]`` in the body frame of
+the pose they were taken from.
+
+Keys (local graph only; the neighborhood graph has its own, see ``neighborhood.py``):
+
+* ``gtsam.symbol('x', step)``: the pose at world step ``step``;
+* ``gtsam.symbol('l', local_id)``: the landmark with local id ``local_id`` (>= 0).
+
+Every :meth:`LocalSAM.update` hands ISAM2 only the factors and variables of that step.
+A copy of every factor is kept in :attr:`LocalSAM.graph`: condensing re-linearizes the
+whole local graph at the current estimate (ISAM2's own linearization point lags behind).
+
+Pure module: no transport, viewer or clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import gtsam
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from common.messages import Odometry
+
+    from .condense import Condensed
+
+_X = ord("x")
+_L = ord("l")
+
+
+def pose_key(step: int) -> int:
+    """Local-graph key of the pose at world step ``step``."""
+    return gtsam.symbol("x", int(step))
+
+
+def landmark_key(local_id: int) -> int:
+    """Local-graph key of landmark ``local_id``."""
+    return gtsam.symbol("l", int(local_id))
+
+
+def odometry_pose(odometry: Odometry) -> gtsam.Pose2:
+    """The relative motion of an Odometry message as a Pose2 (previous body frame)."""
+    return gtsam.Pose2(float(odometry.dx), float(odometry.dy), float(odometry.dtheta))
+
+
+def measurement_points(pose: gtsam.Pose2, measurements: np.ndarray) -> np.ndarray:
+    """(m, 2) positions [m] of bearing-range measurements taken from ``pose``.
+
+    Same frame as ``pose``. ``measurements``: (m, 2) ``[bearing rad, range m]``.
+    """
+    z = np.asarray(measurements, dtype=float).reshape(-1, 2)
+    ang = pose.theta() + z[:, 0]
+    return np.column_stack((pose.x() + z[:, 1] * np.cos(ang), pose.y() + z[:, 1] * np.sin(ang)))
+
+
+def default_isam2_params() -> gtsam.ISAM2Params:
+    """ISAM2 parameters of LocalSAM: relinearize every step, threshold 0.05.
+
+    gtsam's defaults (0.1, every 10th update) left landmark estimates up to 9 mm from the
+    batch optimum on a 400-step run (measured); these leave 4 mm for 1.5 ms instead of
+    1.3 ms per step. The condensed map is linearized at this estimate.
+    """
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(0.05)
+    p.relinearizeSkip = 1
+    return p
+
+
+class LocalSAM:
+    """ISAM2 over a robot's poses (one per step) and its landmarks, in its own frame.
+
+    ``start``: ``[x, y, theta]`` of a known start (the prior's mean; own frame = world
+    frame), or None for the origin. ``prior_sigma_xy`` m, ``prior_sigma_theta`` rad: the
+    prior on the first pose (``cfg.agent``). ``params``: ISAM2 parameters (default
+    :func:`default_isam2_params`). ``robust_kernel``: Huber threshold (whitened units,
+    ``cfg.agent.robust_kernel``) on the bearing-range factors, or None for plain Gaussian
+    (real data has gross outliers; the condensed map is then the marginal of the
+    reweighted linearization, still exactly what ``gtsam.Marginals`` gives).
+
+    Typical step (see also ``association.associate_local``)::
+
+        sam.update(step, odometry, measurements, local_ids, sigma_bearing, sigma_range)
+    """
+
+    def __init__(
+        self,
+        prior_sigma_xy: float,
+        prior_sigma_theta: float,
+        start: Sequence[float] | None = None,
+        params: gtsam.ISAM2Params | None = None,
+        robust_kernel: float | None = None,
+    ) -> None:
+        self._isam = gtsam.ISAM2(params if params is not None else default_isam2_params())
+        self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([prior_sigma_xy, prior_sigma_xy, prior_sigma_theta], dtype=float)
+        )
+        self._start = gtsam.Pose2(*map(float, start)) if start is not None else gtsam.Pose2()
+        self.graph = gtsam.NonlinearFactorGraph()
+        self._estimate = gtsam.Values()
+        self._steps: list[int] = []
+        self._lm_ids: list[int] = []  # sorted ascending (== key order of the Values)
+        self._lm_set: set[int] = set()
+        self._lm_xy = np.zeros((0, 2))
+        self._noise_cache: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}
+        self._robust_kernel = None if robust_kernel is None else float(robust_kernel)
+
+    # --- queries --------------------------------------------------------------------
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        """The current ISAM2 estimate of every pose and landmark (refreshed per update)."""
+        return self._estimate
+
+    @property
+    def steps(self) -> list[int]:
+        """World steps that have a pose, ascending."""
+        return list(self._steps)
+
+    @property
+    def last_step(self) -> int | None:
+        """World step of the newest pose, or None before the first update."""
+        return self._steps[-1] if self._steps else None
+
+    @property
+    def pose_keys(self) -> list[int]:
+        return [pose_key(k) for k in self._steps]
+
+    @property
+    def landmark_ids(self) -> np.ndarray:
+        """(n,) int64 local landmark ids, ascending."""
+        return np.asarray(self._lm_ids, dtype=np.int64)
+
+    @property
+    def landmark_keys(self) -> list[int]:
+        return [landmark_key(i) for i in self._lm_ids]
+
+    def has_landmark(self, local_id: int) -> bool:
+        return int(local_id) in self._lm_set
+
+    def next_landmark_id(self) -> int:
+        """The smallest id above every existing landmark id (new landmarks count up)."""
+        return self._lm_ids[-1] + 1 if self._lm_ids else 0
+
+    def landmark_xy(self) -> np.ndarray:
+        """(n, 2) landmark estimates [m] in the own frame, rows in :attr:`landmark_ids`."""
+        return self._lm_xy.copy()
+
+    def pose(self) -> gtsam.Pose2:
+        """Estimate of the newest pose (own frame). Raises before the first update."""
+        if not self._steps:
+            raise RuntimeError("LocalSAM has no pose yet")
+        return self._estimate.atPose2(pose_key(self._steps[-1]))
+
+    def pose_at(self, step: int) -> gtsam.Pose2:
+        return self._estimate.atPose2(pose_key(step))
+
+    def landmark_covariance(self, local_id: int) -> np.ndarray:
+        """2x2 marginal covariance [m^2] of a landmark (ISAM2 marginal, own frame)."""
+        return np.asarray(self._isam.marginalCovariance(landmark_key(local_id)))
+
+    def pose_covariance(self) -> np.ndarray:
+        """3x3 marginal covariance of the newest pose (tangent [x, y, theta], body frame)."""
+        return np.asarray(self._isam.marginalCovariance(pose_key(self._steps[-1])))
+
+    def predict(self, odometry: Odometry | None) -> gtsam.Pose2:
+        """The pose the next update will start from: newest estimate composed with odometry.
+
+        Before the first update: the start (origin or known start).
+        """
+        if not self._steps:
+            return self._start
+        last = self.pose()
+        return last if odometry is None else last.compose(odometry_pose(odometry))
+
+    def predicted_joint_covariance(
+        self, odometry: Odometry | None, landmark_ids: Sequence[int]
+    ) -> tuple[gtsam.Pose2, np.ndarray]:
+        """Predicted next pose and the joint covariance of (that pose, given landmarks).
+
+        Returns ``(pose, P)`` with ``P`` (3 + 2c) x (3 + 2c): pose block first (tangent
+        [x, y, theta] in the body frame of the predicted pose, gtsam's Pose2 convention),
+        then each landmark (x, y in the own frame) in the order given. The joint marginal of
+        the newest pose and the landmarks comes from ISAM2 (``jointMarginalCovariance``);
+        the pose block is propagated through the odometry: a body perturbation ``xi`` of
+        ``x_{k-1}`` becomes ``Ad(u^-1) xi`` at ``x_k = x_{k-1} u``, plus the odometry noise.
+        Cross covariances matter: pose and recently seen landmarks are strongly correlated,
+        and ignoring that would inflate every gate as the robot drifts.
+        """
+        ids = [int(i) for i in landmark_ids]
+        if not self._steps:
+            raise RuntimeError("LocalSAM has no pose yet")
+        keys = [pose_key(self._steps[-1])] + [landmark_key(i) for i in ids]
+        jm = self._isam.jointMarginalCovariance(keys)
+        p = np.asarray(jm.fullMatrix())
+        if odometry is None:
+            return self.pose(), p
+        u = odometry_pose(odometry)
+        ad = np.asarray(u.inverse().AdjointMap())
+        # Apply the linear map blockdiag(Ad, I) on both sides, then add odometry noise.
+        p[:3, :] = ad @ p[:3, :]
+        p[:, :3] = p[:, :3] @ ad.T
+        q = np.array([odometry.sigma_xy, odometry.sigma_xy, odometry.sigma_theta]) ** 2
+        p[:3, :3] += np.diag(q)
+        return self.pose().compose(u), p
+
+    # --- update -----------------------------------------------------------------------
+
+    def _noise(self, sigmas: tuple[float, ...], robust: bool = False) -> gtsam.noiseModel.Base:
+        key = (*sigmas, float(robust))
+        model = self._noise_cache.get(key)
+        if model is None:
+            model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
+            if robust and self._robust_kernel is not None:
+                model = gtsam.noiseModel.Robust.Create(
+                    gtsam.noiseModel.mEstimator.Huber.Create(self._robust_kernel), model
+                )
+            self._noise_cache[key] = model
+        return model
+
+    def update(
+        self,
+        step: int,
+        odometry: Odometry | None,
+        measurements: np.ndarray,
+        landmark_ids: np.ndarray | Sequence[int],
+        sigma_bearing: float,
+        sigma_range: float,
+    ) -> None:
+        """Add the pose of ``step`` and its measurements, then one ISAM2 update.
+
+        ``odometry``: motion since the previous pose (ignored for the first pose, which
+        gets the prior). ``measurements``: (m, 2) ``[bearing rad, range m]``;
+        ``landmark_ids``: (m,) local ids from association (-1 = discarded, not added). An
+        id not yet in the map creates that landmark, initialized from the predicted pose and
+        the measurement. Sigmas: rad and m, the measurement noise std.
+        """
+        step = int(step)
+        if self._steps and step <= self._steps[-1]:
+            raise ValueError(f"step {step} is not after the last step {self._steps[-1]}")
+        z = np.asarray(measurements, dtype=float).reshape(-1, 2)
+        ids = np.asarray(landmark_ids, dtype=np.int64).reshape(-1)
+        if ids.shape[0] != z.shape[0]:
+            raise ValueError(f"{z.shape[0]} measurements but {ids.shape[0]} landmark ids")
+        factors = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        xk = pose_key(step)
+        if not self._steps:
+            pose = self._start
+            factors.add(gtsam.PriorFactorPose2(xk, pose, self._prior_noise))
+        else:
+            if odometry is None:
+                raise ValueError(f"step {step}: odometry is required after the first pose")
+            u = odometry_pose(odometry)
+            pose = self.pose().compose(u)
+            noise = self._noise(
+                (float(odometry.sigma_xy), float(odometry.sigma_xy), float(odometry.sigma_theta))
+            )
+            factors.add(gtsam.BetweenFactorPose2(pose_key(self._steps[-1]), xk, u, noise))
+        values.insert(xk, pose)
+
+        keep = ids >= 0
+        if np.any(keep):
+            meas_noise = self._noise((float(sigma_bearing), float(sigma_range)), robust=True)
+            pts = measurement_points(pose, z[keep])
+            new_ids: list[int] = []
+            for (b, r), lid, pt in zip(z[keep], ids[keep].tolist(), pts, strict=True):
+                lk = landmark_key(lid)
+                factors.add(gtsam.BearingRangeFactor2D(xk, lk, gtsam.Rot2(b), r, meas_noise))
+                if lid not in self._lm_set and lid not in new_ids:
+                    values.insert(lk, gtsam.Point2(pt[0], pt[1]))
+                    new_ids.append(lid)
+            if new_ids:
+                self._lm_set.update(new_ids)
+                self._lm_ids = sorted(self._lm_set)
+
+        self._isam.update(factors, values)
+        self.graph.push_back(factors)
+        self._steps.append(step)
+        self._estimate = self._isam.calculateEstimate()
+        # Values iterate in key order and 'l' keys sort by local id: rows match _lm_ids.
+        self._lm_xy = (
+            np.asarray(gtsam.utilities.extractPoint2(self._estimate)).reshape(-1, 2)
+            if self._lm_ids
+            else np.zeros((0, 2))
+        )
+
+    # --- condensing -----------------------------------------------------------------
+
+    def condense(self, robot: int = -1, version: int = -1) -> Condensed:
+        """The condensed map (every pose eliminated) at the current estimate."""
+        from .condense import condense
+
+        return condense(
+            self.graph,
+            self._estimate,
+            self.landmark_keys,
+            self.pose_keys,
+            ids=self.landmark_ids,
+            robot=robot,
+            version=version,
+        )

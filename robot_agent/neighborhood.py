@@ -1,0 +1,540 @@
+"""The neighborhood map of robot i: its condensed map fused with at most K-1 others.
+
+Design (exact, and light on Python callbacks):
+
+* The reference frame is robot i's own frame (fixed). Every *merged* landmark is one
+  Point2 variable in that frame: correspondences between robots' landmarks are applied
+  by merging (union-find), which is the hard constraint ``l_a = T_j l_b`` solved by
+  substitution rather than approximated by a stiff soft factor.
+* Each other robot j whose frame is unknown has a Pose2 variable ``T_j`` (pose of j's frame
+  in i's frame). Its condensed map, a Gaussian on its landmarks in j's own frame, becomes
+  ONE factor on ``(T_j, its landmarks)``: the whitened residual ``r = R (T_j^-1 l - x0)
+  - b`` with ``R' R = H`` and ``R' b = eta`` (so ``||r||^2 / 2`` is exactly the condensed
+  map's negative log density, constant dropped). That needs a ``gtsam.CustomFactor``
+  (gtsam's Python wheel has no built-in factor for this); there is one per other robot,
+  at most K-1, each with analytic Jacobians computed in numpy (dense 2n x (3 + 2n)).
+* Robot i's own map, and the map of any robot whose frame is known and held fixed (e.g.
+  ``known_start``: every frame is the world frame), is linear in the landmark variables,
+  so it is a built-in ``gtsam.LinearContainerFactor`` over a dense JacobianFactor (exact:
+  Point2 retraction is vector addition).
+* Levenberg-Marquardt (gtsam) solves it, started from the match transforms or a previous
+  solution; landmark marginal covariances (i's frame) come from ``gtsam.Marginals``.
+
+Keys of the neighborhood graph (distinct from the local graph's ``x``/``l``):
+
+* ``nb_transform_key(j) = gtsam.symbol('t', j)``: T_j;
+* ``nb_landmark_key(r, lid) = gtsam.symbol('m', r * 2**32 + lid)``: the merged landmark
+  whose smallest member ``(robot, local id)`` is ``(r, lid)``. Robot ids up to 2**24 - 1
+  (16.7 M), local ids up to 2**32 - 1 (a symbol index has 56 bits).
+
+Each condensed map holds only its robot's own measurements, so rebuilding from the cache
+never double counts.
+
+Pure module (the only clock use is ``time.perf_counter`` to *measure* reported times).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from common.messages import NeighborhoodLandmark
+
+from .association import FrameLink
+from .condense import Condensed
+
+MAX_ROBOT_ID = 2**24 - 1
+MAX_LANDMARK_ID = 2**32 - 1
+
+Member = tuple[int, int]  # (robot id, local landmark id)
+
+# A warm start's frame is used only within this of the match's (m, rad).
+WARM_SHIFT = 0.5
+WARM_ANGLE = 0.1
+
+
+def nb_transform_key(robot: int) -> int:
+    """Neighborhood key of the pose of robot ``robot``'s frame."""
+    return gtsam.symbol("t", int(robot))
+
+
+def nb_landmark_key(robot: int, local_id: int) -> int:
+    """Neighborhood key of the landmark whose smallest member is ``(robot, local_id)``."""
+    r, lid = int(robot), int(local_id)
+    if not (0 <= r <= MAX_ROBOT_ID and 0 <= lid <= MAX_LANDMARK_ID):
+        raise ValueError(f"member ({r}, {lid}) out of key range")
+    return gtsam.symbol("m", (r << 32) | lid)
+
+
+@dataclass
+class NeighborhoodResult:
+    """The fused map of robot ``owner``, in its own frame.
+
+    ``robots``: robots whose maps are in the solution (owner first, then ascending);
+    ``versions``: their condensed map versions. Landmark ``k``: ``members[k]`` (the
+    ``(robot, local id)`` pairs merged into it, sorted), ``xy[k]`` m, ``cov[k]`` 2x2 m^2
+    (None when covariances were not asked for). ``transforms``: other robot -> pose of its
+    frame in the owner's frame. ``correspondences``: merges applied (sum over landmarks of
+    members - 1); ``rejected``: correspondences refused (unknown id, or they would merge
+    two landmarks of one robot); ``dropped``: robots given but not anchored to the owner's
+    frame by >= 2 shared landmarks (nor fixed). ``iterations``: LM iterations;
+    ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
+    only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2).
+    """
+
+    owner: int
+    robots: list[int]
+    versions: dict[int, int]
+    members: list[list[Member]]
+    xy: np.ndarray
+    cov: np.ndarray | None
+    transforms: dict[int, gtsam.Pose2]
+    correspondences: int = 0
+    rejected: int = 0
+    dropped: list[int] = field(default_factory=list)
+    iterations: int = 0
+    time_s: float = 0.0
+    optimize_time_s: float = 0.0
+    initial_error: float = 0.0
+    final_error: float = 0.0
+    _row: dict[Member, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self._row:
+            self._row = {m: k for k, ms in enumerate(self.members) for m in ms}
+
+    @property
+    def landmarks(self) -> int:
+        """Landmarks in the system (after merging)."""
+        return len(self.members)
+
+    def row(self, robot: int, local_id: int) -> int | None:
+        """Row of the landmark a member belongs to, or None."""
+        return self._row.get((int(robot), int(local_id)))
+
+    def position(self, robot: int, local_id: int) -> np.ndarray | None:
+        k = self.row(robot, local_id)
+        return None if k is None else self.xy[k]
+
+    def report(self) -> list[NeighborhoodLandmark]:
+        """The StepReport form (``neighborhood`` field)."""
+        cov = self.cov if self.cov is not None else np.zeros((self.landmarks, 2, 2))
+        return [
+            NeighborhoodLandmark(
+                members=[(int(r), int(i)) for r, i in ms],
+                xy=(float(p[0]), float(p[1])),
+                cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
+            )
+            for ms, p, c in zip(self.members, self.xy, cov, strict=True)
+        ]
+
+    def report_transforms(self) -> list[tuple[int, float, float, float]]:
+        """``[j, x m, y m, theta rad]`` for each other robot, ascending j."""
+        return [
+            (int(j), float(t.x()), float(t.y()), float(t.theta()))
+            for j, t in sorted(self.transforms.items())
+        ]
+
+
+class _Groups:
+    """Union-find over members that never puts two landmarks of one robot together."""
+
+    def __init__(self) -> None:
+        self.parent: dict[Member, Member] = {}
+        self.robots: dict[Member, dict[int, int]] = {}  # root -> robot -> local id
+
+    def add(self, m: Member) -> None:
+        if m not in self.parent:
+            self.parent[m] = m
+            self.robots[m] = {m[0]: m[1]}
+
+    def find(self, m: Member) -> Member:
+        root = m
+        while self.parent[root] != root:
+            root = self.parent[root]
+        while self.parent[m] != root:  # path compression
+            self.parent[m], m = root, self.parent[m]
+        return root
+
+    def union(self, a: Member, b: Member) -> bool:
+        """Merge; False (nothing done) if that would join two landmarks of one robot."""
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return True
+        ga, gb = self.robots[ra], self.robots[rb]
+        if ga.keys() & gb.keys():
+            return False
+        if len(ga) < len(gb):
+            ra, rb, ga, gb = rb, ra, gb, ga
+        self.parent[rb] = ra
+        ga.update(gb)
+        del self.robots[rb]
+        return True
+
+
+def _jacobian_factor(keys: Sequence[int], a: np.ndarray, b: np.ndarray) -> gtsam.JacobianFactor:
+    """A dense JacobianFactor ``||A d - b||^2`` over Point2 ``keys`` (unit noise).
+
+    The Python wheel's JacobianFactor constructors stop at 3 keys; GaussianConditional
+    takes any list of (key, block) terms, and a JacobianFactor copy of it is the plain
+    factor (the blocks need not be triangular once it is no longer a conditional).
+    """
+    terms = [(int(k), a[:, 2 * i : 2 * i + 2]) for i, k in enumerate(keys)]
+    cond = gtsam.GaussianConditional(terms, len(terms), b, gtsam.noiseModel.Unit.Create(a.shape[0]))
+    return gtsam.JacobianFactor(cond)
+
+
+def _linear_factor(
+    cm: Condensed, keys: Sequence[int], frame: gtsam.Pose2 | None
+) -> gtsam.LinearContainerFactor:
+    """The condensed map as a linear factor on landmark variables in the owner's frame.
+
+    ``frame``: pose of the map's frame in the owner's frame (None = identity). Substituting
+    ``x = frame^-1 l`` is affine in ``l``: ``A = R blockdiag(Rot^T)``, lin point ``frame x0``.
+    """
+    r, b = cm.sqrt_information
+    lp = cm.lin_point
+    if frame is not None:
+        rot = np.asarray(frame.rotation().matrix())
+        n = cm.size
+        # Block k of A is R[:, block k] @ Rot^T (the Jacobian of x_k = Rot^T (l_k - t)).
+        a = (r.reshape(2 * n, n, 2) @ rot.T).reshape(2 * n, 2 * n)
+        lp = lp @ rot.T + np.array([frame.x(), frame.y()])
+    else:
+        a = r
+    values = gtsam.Values()
+    for k, p in zip(keys, lp, strict=True):
+        values.insert(int(k), gtsam.Point2(float(p[0]), float(p[1])))
+    return gtsam.LinearContainerFactor(_jacobian_factor(keys, a, b), values)
+
+
+def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.CustomFactor:
+    """The condensed map of a robot with unknown frame: a factor on (T_j, its landmarks).
+
+    Residual ``R (T^-1 l - x0) - b`` (unit noise). Jacobians: ``d(T^-1 l)/d l = Rot^T``
+    and, for gtsam's body-frame Pose2 tangent, ``d(T^-1 l)/d T = [[-1, 0, qy], [0, -1,
+    -qx]]`` with ``q = T^-1 l``.
+    """
+    r, b = cm.sqrt_information
+    n = cm.size
+    x0 = cm.lin_point.reshape(-1)
+    r3 = r.reshape(2 * n, n, 2)
+    lkeys = [int(k) for k in keys]
+    tk = int(tkey)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
+        t = v.atPose2(tk)
+        c, s = np.cos(t.theta()), np.sin(t.theta())
+        pts = np.array([v.atPoint2(k) for k in lkeys]).reshape(n, 2)
+        dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
+        q = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
+        e = r @ (q.reshape(-1) - x0) - b
+        if jac is not None:
+            jt = np.empty((2 * n, 3))
+            jt[:, 0] = -r3[:, :, 0].sum(1)
+            jt[:, 1] = -r3[:, :, 1].sum(1)
+            jt[:, 2] = r3[:, :, 0] @ q[:, 1] - r3[:, :, 1] @ q[:, 0]
+            rt = np.array([[c, s], [-s, c]])  # Rot^T
+            jl = r3 @ rt  # (2n, n, 2): block k = R[:, k] @ Rot^T
+            jac[0] = jt
+            for i in range(n):
+                jac[i + 1] = jl[:, i, :]
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), [tk] + lkeys, error)
+
+
+def _dense_marginals(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    landmark_keys: Sequence[int],
+    other_keys: Sequence[int],
+) -> np.ndarray:
+    """(N, 2, 2) marginal covariances of Point2 ``landmark_keys`` from the dense information.
+
+    gtsam linearizes at ``values`` and gives the whitened dense Jacobian ``A`` (columns:
+    landmarks, then ``other_keys``); ``H = A' A`` is factored once (Cholesky) and only the
+    2x2 diagonal blocks of ``H^-1`` are formed. Same numbers as ``gtsam.Marginals``.
+    """
+    order = gtsam.Ordering()
+    for key in list(landmark_keys) + list(other_keys):
+        order.push_back(int(key))
+    a, _ = graph.linearize(values).jacobian(order)
+    h = a.T @ a
+    n = len(landmark_keys)
+    try:
+        linv = np.linalg.inv(np.linalg.cholesky(h))
+    except np.linalg.LinAlgError:
+        # Numerically singular (a barely constrained frame): pseudo-inverse, finite.
+        cov = np.linalg.pinv(h, hermitian=True)
+        idx = np.arange(n)
+        return np.ascontiguousarray(cov[: 2 * n, : 2 * n].reshape(n, 2, n, 2)[idx, :, idx, :])
+    # H^-1 = L^-T L^-1, so block k is C_k' C_k with C_k the columns 2k, 2k+1 of L^-1.
+    cols = linv[:, : 2 * n].T.reshape(n, 2, -1)
+    return np.einsum("kia,kja->kij", cols, cols)
+
+
+def _optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    params: gtsam.LevenbergMarquardtParams | None,
+    max_iterations: int,
+) -> tuple[gtsam.Values, int]:
+    """gtsam Levenberg-Marquardt; on an indeterminant system retry with QR (DESIGN.md)."""
+    lm = params if params is not None else gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(max_iterations)
+    try:
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
+        return opt.optimize(), int(opt.iterations())
+    except RuntimeError:
+        qr = gtsam.LevenbergMarquardtParams()
+        qr.setMaxIterations(max_iterations)
+        qr.setLinearSolverType("MULTIFRONTAL_QR")
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, qr)
+        return opt.optimize(), int(opt.iterations())
+
+
+def select_neighbors(
+    owner: int,
+    versions: Mapping[int, int],
+    matches: Mapping[int, int],
+    k: int,
+    known_frames: bool = False,
+) -> list[int]:
+    """Which other robots' maps go into the owner's neighborhood (at most ``k - 1``).
+
+    ``versions``: robot -> cached map version (e.g. ``MapCache.versions()``);
+    ``matches``: robot -> correspondences of a verified match with the owner's map
+    (robots without one absent or 0). Policy: only robots with a verified match (their
+    frame can be placed; with ``known_frames`` every cached robot is eligible), most
+    correspondences first (most shared information), ties by freshest version, then
+    lowest id. Returns robot ids in that order. ``k`` counts the owner.
+    """
+    cand = [r for r in versions if r != owner and (known_frames or matches.get(r, 0) > 0)]
+    cand.sort(key=lambda r: (-matches.get(r, 0), -versions[r], r))
+    return cand[: max(0, int(k) - 1)]
+
+
+def solve_neighborhood(
+    own: Condensed,
+    others: Sequence[Condensed],
+    links: Sequence[FrameLink],
+    *,
+    k: int | None = None,
+    fixed: Mapping[int, gtsam.Pose2] | None = None,
+    initial: NeighborhoodResult | None = None,
+    max_iterations: int = 20,
+    covariances: bool = True,
+    covariance_method: str = "dense",
+    params: gtsam.LevenbergMarquardtParams | None = None,
+) -> NeighborhoodResult:
+    """Fuse ``own`` (the owner's condensed map) with ``others`` in the owner's frame.
+
+    ``links``: correspondences and relative frames between pairs of the given robots (from
+    ``association.match_maps(...).link(...)`` or ``match_known``); their transforms
+    initialize the unknown frames (composed along links from the owner). ``k``: the
+    neighborhood bound (``cfg.neighborhood.k``): more than ``k - 1`` others raises.
+    ``fixed``: robot -> known pose of its frame in the owner's frame, held constant (e.g.
+    identity for everyone under ``known_start``). ``initial``: a previous result to warm
+    start from (its transforms and landmark positions, by member). ``max_iterations``:
+    LM iterations (``cfg.neighborhood.max_iterations``). ``covariances``: compute landmark
+    marginal covariances (the costly part for large neighborhoods). ``params``: LM
+    parameters (its max iterations is overwritten). ``covariance_method``:
+    ``"dense"`` (default; gtsam linearizes the graph at the solution, numpy inverts its
+    dense information once: the neighborhood information is dense anyway, and this
+    measured 10x faster than ``gtsam.Marginals`` at 150 landmarks) or ``"marginals"``
+    (``gtsam.Marginals.marginalCovariance`` per landmark; the tests hold both equal).
+    """
+    t_start = time.perf_counter()
+    owner = int(own.robot)
+    if k is not None and len(others) > int(k) - 1:
+        raise ValueError(f"{len(others)} other maps exceed the neighborhood bound k={k}")
+    fixed = {int(r): p for r, p in (fixed or {}).items() if int(r) != owner}
+    maps: dict[int, Condensed] = {owner: own}
+    for cm in others:
+        r = int(cm.robot)
+        if r == owner or r in maps:
+            raise ValueError(f"robot {r} given twice (or as the owner)")
+        maps[r] = cm
+
+    # --- merge correspondences ----------------------------------------------------------
+    groups = _Groups()
+    rejected = 0
+    link_tf: dict[tuple[int, int], gtsam.Pose2] = {}
+    for ln in sorted(links, key=lambda x: (x.robot_a, x.robot_b)):
+        a, b = int(ln.robot_a), int(ln.robot_b)
+        if a not in maps or b not in maps or a == b:
+            continue
+        link_tf.setdefault((a, b), ln.transform)
+        ia, ib = maps[a].index, maps[b].index
+        for la, lb in np.asarray(ln.pairs, dtype=np.int64).reshape(-1, 2).tolist():
+            if la not in ia or lb not in ib:
+                rejected += 1
+                continue
+            ma, mb = (a, la), (b, lb)
+            groups.add(ma)
+            groups.add(mb)
+            if not groups.union(ma, mb):
+                rejected += 1
+
+    # --- which robots are anchored to the owner's frame ----------------------------------
+    shared: dict[tuple[int, int], int] = {}
+    for rob in groups.robots.values():
+        rs = sorted(rob)
+        for i in range(len(rs)):
+            for j in range(i + 1, len(rs)):
+                shared[(rs[i], rs[j])] = shared.get((rs[i], rs[j]), 0) + 1
+    adj: dict[int, list[int]] = {}
+    for (ra, rb), cnt in sorted(shared.items()):
+        if cnt >= 2:  # two points fix a planar rigid transform
+            adj.setdefault(ra, []).append(rb)
+            adj.setdefault(rb, []).append(ra)
+    anchored = {owner} | {r for r in fixed if r in maps}
+    frontier = sorted(anchored)
+    while frontier:
+        nxt = []
+        for r in frontier:
+            for q in adj.get(r, []):
+                if q not in anchored:
+                    anchored.add(q)
+                    nxt.append(q)
+        frontier = sorted(nxt)
+    dropped = sorted(r for r in maps if r not in anchored)
+    robots = [owner] + sorted(r for r in anchored if r != owner)
+
+    # --- initial frames: compose link transforms from the owner; a warm start's frame
+    # replaces that only when it agrees (a re-made match may have moved the frame) -------
+    frames: dict[int, gtsam.Pose2] = {owner: gtsam.Pose2()}
+    frames.update({r: p for r, p in fixed.items() if r in anchored})
+    changed = True
+    while changed:
+        changed = False
+        for (a, b), tf in sorted(link_tf.items()):
+            if a in frames and b not in frames and b in anchored:
+                frames[b] = frames[a].compose(tf)
+                changed = True
+            elif b in frames and a not in frames and a in anchored:
+                frames[a] = frames[b].compose(tf.inverse())
+                changed = True
+    for r in robots:  # anchored through groups but no transform path: cannot happen
+        frames.setdefault(r, gtsam.Pose2())
+    warm = {owner} | set(fixed)  # robots whose frame the warm start agrees with
+    if initial is not None:
+        for r, p in initial.transforms.items():
+            if r in anchored and r not in fixed and r != owner:
+                d = frames[r].between(p)
+                if np.hypot(d.x(), d.y()) < WARM_SHIFT and abs(d.theta()) < WARM_ANGLE:
+                    frames[r] = p
+                    warm.add(r)
+
+    # --- variables ------------------------------------------------------------------------
+    root_members: dict[Member, list[Member]] = {}
+    for r in robots:
+        for lid in maps[r].ids.tolist():
+            m = (r, int(lid))
+            root = groups.find(m) if m in groups.parent else m
+            root_members.setdefault(root, []).append(m)
+    member_lists = sorted((sorted(ms) for ms in root_members.values()), key=lambda ms: ms[0])
+    key_of: dict[Member, int] = {}
+    values = gtsam.Values()
+    correspondences = 0
+    for ms in member_lists:
+        key = nb_landmark_key(*ms[0])
+        correspondences += len(ms) - 1
+        guess = None
+        if initial is not None and all(r in warm for r, _ in ms):
+            for m in ms:
+                p = initial.position(*m)
+                if p is not None:
+                    guess = p
+                    break
+        if guess is None:
+            # The owner's member if any, else the first: its map point in the owner's frame.
+            m = next((x for x in ms if x[0] == owner), ms[0])
+            cm = maps[m[0]]
+            guess = frames[m[0]].transformFrom(cm.lin_point[cm.index[m[1]]])
+        values.insert(key, gtsam.Point2(float(guess[0]), float(guess[1])))
+        for m in ms:
+            key_of[m] = key
+    for r in robots:
+        if r != owner and r not in fixed:
+            values.insert(nb_transform_key(r), frames[r])
+
+    if values.size() == 0:
+        return NeighborhoodResult(
+            owner,
+            robots,
+            {r: int(maps[r].version) for r in robots},
+            [],
+            np.zeros((0, 2)),
+            np.zeros((0, 2, 2)) if covariances else None,
+            {},
+            0,
+            rejected,
+            dropped,
+            time_s=time.perf_counter() - t_start,
+        )
+
+    # --- factors --------------------------------------------------------------------------
+    graph = gtsam.NonlinearFactorGraph()
+    for r in robots:
+        cm = maps[r]
+        if cm.size == 0:
+            continue
+        keys = [key_of[(r, int(lid))] for lid in cm.ids.tolist()]
+        if r == owner:
+            graph.add(_linear_factor(cm, keys, None))
+        elif r in fixed:
+            graph.add(_linear_factor(cm, keys, fixed[r]))
+        else:
+            graph.add(_transform_factor(cm, nb_transform_key(r), keys))
+
+    # --- optimize ---------------------------------------------------------------------------
+    t_opt = time.perf_counter()
+    init_err = graph.error(values)
+    result, iterations = _optimize(graph, values, params, int(max_iterations))
+    optimize_time = time.perf_counter() - t_opt
+    final_err = graph.error(result)
+
+    xy = np.array(
+        [result.atPoint2(nb_landmark_key(*ms[0])) for ms in member_lists], dtype=float
+    ).reshape(-1, 2)
+    cov = None
+    if covariances and member_lists:
+        lkeys = [nb_landmark_key(*ms[0]) for ms in member_lists]
+        if covariance_method == "marginals":
+            marg = gtsam.Marginals(graph, result)
+            cov = np.array([marg.marginalCovariance(key) for key in lkeys]).reshape(-1, 2, 2)
+        else:
+            cov = _dense_marginals(
+                graph,
+                result,
+                lkeys,
+                [nb_transform_key(r) for r in robots if r != owner and r not in fixed],
+            )
+    transforms = {
+        r: (fixed[r] if r in fixed else result.atPose2(nb_transform_key(r)))
+        for r in robots
+        if r != owner
+    }
+    return NeighborhoodResult(
+        owner=owner,
+        robots=robots,
+        versions={r: int(maps[r].version) for r in robots},
+        members=member_lists,
+        xy=xy,
+        cov=cov,
+        transforms=transforms,
+        correspondences=correspondences,
+        rejected=rejected,
+        dropped=dropped,
+        iterations=iterations,
+        time_s=time.perf_counter() - t_start,
+        optimize_time_s=optimize_time,
+        initial_error=float(init_err),
+        final_error=float(final_err),
+    )

@@ -1,0 +1,243 @@
+"""Association: local nearest neighbour on a simulated run; constellation map matching."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from common.messages import Odometry
+from robot_agent.association import (
+    KnownAssociator,
+    MatchParams,
+    associate_local,
+    match_known,
+    match_maps,
+    rigid_fit,
+)
+from robot_agent.local_sam import LocalSAM
+
+SIGMA_BEARING = 0.02  # rad
+SIGMA_RANGE = 0.05  # m
+GATE, NEW_GATE = 9.21, 25.0  # cfg.agent defaults
+
+
+def _landmarks(rng: np.random.Generator, n: int, size: float, sep: float = 1.0) -> np.ndarray:
+    pts: list[np.ndarray] = []
+    while len(pts) < n:
+        p = rng.uniform(0, size, 2)
+        if all(np.hypot(*(p - q)) >= sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
+    """Unicycle random walk near its start; noisy odometry, bearing-range, truth ids."""
+    pose = gtsam.Pose2(*start)
+    centre = np.asarray(start[:2], dtype=float)
+    w = 0.0
+    for k in range(steps):
+        odo = None
+        if k > 0:
+            w = float(np.clip(w + rng.normal(0, 0.3), -0.8, 0.8))
+            to_c = centre - np.array([pose.x(), pose.y()])
+            if np.linalg.norm(to_c) > radius:
+                err = np.arctan2(to_c[1], to_c[0]) - pose.theta()
+                w = float(np.clip(2.0 * np.arctan2(np.sin(err), np.cos(err)), -0.8, 0.8))
+            new = pose.compose(gtsam.Pose2(0.5, 0.0, w))
+            rel = pose.between(new)
+            odo = Odometry(
+                dx=rel.x() + rng.normal(0, s_xy),
+                dy=rel.y() + rng.normal(0, s_xy),
+                dtheta=rel.theta() + rng.normal(0, s_th),
+                sigma_xy=s_xy,
+                sigma_theta=s_th,
+            )
+            pose = new
+        q = pose.transformTo(lms.T).T
+        r = np.hypot(q[:, 0], q[:, 1])
+        vis = np.nonzero(r < sensing)[0]
+        z = np.column_stack(
+            (
+                np.arctan2(q[vis, 1], q[vis, 0]) + rng.normal(0, SIGMA_BEARING, vis.size),
+                r[vis] + rng.normal(0, SIGMA_RANGE, vis.size),
+            )
+        )
+        yield k, odo, z, vis.astype(np.int64)
+
+
+# --- local ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_local_association_precision(seed):
+    rng = np.random.default_rng(seed)
+    lms = _landmarks(rng, 45, 18.0)
+    sam = LocalSAM(1e-3, 1e-3)
+    creator: dict[int, int] = {}  # local id -> truth id of the measurement that made it
+    correct = wrong = discarded = 0
+    for k, odo, z, truth in _run(rng, lms, np.array([9.0, 9.0, 0.0]), 120):
+        a = associate_local(sam, odo, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE)
+        for lid, new, t in zip(a.ids.tolist(), a.is_new.tolist(), truth.tolist(), strict=True):
+            if lid < 0:
+                discarded += 1
+            elif new:
+                creator[lid] = t
+            elif creator[lid] == t:
+                correct += 1
+            else:
+                wrong += 1
+        # Each landmark at most once per step.
+        kept = a.ids[a.ids >= 0]
+        assert kept.size == np.unique(kept).size
+        sam.update(k, odo, z, a.ids, SIGMA_BEARING, SIGMA_RANGE)
+    precision = correct / (correct + wrong)
+    seen = len(set(creator.values()))
+    assert precision > 0.99, (correct, wrong)
+    assert len(creator) <= 1.1 * seen  # few duplicate landmarks
+    assert discarded <= 0.05 * (correct + wrong + discarded)
+
+
+def test_first_step_all_new_and_known_associator():
+    sam = LocalSAM(1e-3, 1e-3)
+    z = np.array([[0.1, 2.0], [1.0, 3.0]])
+    a = associate_local(sam, None, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE)
+    assert a.ids.tolist() == [0, 1] and a.is_new.all()
+    known = KnownAssociator()
+    r = known([40, 7])
+    assert r.ids.tolist() == [40, 7] and r.is_new.all()
+    r = known([7, 12])
+    assert r.ids.tolist() == [7, 12] and r.is_new.tolist() == [False, True]
+    seq = KnownAssociator(identity=False)
+    assert seq([40, 7]).ids.tolist() == [0, 1]
+    assert seq([7, 40, 9]).ids.tolist() == [1, 0, 2]
+
+
+# --- multi-robot ------------------------------------------------------------------------
+
+
+def _local_map(rng, world, centre, radius, sigma):
+    """Landmarks within ``radius`` of ``centre`` in a random frame near the centre, with
+    random anisotropic covariances and noise drawn from them."""
+    sel = np.nonzero(np.hypot(*(world - centre).T) < radius)[0]
+    frame = gtsam.Pose2(*(centre + rng.uniform(-3, 3, 2)), rng.uniform(-np.pi, np.pi))
+    loc = frame.transformTo(world[sel].T).T
+    s = sigma * rng.uniform(0.7, 1.3, (sel.size, 2))
+    a = rng.uniform(0, np.pi, sel.size)
+    c, sn = np.cos(a), np.sin(a)
+    rot = np.stack((np.stack((c, -sn), -1), np.stack((sn, c), -1)), -2)
+    cov = rot @ (s[:, :, None] ** 2 * np.eye(2)) @ rot.transpose(0, 2, 1)
+    noisy = loc + (np.linalg.cholesky(cov) @ rng.normal(size=(sel.size, 2, 1)))[..., 0]
+    return sel, noisy, cov, frame
+
+
+def _overlapping_pair(seed, min_shared=6):
+    rng = np.random.default_rng(seed)
+    world = _landmarks(rng, 110, 30.0)
+    while True:
+        ca = rng.uniform(10, 20, 2)
+        ang = rng.uniform(0, 2 * np.pi)
+        cb = ca + rng.uniform(5, 9) * np.array([np.cos(ang), np.sin(ang)])
+        a = _local_map(rng, world, ca, 6.0, 0.02)
+        b = _local_map(rng, world, cb, 6.0, 0.02)
+        if np.intersect1d(a[0], b[0]).size >= min_shared:
+            return a, b
+
+
+PARAMS = MatchParams(min_landmarks=4, tolerance=0.3, chi2=9.21)  # cfg.association defaults
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_match_recovers_transform_on_partial_overlap(seed):
+    (sa, la, ca, fa), (sb, lb, cb, fb) = _overlapping_pair(seed)
+    shared = np.intersect1d(sa, sb).size
+    assert shared < min(sa.size, sb.size)  # partial overlap
+    m = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(seed))
+    assert m is not None, f"no match with {shared} shared landmarks"
+    truth = fa.between(fb)  # pose of B's frame in A's frame
+    err = truth.between(m.transform)
+    assert np.hypot(err.x(), err.y()) < 0.05  # m
+    assert abs(np.degrees(err.theta())) < 1.0  # deg
+    # Every claimed correspondence is a true one, and most shared landmarks are found.
+    np.testing.assert_array_equal(sa[m.pairs[:, 0]], sb[m.pairs[:, 1]])
+    assert m.inliers >= max(PARAMS.min_landmarks, shared - 2)
+    # The link form carries local ids (here the row ids offset by 100).
+    link = m.link(1, np.arange(sa.size) + 100, 2, np.arange(sb.size) + 100)
+    np.testing.assert_array_equal(link.pairs, m.pairs + 100)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_no_match_on_disjoint_maps(seed):
+    rng = np.random.default_rng(100 + seed)
+    # Two different worlds over the same area: every constellation overlaps, none agrees.
+    wa = _landmarks(rng, 110, 30.0)
+    wb = _landmarks(rng, 110, 30.0)
+    _, la, ca, _ = _local_map(rng, wa, np.array([15.0, 15.0]), 7.0, 0.03)
+    _, lb, cb, _ = _local_map(rng, wb, np.array([15.0, 15.0]), 7.0, 0.03)
+    assert match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(seed)) is None
+
+
+def test_no_match_on_far_apart_regions():
+    rng = np.random.default_rng(7)
+    world = _landmarks(rng, 200, 40.0)
+    _, la, ca, _ = _local_map(rng, world, np.array([8.0, 8.0]), 6.0, 0.03)
+    _, lb, cb, _ = _local_map(rng, world, np.array([32.0, 32.0]), 6.0, 0.03)
+    assert match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(0)) is None
+
+
+def test_match_deterministic_and_prior_and_known_transform():
+    (sa, la, ca, fa), (sb, lb, cb, fb) = _overlapping_pair(3)
+    m1 = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(11))
+    m2 = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(11))
+    assert m1 is not None and m2 is not None
+    np.testing.assert_array_equal(m1.pairs, m2.pairs)
+    assert m1.transform.equals(m2.transform, 0.0)
+    # A good prior is confirmed without a search.
+    mp = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(0), prior=m1.transform)
+    assert mp is not None and mp.runner_up == -1
+    np.testing.assert_array_equal(mp.pairs, m1.pairs)
+    # Known frames: only gating under the given transform.
+    truth = fa.between(fb)
+    mk = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(0), known_transform=truth)
+    assert mk.transform.equals(truth, 0.0)
+    np.testing.assert_array_equal(sa[mk.pairs[:, 0]], sb[mk.pairs[:, 1]])
+
+
+def test_match_known_and_rigid_fit():
+    rng = np.random.default_rng(5)
+    b = rng.uniform(-5, 5, (10, 2))
+    t = gtsam.Pose2(1.0, -2.0, 0.7)
+    a = t.transformFrom(b.T).T
+    th, tr = rigid_fit(a, b)
+    assert abs(th - 0.7) < 1e-12 and np.allclose(tr, [1.0, -2.0])
+    cov = np.tile(np.eye(2) * 1e-4, (10, 1, 1))
+    ids_a = np.arange(10)
+    ids_b = np.array([3, 1, 0, 2, 99, 5, 6, 7, 8, 9])
+    m = match_known(ids_a, a, cov, ids_b, a[[3, 1, 0, 2, 4, 5, 6, 7, 8, 9]], cov)
+    assert m is not None and m.inliers == 9
+    assert m.transform.equals(gtsam.Pose2(), 1e-9)
+    assert match_known(ids_a[:1], a[:1], cov[:1], ids_a[:1], a[:1], cov[:1]) is None
+
+
+@pytest.mark.slow
+def test_false_match_rate_on_many_partial_overlaps():
+    """Statistical regression: random partial overlaps of every size, 2-5 cm noise."""
+    wrong = found = eligible = 0
+    for seed in range(120):
+        rng = np.random.default_rng(50_000 + seed)
+        world = _landmarks(rng, int(rng.choice([100, 150])), 30.0)
+        rad = float(rng.uniform(4, 8))
+        ca = rng.uniform(10, 20, 2)
+        ang = rng.uniform(0, 2 * np.pi)
+        cb = ca + rng.uniform(0.6, 2.0) * rad * np.array([np.cos(ang), np.sin(ang)])
+        sa, la, cva, _ = _local_map(rng, world, ca, rad, float(rng.choice([0.02, 0.03, 0.05])))
+        sb, lb, cvb, _ = _local_map(rng, world, cb, rad, 0.03)
+        shared = np.intersect1d(sa, sb).size
+        m = match_maps(la, cva, lb, cvb, PARAMS, np.random.default_rng(seed))
+        eligible += shared >= 8
+        if m is not None:
+            ok = np.mean(sa[m.pairs[:, 0]] == sb[m.pairs[:, 1]]) >= 0.8
+            wrong += not ok
+            found += ok and shared >= 8
+    assert wrong == 0
+    assert found >= 0.95 * eligible

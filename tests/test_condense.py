@@ -1,0 +1,141 @@
+"""Condensed maps: every pose eliminated must equal gtsam's joint marginal information."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.messages import MapMessage, Odometry, Outgoing, decode, encode
+from robot_agent.condense import Condensed, condense, from_message, to_message
+from robot_agent.local_sam import LocalSAM, landmark_key, pose_key
+
+SIGMA_BR = (0.02, 0.05)  # rad, m
+
+
+def _random_local_graph(seed: int, steps: int = 25, n_landmarks: int = 15) -> LocalSAM:
+    """A random local map: random walk, random visible subsets, labelled measurements."""
+    rng = np.random.default_rng(seed)
+    lms = rng.uniform(-6, 6, (n_landmarks, 2))
+    sam = LocalSAM(1e-3, 1e-3, start=rng.uniform(-1, 1, 3) if seed % 2 else None)
+    pose = sam.predict(None)  # the true start coincides with the prior mean
+    for k in range(steps):
+        odo = None
+        if k > 0:
+            u = gtsam.Pose2(rng.uniform(0.2, 0.6), rng.normal(0, 0.05), rng.normal(0, 0.3))
+            pose = pose.compose(u)
+            odo = Odometry(
+                dx=u.x() + rng.normal(0, 0.03),
+                dy=u.y() + rng.normal(0, 0.03),
+                dtheta=u.theta() + rng.normal(0, 0.01),
+                sigma_xy=0.03,
+                sigma_theta=0.01,
+            )
+        q = pose.transformTo(lms.T).T
+        r = np.hypot(q[:, 0], q[:, 1])
+        vis = np.nonzero((r < 7.0) & (rng.random(n_landmarks) < 0.7))[0]
+        if k == 0 and vis.size == 0:
+            vis = np.array([0])
+        z = np.column_stack(
+            (
+                np.arctan2(q[vis, 1], q[vis, 0]) + rng.normal(0, 0.02, vis.size),
+                r[vis] + rng.normal(0, 0.05, vis.size),
+            )
+        )
+        sam.update(k, odo, z, vis, *SIGMA_BR)
+    return sam
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_condensed_equals_joint_marginal_information(seed):
+    sam = _random_local_graph(seed)
+    cm = sam.condense(robot=3, version=24)
+    lkeys = sam.landmark_keys
+    ref = gtsam.Marginals(sam.graph, sam.estimate).jointMarginalInformation(lkeys).fullMatrix()
+    assert cm.information.shape == (2 * len(lkeys), 2 * len(lkeys))
+    assert _rel(cm.information, ref) < 1e-9
+    # The information vector, through an independent gtsam path (marginal factor graph).
+    lin = sam.graph.linearize(sam.estimate)
+    order = gtsam.Ordering()
+    for k in lkeys:
+        order.push_back(k)
+    _, eta = lin.marginal(lkeys).hessian(order)
+    assert np.abs(cm.vector - eta.reshape(-1)).max() <= 1e-9 * max(1.0, np.abs(eta).max())
+    # Linearization point = the landmark estimates; ids = local ids.
+    np.testing.assert_array_equal(cm.ids, sam.landmark_ids)
+    np.testing.assert_allclose(cm.lin_point, sam.landmark_xy(), atol=0)
+    assert (cm.robot, cm.version) == (3, 24)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(min_value=10, max_value=10_000), steps=st.integers(2, 15))
+def test_condensed_property(seed, steps):
+    sam = _random_local_graph(seed, steps=steps, n_landmarks=8)
+    cm = condense(sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys)
+    ref = (
+        gtsam.Marginals(sam.graph, sam.estimate)
+        .jointMarginalInformation(sam.landmark_keys)
+        .fullMatrix()
+    )
+    assert _rel(cm.information, ref) < 1e-9
+    np.testing.assert_array_equal(cm.information, cm.information.T)
+
+
+def test_covariance_blocks_and_mean():
+    sam = _random_local_graph(7)
+    cm = sam.condense()
+    marg = gtsam.Marginals(sam.graph, sam.estimate)
+    for k, lid in enumerate(cm.ids.tolist()):
+        ref = marg.marginalCovariance(landmark_key(lid))
+        assert _rel(cm.covariance_blocks[k], ref) < 1e-7
+    # At the ISAM2 estimate the gradient is small: the mean is within mm of the lin point.
+    assert np.abs(cm.mean - cm.lin_point).max() < 5e-3
+    r, b = cm.sqrt_information
+    assert _rel(r.T @ r, cm.information) < 1e-10
+    assert np.abs(r.T @ b - cm.vector).max() < 1e-8 * max(1.0, np.abs(cm.vector).max())
+
+
+def test_message_round_trip():
+    sam = _random_local_graph(8)
+    cm = sam.condense(robot=5, version=24)
+    msg = to_message(5, 24, cm)
+    wire = encode(
+        Outgoing(v=1, robot=5, step=24, messages=[MapMessage(sender=5, to=6, step=24, maps=[msg])])
+    )
+    back = decode(wire, Outgoing, robot=5).messages[0].maps[0]
+    ids, lp, h, eta = from_message(back)
+    np.testing.assert_array_equal(ids, cm.ids)
+    np.testing.assert_array_equal(lp, cm.lin_point)
+    np.testing.assert_array_equal(h, cm.information)
+    np.testing.assert_array_equal(eta, cm.vector)
+    d = from_message(back)
+    assert isinstance(d, Condensed) and (d.robot, d.version) == (5, 24)
+    # float32 halves the information bytes and keeps it to float32 precision.
+    small = from_message(to_message(5, 24, cm, dtype="<f4"))
+    assert _rel(small.information, cm.information) < 1e-6
+    assert len(to_message(5, 24, cm, dtype="<f4").information_upper.data) * 2 == len(
+        msg.information_upper.data
+    )
+
+
+def test_empty_and_single_pose():
+    sam = LocalSAM(1e-3, 1e-3)
+    sam.update(0, None, np.zeros((0, 2)), np.zeros(0, dtype=np.int64), *SIGMA_BR)
+    cm = sam.condense()
+    assert cm.size == 0 and cm.information.shape == (0, 0)
+    sam2 = LocalSAM(1e-3, 1e-3)
+    sam2.update(0, None, np.array([[0.3, 2.0]]), [0], *SIGMA_BR)
+    cm2 = sam2.condense()
+    ref = (
+        gtsam.Marginals(sam2.graph, sam2.estimate)
+        .jointMarginalInformation([landmark_key(0)])
+        .fullMatrix()
+    )
+    assert _rel(cm2.information, ref) < 1e-9
+    assert pose_key(0) != landmark_key(0)

@@ -1,0 +1,391 @@
+"""Neighborhood maps against the centralized batch solve; bounds, keys, selection."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from common.messages import Odometry
+from robot_agent.association import (
+    FrameLink,
+    KnownAssociator,
+    MatchParams,
+    associate_local,
+    match_known,
+    match_maps,
+)
+from robot_agent.condense import Condensed
+from robot_agent.local_sam import LocalSAM
+from robot_agent.neighborhood import (
+    MAX_LANDMARK_ID,
+    MAX_ROBOT_ID,
+    nb_landmark_key,
+    nb_transform_key,
+    select_neighbors,
+    solve_neighborhood,
+)
+
+SB, SR = 0.02, 0.05  # rad, m: measurement noise
+PRIOR = 1e-3  # m and rad
+
+
+def _landmarks(rng: np.random.Generator, n: int, size: float, sep: float = 1.0) -> np.ndarray:
+    pts: list[np.ndarray] = []
+    while len(pts) < n:
+        p = rng.uniform(0, size, 2)
+        if all(np.hypot(*(p - q)) >= sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
+    """Unicycle random walk near its start: list of (step, odometry, z, truth ids)."""
+    pose = gtsam.Pose2(*start)
+    centre = np.asarray(start[:2], dtype=float)
+    w = 0.0
+    out = []
+    for k in range(steps):
+        odo = None
+        if k > 0:
+            w = float(np.clip(w + rng.normal(0, 0.3), -0.8, 0.8))
+            to_c = centre - np.array([pose.x(), pose.y()])
+            if np.linalg.norm(to_c) > radius:
+                err = np.arctan2(to_c[1], to_c[0]) - pose.theta()
+                w = float(np.clip(2.0 * np.arctan2(np.sin(err), np.cos(err)), -0.8, 0.8))
+            new = pose.compose(gtsam.Pose2(0.5, 0.0, w))
+            rel = pose.between(new)
+            odo = Odometry(
+                dx=rel.x() + rng.normal(0, s_xy),
+                dy=rel.y() + rng.normal(0, s_xy),
+                dtheta=rel.theta() + rng.normal(0, s_th),
+                sigma_xy=s_xy,
+                sigma_theta=s_th,
+            )
+            pose = new
+        q = pose.transformTo(lms.T).T
+        r = np.hypot(q[:, 0], q[:, 1])
+        vis = np.nonzero(r < sensing)[0]
+        z = np.column_stack(
+            (
+                np.arctan2(q[vis, 1], q[vis, 0]) + rng.normal(0, SB, vis.size),
+                r[vis] + rng.normal(0, SR, vis.size),
+            )
+        )
+        out.append((k, odo, z, vis.astype(np.int64)))
+    return out
+
+
+def _local(run, start=None, known=True) -> LocalSAM:
+    sam = LocalSAM(PRIOR, PRIOR, start=start)
+    oracle = KnownAssociator()
+    for k, odo, z, truth in run:
+        ids = oracle(truth).ids if known else associate_local(sam, odo, z, SB, SR, 9.21, 25.0).ids
+        sam.update(k, odo, z, ids, SB, SR)
+    return sam
+
+
+def _centralized(runs, sams, frames, priors, landmark_init=None):
+    """One batch gtsam solve of every robot's raw measurements (truth association).
+
+    ``priors[i]``: the prior mean (reference frame) of robot i's first pose, or None (free).
+    ``frames[i]``: pose of robot i's local frame in the reference frame, used only to move
+    its local estimate there as initial values. ``landmark_init``: (n, 2) initial landmark
+    positions by truth id (default: the local estimates, which needs oracle local ids).
+    """
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    noise_br = gtsam.noiseModel.Diagonal.Sigmas([SB, SR])
+    for i, (run, sam, frame, prior) in enumerate(zip(runs, sams, frames, priors, strict=True)):
+
+        def x(k, i=i):
+            return gtsam.symbol(chr(ord("a") + i), k)
+
+        if prior is not None:
+            g.add(
+                gtsam.PriorFactorPose2(
+                    x(0), gtsam.Pose2(*prior), gtsam.noiseModel.Diagonal.Sigmas([PRIOR] * 3)
+                )
+            )
+        for k, odo, z, truth in run:
+            v.insert(x(k), frame.compose(sam.pose_at(k)))
+            if odo is not None:
+                g.add(
+                    gtsam.BetweenFactorPose2(
+                        x(k - 1),
+                        x(k),
+                        gtsam.Pose2(odo.dx, odo.dy, odo.dtheta),
+                        gtsam.noiseModel.Diagonal.Sigmas(
+                            [odo.sigma_xy, odo.sigma_xy, odo.sigma_theta]
+                        ),
+                    )
+                )
+            for (b, r), t in zip(z, truth.tolist(), strict=True):
+                lk = gtsam.symbol("l", t)
+                g.add(gtsam.BearingRangeFactor2D(x(k), lk, gtsam.Rot2(b), r, noise_br))
+                if not v.exists(lk):
+                    v.insert(
+                        lk,
+                        frame.transformFrom(sam.estimate.atPoint2(lk))
+                        if landmark_init is None
+                        else landmark_init[t],
+                    )
+    return g, gtsam.LevenbergMarquardtOptimizer(g, v, gtsam.LevenbergMarquardtParams()).optimize()
+
+
+def _two_robot_world(seed, steps=50):
+    rng = np.random.default_rng(seed)
+    lms = _landmarks(rng, 55, 20.0)
+    starts = [np.array([8.0, 10.0, 0.3]), np.array([11.5, 9.5, 2.0])]
+    runs = [_run(rng, lms, s, steps) for s in starts]
+    return lms, starts, runs
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_known_frames_equal_centralized(seed):
+    lms, starts, runs = _two_robot_world(seed)
+    sams = [_local(r, start=s) for r, s in zip(runs, starts, strict=True)]
+    cms = [s.condense(robot=i, version=len(runs[i]) - 1) for i, s in enumerate(sams)]
+    m = match_known(
+        cms[0].ids,
+        cms[0].lin_point,
+        cms[0].covariance_blocks,
+        cms[1].ids,
+        cms[1].lin_point,
+        cms[1].covariance_blocks,
+    )
+    assert m is not None and m.inliers >= 6
+    res = solve_neighborhood(
+        cms[0], [cms[1]], [m.link(0, cms[0].ids, 1, cms[1].ids)], k=4, fixed={1: gtsam.Pose2()}
+    )
+    g, cen = _centralized(runs, sams, [gtsam.Pose2()] * 2, starts)
+    assert res.robots == [0, 1] and res.correspondences == m.inliers
+    assert res.landmarks == np.union1d(cms[0].ids, cms[1].ids).size
+    marg = gtsam.Marginals(g, cen)
+    for ms, xy, cov in zip(res.members, res.xy, res.cov, strict=True):
+        key = gtsam.symbol("l", ms[0][1])  # oracle: local id == truth id
+        assert np.linalg.norm(xy - cen.atPoint2(key)) < 0.01  # m
+        ref = marg.marginalCovariance(key)
+        assert np.abs(cov - ref).max() < 0.1 * np.abs(ref).max()
+    assert res.iterations <= 2  # all factors linear: one Gauss-Newton step
+    assert res.time_s > 0 and res.optimize_time_s > 0
+
+
+def test_unknown_frame_equals_centralized():
+    """Robot 1 in its own frame: its transform is a variable; the centralized reference
+    has a prior on robot 0's start only, robot 1's first pose free."""
+    lms, starts, runs = _two_robot_world(2)
+    sam0 = _local(runs[0], start=starts[0])
+    sam1 = _local(runs[1])
+    cm0, cm1 = sam0.condense(robot=0), sam1.condense(robot=1)
+    m = match_known(
+        cm0.ids, cm0.lin_point, cm0.covariance_blocks, cm1.ids, cm1.lin_point, cm1.covariance_blocks
+    )
+    # A poor initial transform: LM must still land on the optimum.
+    guess = m.transform.compose(gtsam.Pose2(0.3, -0.2, 0.05))
+    link = FrameLink(0, 1, m.link(0, cm0.ids, 1, cm1.ids).pairs, guess)
+    res = solve_neighborhood(cm0, [cm1], [link], k=2, max_iterations=20)
+    _, cen = _centralized(
+        runs, [sam0, sam1], [gtsam.Pose2(), gtsam.Pose2(*starts[1])], [starts[0], None]
+    )
+    for ms, xy in zip(res.members, res.xy, strict=True):
+        assert np.linalg.norm(xy - cen.atPoint2(gtsam.symbol("l", ms[0][1]))) < 0.01
+    t, ref = res.transforms[1], cen.atPose2(gtsam.symbol("b", 0))
+    assert np.hypot(t.x() - ref.x(), t.y() - ref.y()) < 0.01
+    assert abs(t.theta() - ref.theta()) < 2e-3
+    # Warm start from the solution: no worse, and converges at once.
+    again = solve_neighborhood(cm0, [cm1], [link], k=2, initial=res)
+    assert again.iterations <= res.iterations
+    assert np.abs(again.xy - res.xy).max() < 1e-4
+    # Dense and gtsam.Marginals covariances agree.
+    mg = solve_neighborhood(cm0, [cm1], [link], initial=res, covariance_method="marginals")
+    assert np.abs(mg.cov - again.cov).max() < 1e-8 * np.abs(again.cov).max()
+
+
+def test_unlabeled_end_to_end_from_constellations():
+    lms, starts, runs = _two_robot_world(3, steps=60)
+    sams = [_local(r, known=False) for r in runs]  # own frames, unlabeled
+    cms = [s.condense(robot=i) for i, s in enumerate(sams)]
+    m = match_maps(
+        cms[0].lin_point,
+        cms[0].covariance_blocks,
+        cms[1].lin_point,
+        cms[1].covariance_blocks,
+        MatchParams(),
+        np.random.default_rng(0),
+    )
+    assert m is not None
+    truth = gtsam.Pose2(*starts[0]).between(gtsam.Pose2(*starts[1]))
+    res = solve_neighborhood(cms[0], [cms[1]], [m.link(0, cms[0].ids, 1, cms[1].ids)], k=4)
+    # Against the truth: as good as the two local maps allow (a few cm).
+    err = truth.between(res.transforms[1])
+    assert np.hypot(err.x(), err.y()) < 0.15 and abs(err.theta()) < np.radians(1.0)
+    # Against the centralized solve (truth association, robot 0's frame, robot 1 free).
+    truth_xy = gtsam.Pose2(*starts[0]).transformTo(lms.T).T
+    _, cen = _centralized(runs, sams, [gtsam.Pose2(), truth], [np.zeros(3), None], truth_xy)
+    ref = cen.atPose2(gtsam.symbol("b", 0))
+    t = res.transforms[1]
+    assert np.hypot(t.x() - ref.x(), t.y() - ref.y()) < 0.02
+    assert abs(t.theta() - ref.theta()) < 2e-3
+    # Every fused landmark sits on a centralized one (nearest, robot 0's frame).
+    cen_xy = np.array(
+        [
+            cen.atPoint2(gtsam.symbol("l", t))
+            for t in np.union1d(
+                np.concatenate([r[3] for r in runs[0]]), np.concatenate([r[3] for r in runs[1]])
+            )
+        ]
+    )
+    dd = np.sqrt(((res.xy[:, None, :] - cen_xy[None]) ** 2).sum(-1))
+    near = dd.argmin(1)
+    assert np.percentile(dd.min(1), 90) < 0.01
+    # The rest within their own uncertainty (unlabeled association may discard a few
+    # measurements that the truth-associated centralized solve uses).
+    nu = res.xy - cen_xy[near]
+    assert np.einsum("ki,kij,kj->k", nu, np.linalg.inv(res.cov), nu).max() < 9.21
+    assert res.landmarks == cen_xy.shape[0] == np.unique(near).size  # no duplicates
+    rep = res.report()
+    assert len(rep) == res.landmarks and rep[0].members == [tuple(x) for x in res.members[0]]
+    assert res.report_transforms()[0][0] == 1
+
+
+def _synthetic(robot: int, ids, xy, version=0, sigma=0.02) -> Condensed:
+    n = len(ids)
+    h = np.eye(2 * n) / sigma**2
+    return Condensed(
+        np.asarray(ids, dtype=np.int64), np.asarray(xy, float), h, np.zeros(2 * n), robot, version
+    )
+
+
+def test_bound_selection_and_chains():
+    rng = np.random.default_rng(0)
+    world = rng.uniform(0, 10, (12, 2))
+    frames = {r: gtsam.Pose2(*rng.uniform(-2, 2, 2), rng.uniform(-1, 1)) for r in range(5)}
+    cms = {
+        r: _synthetic(r, np.arange(12) + 10 * r, frames[r].transformTo(world.T).T, version=r)
+        for r in range(5)
+    }
+
+    def link(a, b, n=6):
+        pairs = np.column_stack((np.arange(n) + 10 * a, np.arange(n) + 10 * b))
+        return FrameLink(a, b, pairs, frames[a].between(frames[b]))
+
+    # Policy: verified matches only, most correspondences, then freshest, then lowest id.
+    versions = {r: cms[r].version for r in range(5)}
+    sel = select_neighbors(0, versions, {1: 5, 2: 9, 3: 5, 4: 0}, k=3)
+    assert sel == [2, 3]
+    assert select_neighbors(0, versions, {}, k=4) == []
+    assert select_neighbors(0, versions, {}, k=4, known_frames=True) == [4, 3, 2]
+    with pytest.raises(ValueError):
+        solve_neighborhood(cms[0], [cms[1], cms[2], cms[3], cms[4]], [], k=4)
+    # A chain 0-1-2 (2 linked to 1 only) places 2 through 1; 3 has no link: dropped.
+    res = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], [link(0, 1), link(1, 2)], k=4)
+    assert res.robots == [0, 1, 2] and res.dropped == [3]
+    assert len(res.robots) <= 4
+    for r in (1, 2):
+        assert res.transforms[r].equals(frames[0].between(frames[r]), 1e-6)
+    np.testing.assert_allclose(res.position(2, 25), frames[0].transformTo(world[5]), atol=1e-6)
+    # A stale warm start far from the links' frame is ignored (the match moved).
+    stale = solve_neighborhood(cms[0], [cms[1]], [link(0, 1)], k=2)
+    stale.transforms[1] = gtsam.Pose2(5.0, 5.0, 2.0)
+    again = solve_neighborhood(cms[0], [cms[1]], [link(0, 1)], k=2, initial=stale)
+    assert again.transforms[1].equals(frames[0].between(frames[1]), 1e-6)
+    # One landmark of 1 claimed by two of 0's: the second is refused, nothing merges twice.
+    bad = FrameLink(
+        0, 1, np.array([[0, 10], [1, 10], [2, 12], [3, 13]]), frames[0].between(frames[1])
+    )
+    res2 = solve_neighborhood(cms[0], [cms[1]], [bad], k=2)
+    assert res2.rejected == 1
+    assert all(len({r for r, _ in ms}) == len(ms) for ms in res2.members)
+
+
+def test_keys_distinct_over_range():
+    robots = [0, 1, 9_999, 10_000, MAX_ROBOT_ID]
+    lids = [0, 1, 999_999, 1_000_000, MAX_LANDMARK_ID]
+    keys = {nb_landmark_key(r, i) for r in robots for i in lids}
+    keys |= {nb_transform_key(r) for r in robots}
+    keys |= {gtsam.symbol("x", 400), gtsam.symbol("l", 1_000_000)}
+    assert len(keys) == len(robots) * len(lids) + len(robots) + 2
+    sym = gtsam.Symbol(nb_landmark_key(10_000, 1_000_000))
+    assert chr(sym.chr()) == "m" and sym.index() == (10_000 << 32) | 1_000_000
+    with pytest.raises(ValueError):
+        nb_landmark_key(MAX_ROBOT_ID + 1, 0)
+    with pytest.raises(ValueError):
+        nb_landmark_key(0, MAX_LANDMARK_ID + 1)
+
+
+def test_transform_factor_jacobians_numerically():
+    from robot_agent.neighborhood import _transform_factor
+
+    rng = np.random.default_rng(1)
+    n = 4
+    a = rng.normal(size=(2 * n, 2 * n))
+    cm = Condensed(
+        np.arange(n), rng.normal(size=(n, 2)), a.T @ a + np.eye(2 * n), rng.normal(size=2 * n), 1, 0
+    )
+    tkey = nb_transform_key(1)
+    lkeys = [nb_landmark_key(1, i) for i in range(n)]
+    f = _transform_factor(cm, tkey, lkeys)
+    v = gtsam.Values()
+    v.insert(tkey, gtsam.Pose2(0.4, -0.3, 0.8))
+    for k in lkeys:
+        v.insert(k, gtsam.Point2(*rng.normal(size=2)))
+    jf = f.linearize(v)
+    order = gtsam.Ordering()
+    for k in [tkey] + lkeys:
+        order.push_back(k)
+    g = gtsam.GaussianFactorGraph()
+    g.add(jf)
+    jac, _ = g.jacobian(order)
+    e0 = f.unwhitenedError(v)
+    num = np.zeros_like(jac)
+    eps = 1e-6
+    col = 0
+    for k in [tkey] + lkeys:
+        dim = 3 if k == tkey else 2
+        for d in range(dim):
+            w = gtsam.Values(v)
+            delta = np.zeros(dim)
+            delta[d] = eps
+            if k == tkey:
+                w.update(k, v.atPose2(k).retract(delta))
+            else:
+                w.update(k, v.atPoint2(k) + delta)
+            num[:, col] = (f.unwhitenedError(w) - e0) / eps
+            col += 1
+    assert np.abs(jac - num).max() < 1e-4 * max(1.0, np.abs(num).max())
+    # The residual is the condensed Gaussian: 0.5 ||r||^2 = 0.5 d'Hd - eta'd + const.
+    r, b = cm.sqrt_information
+    assert np.allclose(r.T @ b, cm.vector)
+
+
+def test_three_robots_unknown_frames_equal_centralized():
+    rng = np.random.default_rng(9)
+    lms = _landmarks(rng, 60, 20.0)
+    starts = [np.array([8.0, 10.0, 0.3]), np.array([11.5, 9.5, 2.0]), np.array([10, 12.5, -1.0])]
+    runs = [_run(rng, lms, s, 40) for s in starts]
+    sams = [_local(r) for r in runs]  # every robot in its own frame
+    cms = [s.condense(robot=i, version=39) for i, s in enumerate(sams)]
+    links = []
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        m = match_known(
+            cms[a].ids,
+            cms[a].mean,
+            cms[a].covariance_blocks,
+            cms[b].ids,
+            cms[b].mean,
+            cms[b].covariance_blocks,
+        )
+        links.append(m.link(a, cms[a].ids, b, cms[b].ids))
+    res = solve_neighborhood(cms[0], cms[1:], links, k=3)
+    assert res.robots == [0, 1, 2] and not res.dropped and res.rejected == 0
+    s0 = gtsam.Pose2(*starts[0])
+    frames = [gtsam.Pose2()] + [s0.between(gtsam.Pose2(*s)) for s in starts[1:]]
+    truth_xy = s0.transformTo(lms.T).T
+    _, cen = _centralized(runs, sams, frames, [np.zeros(3), None, None], truth_xy)
+    for ms, xy in zip(res.members, res.xy, strict=True):
+        assert np.linalg.norm(xy - cen.atPoint2(gtsam.symbol("l", ms[0][1]))) < 0.01
+        assert len({lid for _, lid in ms}) == 1  # only same-truth landmarks merged
+    for r, ch in ((1, "b"), (2, "c")):
+        t, ref = res.transforms[r], cen.atPose2(gtsam.symbol(ch, 0))
+        assert np.hypot(t.x() - ref.x(), t.y() - ref.y()) < 0.01
