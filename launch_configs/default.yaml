@@ -36,7 +36,7 @@ agent:
   known_start: false
   condense_every: 1
 neighborhood:
-  k: 4
+  k: 5                        # the whole 5-robot team; the bound is studied at paper scale
   refresh_every: 1
 association:
   mode: unlabeled

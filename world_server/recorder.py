@@ -88,7 +88,8 @@ class Recorder:
         self.truth = np.asarray(scen.landmarks, float)
         self.scorer = Scorer(self.truth, cfg.agent.known_start)
         self.central = CentralizedReference(
-            scen.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta
+            scen.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta,
+            robust_kernel=cfg.agent.robust_kernel,
         )
         self.centralized_every = centralized_every
         self.sinks = list(sinks or [])
@@ -116,8 +117,9 @@ class Recorder:
             )
         c_rmse = float("nan")
         last = ws.step == cfg.run.steps - 1
+        # ISAM2 every step (relinearizing as it goes keeps it near the batch optimum).
+        self.central.update()
         if self.centralized_every and (ws.step % self.centralized_every == 0 or last):
-            self.central.update()
             c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=True)
         scores = {}
         rows = []

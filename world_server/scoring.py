@@ -25,7 +25,7 @@ What is scored and how (all distances in metres, world frame unless said otherwi
 - *Centralized reference*: all robots' raw odometry and measurements with true
   associations in one gtsam graph, kept incrementally with ISAM2 and finished by one batch
   Levenberg-Marquardt solve; the gauge is a prior on robot 0's true start only (the others'
-  starts get a 1 km prior, so robots no landmark ties together stay solvable): no information
+  starts get a 100 m prior, so robots no landmark ties together stay solvable): no information
   the agents lack, beyond knowing every association.
 
 Pure module (numpy, gtsam).
@@ -232,19 +232,32 @@ class CentralizedReference:
     Levenberg-Marquardt solve of the whole graph.
     """
 
-    def __init__(self, starts: np.ndarray, prior_sigma_xy: float, prior_sigma_theta: float):
+    def __init__(
+        self,
+        starts: np.ndarray,
+        prior_sigma_xy: float,
+        prior_sigma_theta: float,
+        robust_kernel: float | None = None,
+    ):
         self.starts = np.asarray(starts, float)
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        self.isam = gtsam.ISAM2()
+        self.robust_kernel = robust_kernel
+        params = gtsam.ISAM2Params()
+        # QR: robots tied to the gauge only by their loose start prior make the normal
+        # equations too ill-conditioned for Cholesky (IndeterminateSystem at paper scale).
+        params.setFactorization("QR")
+        params.relinearizeSkip = 1
+        params.setRelinearizeThreshold(0.01)
+        self.isam = gtsam.ISAM2(params)
         self._last_pose: dict[int, gtsam.Pose2] = {}
         self._seen: set[int] = set()
         self._prior = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([prior_sigma_xy, prior_sigma_xy, prior_sigma_theta])
         )
-        self._loose = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e3, np.pi]))
+        self._loose = gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, np.pi]))
 
     @staticmethod
     def pose_key(robot: int, step: int) -> int:
@@ -288,6 +301,11 @@ class CentralizedReference:
         self._insert(key, pose)
         self._last_pose[robot] = pose
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
+        if self.robust_kernel is not None:
+            # The agents' own measurement model (agent.robust_kernel), for a fair reference.
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.robust_kernel), noise
+            )
         for (bearing, rng), t in zip(np.asarray(measurements), np.asarray(truth_ids), strict=True):
             lk = self.landmark_key(int(t))
             if int(t) not in self._seen:
@@ -313,6 +331,7 @@ class CentralizedReference:
         """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate."""
         self.update()
         params = gtsam.LevenbergMarquardtParams()
+        params.setLinearSolverType("MULTIFRONTAL_QR")
         params.setMaxIterations(100)
         params.setRelativeErrorTol(1e-10)
         params.setAbsoluteErrorTol(1e-10)

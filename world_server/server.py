@@ -58,13 +58,14 @@ class Counters:
 
 
 class WorldServer:
-    """Runs one experiment's world over ``bus`` and records it with ``recorder``."""
+    """Runs one experiment's ``world`` over ``bus`` and records it with ``recorder``."""
 
     def __init__(
         self,
         cfg: Config,
         bus,
         run_id: str,
+        world: World,
         recorder: Recorder,
         options: ServerOptions | None = None,
     ) -> None:
@@ -73,7 +74,7 @@ class WorldServer:
         self.run_id = run_id
         self.recorder = recorder
         self.opt = options or ServerOptions()
-        self.world = World(cfg)
+        self.world = world
         self.queue = MessageQueue(cfg.comms, generator(cfg.run.seed, "comms"))
         self.robots = list(range(cfg.robots.count))
         self.live: set[int] = set(self.robots)
@@ -206,13 +207,15 @@ class WorldServer:
                 reports[rid] = self._pending_reports.pop((rid, k))
                 out = self._pending_outs.pop((rid, k))
                 for mm in out.messages:
-                    pair = (min(rid, mm.to), max(rid, mm.to))
-                    if mm.to not in self.live or pair not in links:
+                    if mm.to not in self.live:
                         self.counters.messages_no_link += 1
                         continue
+                    # Bytes on the wire: the serialized map message, as a relay would send it.
                     status = self.queue.submit(k, rid, mm.to, mm, len(encode(mm)), links)
                     if status == "dropped":
                         self.counters.messages_dropped += 1
+                    elif status == "no_link":
+                        self.counters.messages_no_link += 1
             for key in [key for key in self._pending_reports if key[1] <= k]:
                 del self._pending_reports[key]
             for key in [key for key in self._pending_outs if key[1] <= k]:

@@ -1,0 +1,58 @@
+"""``ddfsim sweep CONFIG --vary section.key=v1,v2 ... --seeds N --out DIR``: a parameter grid.
+
+Runs the cartesian product of every ``--vary`` (values are YAML scalars; ``none`` / ``null``
+mean null) times ``--seeds`` consecutive seeds, in ``--jobs`` parallel processes, each
+in memory mode into ``DIR/runs/<name>``; then writes the tidy table ``DIR/metrics.csv``,
+``DIR/sweep.json`` and the figures (``ddfsim plot DIR`` redraws them). A bad key or value
+is exit code 2 before anything runs; exit code 1 if any run failed.
+
+Example (the paper's Fig. 3-6 grid, shortened)::
+
+    ddfsim sweep paper_50.yaml --vary neighborhood.k=2,4,8 --vary exploration.radius=5,10,none \\
+        --seeds 3 --steps 100 --out sweeps/paper --jobs 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from ddfsim.cli import add_world_arguments, load_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_world_arguments(p)
+    p.add_argument("--vary", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
+                   help="a swept key and its values (repeatable; the grid is the product)")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="seeds per grid point: run.seed, run.seed + 1, ... (default 1)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="sweep folder: runs/, metrics.csv, sweep.json, figures")
+    p.add_argument("--jobs", type=int, default=None,
+                   help=f"parallel runs (default: CPU count, here {os.cpu_count()})")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ddfsim.sweep import parse_vary, plan, run_sweep
+
+    base = load_config(args)
+    vary = parse_vary(args.vary)
+    specs = plan(base, vary, args.seeds)  # every override checked before anything runs
+    if args.jobs is not None and args.jobs < 1:
+        from common.config import ConfigError
+
+        raise ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
+    print(f"ddfsim sweep: {len(specs)} runs -> {args.out}")
+    report = run_sweep(base, vary, args.out, seeds=args.seeds, jobs=args.jobs,
+                       progress=not args.quiet, figures=not args.no_figures)
+    print(f"ddfsim sweep: table {report['table']} ({len(specs) - len(report['failed'])} runs, "
+          f"{report['wall_s']:.1f} s)")
+    for path in report.get("figures", []):
+        print(f"  {path}")
+    if report["failed"]:
+        print(f"ddfsim sweep: {len(report['failed'])} runs failed (see {args.out}/sweep.json)")
+        return 1
+    return 0
