@@ -253,7 +253,7 @@ def test_figures_say_when_the_grouping_key_was_not_varied(tmp_path):
     figs = F.make_figures(F.read_table(out))
     ax = figs["fig3_neighborhood_time.png"].axes[0]
     assert "neighborhood.k not varied" in ax.get_title()
-    assert list(lines_of(ax)) == ["all runs (K=4)"]
+    assert list(lines_of(ax)) == [f"all runs (K={base.neighborhood.k})"]
     # A single run folder plots too (its config.yaml gives the keys).
     run_dir = next((out / "runs").iterdir())
     (run_dir / "config.yaml").write_text("neighborhood:\n  k: 4\nexploration:\n  radius: 5\n")
