@@ -89,8 +89,10 @@ class Recorder:
         self.scorer = Scorer(self.truth, cfg.agent.known_start)
         self.central = CentralizedReference(
             scen.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta,
-            robust_kernel=cfg.agent.robust_kernel,
+            robust_kernel=cfg.agent.robust_kernel, known_start=cfg.agent.known_start,
         )
+        # Centralized RMSE is scored like the agents': rigid fit unless frames are known.
+        self._fit = not cfg.agent.known_start
         self.centralized_every = centralized_every
         self.sinks = list(sinks or [])
         self.extra: dict[str, Any] = {}
@@ -120,7 +122,7 @@ class Recorder:
         # ISAM2 every step (relinearizing as it goes keeps it near the batch optimum).
         self.central.update()
         if self.centralized_every and (ws.step % self.centralized_every == 0 or last):
-            c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=True)
+            c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=self._fit)
         scores = {}
         rows = []
         for rid in sorted(reports):
@@ -165,7 +167,7 @@ class Recorder:
         self._csv_file.close()
         est = self.central.solve()
         central = self.central.landmarks(est)
-        c_rmse = landmark_rmse(central, self.truth, fit=True)
+        c_rmse = landmark_rmse(central, self.truth, fit=self._fit)
         # Centralized error restricted to each robot's final neighborhood landmarks.
         per_robot_c = []
         final: dict[str, Any] = {"robots": {}}
@@ -179,7 +181,7 @@ class Recorder:
                         truths.add(t)
                         break
             sub = {t: central[t] for t in truths if t in central}
-            per_robot_c.append(landmark_rmse(sub, self.truth, fit=True))
+            per_robot_c.append(landmark_rmse(sub, self.truth, fit=self._fit))
             final["robots"][str(rid)] = {
                 "step": rep.step,
                 "frame_to_world": list(sc.transform) if sc else None,

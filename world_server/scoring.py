@@ -26,7 +26,8 @@ What is scored and how (all distances in metres, world frame unless said otherwi
   associations in one gtsam graph, kept incrementally with ISAM2 and finished by one batch
   Levenberg-Marquardt solve; the gauge is a prior on robot 0's true start only (the others'
   starts get a 100 m prior, so robots no landmark ties together stay solvable): no information
-  the agents lack, beyond knowing every association.
+  the agents lack, beyond knowing every association. With ``agent.known_start`` every
+  robot's start gets the agents' tight prior and no rigid fit is applied, as for the agents.
 
 Pure module (numpy, gtsam).
 """
@@ -238,8 +239,11 @@ class CentralizedReference:
         prior_sigma_xy: float,
         prior_sigma_theta: float,
         robust_kernel: float | None = None,
+        known_start: bool = False,
     ):
         self.starts = np.asarray(starts, float)
+        # With agent.known_start every robot's prior sits on its true start, as the agents'.
+        self.known_start = known_start
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self._new_graph = gtsam.NonlinearFactorGraph()
@@ -289,7 +293,8 @@ class CentralizedReference:
         key = self.pose_key(robot, step)
         if robot not in self._last_pose:
             start = gtsam.Pose2(*self.starts[robot])
-            self._add(gtsam.PriorFactorPose2(key, start, self._prior if robot == 0 else self._loose))
+            tight = robot == 0 or self.known_start
+            self._add(gtsam.PriorFactorPose2(key, start, self._prior if tight else self._loose))
             pose = start
         else:
             odo = gtsam.Pose2(odometry.dx, odometry.dy, odometry.dtheta)
