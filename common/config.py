@@ -44,7 +44,9 @@ def _k(default: Any, doc: str) -> Any:
 class WorldConfig:
     size: float = _k(20.0, "m; side length of the square area [0, size]^2")
     obstacles: int = _k(4, "count; polygonal obstacles (triangles and rectangles)")
-    rectangle_fraction: float = _k(0.5, "fraction in [0, 1]; share of obstacles that are rectangles")
+    rectangle_fraction: float = _k(
+        0.5, "fraction in [0, 1]; share of obstacles that are rectangles"
+    )
     obstacle_edge_mean: float = _k(2.0, "m; mean obstacle edge length (normal distribution)")
     obstacle_edge_std: float = _k(0.5, "m; std of obstacle edge length")
     obstacle_angle_std: float = _k(
@@ -400,7 +402,9 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(w.obstacle_edge_mean > 0, source, "world.obstacle_edge_mean", "must be > 0 m")
     _check(w.obstacle_edge_std >= 0, source, "world.obstacle_edge_std", "must be >= 0 m")
     _check(w.obstacle_angle_std >= 0, source, "world.obstacle_angle_std", "must be >= 0 rad")
-    _check(w.min_landmark_separation >= 0, source, "world.min_landmark_separation", "must be >= 0 m")
+    _check(
+        w.min_landmark_separation >= 0, source, "world.min_landmark_separation", "must be >= 0 m"
+    )
     _check(w.placement_tries > 0, source, "world.placement_tries", "must be > 0")
     cap = landmark_capacity(w)
     need = planned_landmarks(w)

@@ -29,7 +29,6 @@ import time
 from dataclasses import dataclass
 
 import gtsam
-import numpy as np
 
 from common.config import Config
 from common.messages import (
