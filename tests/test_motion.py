@@ -207,3 +207,17 @@ def test_adding_a_robot_keeps_the_others_paths_without_obstacles():
     _, a, _ = _run(cfg, 60)
     _, b, _ = _run(cfg.with_overrides({"robots.count": 5}), 60)
     np.testing.assert_array_equal(a, b[:, :4])
+
+
+@pytest.mark.parametrize(
+    "name", ["paper_50.yaml", "paper_bound_r5.yaml", "paper_bound_r10.yaml", "paper_bound_r20.yaml"]
+)
+def test_shipped_paper_configs_400_steps_respect_every_constraint(name):
+    """The shipped launch configs themselves, over their 400 steps."""
+    from common.config import load
+
+    cfg = load(name)
+    assert cfg.robots.count == 50 and cfg.world.size == 100.0 and cfg.run.steps == 400
+    sc, traj, stuck = _run(cfg, cfg.run.steps)
+    _check_constraints(cfg, sc, traj)
+    assert stuck <= 0.01 * 400 * 50
