@@ -146,6 +146,12 @@ class AssociationConfig:
     )
     match_tolerance: float = _k(0.3, "m; side-length tolerance of constellation triangles")
     match_chi2: float = _k(9.21, "chi2 (2 dof); per-landmark gate of a hypothesized transform")
+    retry_growth: int = _k(
+        2, "landmarks; an unmatched pair is searched again once its maps gained this many"
+    )
+    retry_every: int = _k(
+        10, "steps; ... or once this many steps passed since the last full search"
+    )
 
 
 @dataclass(frozen=True)
@@ -491,6 +497,8 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_min_landmarks >= 3, source, "association.match_min_landmarks", "must be >= 3")
     _check(asc.match_tolerance > 0, source, "association.match_tolerance", "must be > 0 m")
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
+    _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
+    _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")
     _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
     _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")
     rp = cfg.replay

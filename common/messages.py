@@ -144,6 +144,10 @@ class Metrics(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     bytes_in: int = 0
     messages_in: int = 0
     cache_size: int = 0
+    # Messages this robot's agent process dropped so far (malformed, oversized, wrong
+    # version, spoofed, stale or duplicate inputs), cumulative; the world sums the last
+    # reported values into summary.json so agent-side rejections are visible in one place.
+    rejected: int = 0
 
 
 class NeighborhoodLandmark(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -209,6 +213,14 @@ def _check_arrays(obj: Any, path: str) -> None:
     if isinstance(obj, float):
         if not math.isfinite(obj):
             raise MessageError(f"{path}: non-finite value")
+        return
+    if isinstance(obj, CondensedMap):
+        return  # every map is checked whole by _check_condensed (arrays once, not twice)
+    if isinstance(obj, list) and obj and isinstance(obj[0], NeighborhoodLandmark):
+        # Reports carry hundreds of these: one vectorized finiteness check.
+        vals = np.array([nl.xy + nl.cov for nl in obj], dtype=float)
+        if not np.all(np.isfinite(vals)):
+            raise MessageError(f"{path}: non-finite landmark position or covariance")
         return
     if isinstance(obj, msgspec.Struct):
         for name in obj.__struct_fields__:
@@ -280,6 +292,17 @@ def decode(
                 raise MessageError("StepInput.landmark_ids: one id per measurement expected")
         for i, mm in enumerate(msg.delivered):
             _check_map_message(mm, f"StepInput.delivered[{i}]", None)
+    elif isinstance(msg, StepReport):
+        # Shapes the world's scoring relies on: a report that disagrees is dropped here
+        # rather than crashing the world later.
+        ids = msg.local_ids.numpy()
+        if ids.ndim != 1 or ids.dtype.kind != "i":
+            raise MessageError("StepReport.local_ids: expected (n,) integers")
+        if msg.local_xy.numpy().shape != (ids.shape[0], 2):
+            raise MessageError(f"StepReport.local_xy: expected shape ({ids.shape[0]}, 2)")
+        assoc = msg.associations.numpy()
+        if assoc.ndim != 1 or assoc.dtype.kind != "i":
+            raise MessageError("StepReport.associations: expected (m,) integers")
     return msg
 
 

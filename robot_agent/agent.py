@@ -59,9 +59,11 @@ from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve
 
 @dataclass
 class _MatchEntry:
-    """The last match attempt of two maps, keyed by the map versions it used."""
+    """The last match attempt of two maps: versions and sizes it used, and its result."""
 
     key: tuple[int, int]  # (version of map a, version of map b)
+    sizes: tuple[int, int]  # landmarks of map a and b then
+    step: int  # the step of the attempt
     match: Match | None
 
 
@@ -91,8 +93,17 @@ class Agent:
         key = (int(a.robot), int(b.robot))
         entry = self._matches.get(key)
         versions = (int(a.version), int(b.version))
+        sizes = (a.size, b.size)
         if entry is not None and entry.key == versions:
             return entry.match
+        if entry is not None and entry.match is None and prior is None:
+            # A full search that failed is only worth repeating once the maps hold new
+            # landmarks (or after a while): the constellations barely change otherwise,
+            # and at paper scale these searches were most of the agents' time.
+            grown = (sizes[0] - entry.sizes[0]) + (sizes[1] - entry.sizes[1])
+            asc = self.cfg.association
+            if grown < asc.retry_growth and self.last_step - entry.step < asc.retry_every:
+                return None
         if self.known_association:
             m = match_known(
                 a.ids, a.mean, a.covariance_blocks, b.ids, b.mean, b.covariance_blocks,
@@ -112,7 +123,7 @@ class Agent:
             )
         if m is not None and m.inliers < self.params.min_landmarks:
             m = None
-        self._matches[key] = _MatchEntry(versions, m)
+        self._matches[key] = _MatchEntry(versions, sizes, self.last_step, m)
         return m
 
     def _refresh_neighborhood(self) -> NeighborhoodResult:

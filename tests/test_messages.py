@@ -146,3 +146,21 @@ def test_step_input_and_report_round_trip():
     assert decode(encode(rep), StepReport, robot=0) == rep
     with pytest.raises(MessageError):
         decode(encode(rep), StepInput, robot=0)
+
+
+def test_non_finite_neighborhood_landmark_rejected():
+    from common.messages import NeighborhoodLandmark
+
+    good = [NeighborhoodLandmark(members=[(0, i)], xy=(1.0, 2.0), cov=(1.0, 0.0, 0.0, 1.0))
+            for i in range(3)]
+    bad = NeighborhoodLandmark(members=[(0, 9)], xy=(1.0, 2.0),
+                               cov=(1.0, float("inf"), 0.0, 1.0))
+    rep = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
+        associations=Array.of([0], "<i8"), local_ids=Array.of([0], "<i8"),
+        local_xy=Array.of(np.ones((1, 2))), neighborhood=good,
+    )
+    assert decode(encode(rep), StepReport, robot=0) == rep
+    with pytest.raises(MessageError, match="non-finite"):
+        decode(encode(msgspec.structs.replace(rep, neighborhood=good + [bad])),
+               StepReport, robot=0)
