@@ -147,10 +147,12 @@ class AssociationConfig:
     match_tolerance: float = _k(0.3, "m; side-length tolerance of constellation triangles")
     match_chi2: float = _k(9.21, "chi2 (2 dof); per-landmark gate of a hypothesized transform")
     retry_growth: int = _k(
-        2, "landmarks; an unmatched pair is searched again once its maps gained this many"
+        2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
+        "this many"
     )
     retry_every: int = _k(
-        10, "steps; ... or once this many steps passed since the last full search"
+        10, "steps; any unmatched pair is searched again after this, doubled per failure "
+        "(at most 16x)"
     )
 
 

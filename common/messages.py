@@ -45,8 +45,12 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         arr = np.ascontiguousarray(np.asarray(a, dtype=np.dtype(dtype)))
         return Array(dtype=dtype, shape=tuple(int(s) for s in arr.shape), data=arr.tobytes())
 
-    def numpy(self, field: str = "array") -> np.ndarray:
-        """The array, after checking dtype, shape against byte length, and finiteness."""
+    def numpy(self, field: str = "array", check: bool = True) -> np.ndarray:
+        """The array, after checking dtype, shape against byte length, and finiteness.
+
+        ``check=False`` skips the finiteness scan, for arrays :func:`decode` already
+        validated (the layout checks always run: they guard ``np.frombuffer``).
+        """
         if self.dtype not in _DTYPES:
             raise MessageError(f"{field}: unsupported dtype {self.dtype!r}")
         if any(s < 0 for s in self.shape):
@@ -57,7 +61,7 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                 f"{field}: shape {self.shape} x {itemsize} B != {len(self.data)} B of data"
             )
         arr = np.frombuffer(self.data, dtype=np.dtype(self.dtype)).reshape(self.shape)
-        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        if check and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             raise MessageError(f"{field}: non-finite values")
         return arr
 

@@ -65,6 +65,7 @@ class _MatchEntry:
     sizes: tuple[int, int]  # landmarks of map a and b then
     step: int  # the step of the attempt
     match: Match | None
+    failures: int = 0  # full searches in a row that found no match
 
 
 class Agent:
@@ -83,7 +84,7 @@ class Agent:
         self.own: Condensed | None = None
         self.neighborhood: NeighborhoodResult | None = None
         self._matches: dict[tuple[int, int], _MatchEntry] = {}
-        self._transforms: dict[int, gtsam.Pose2] = {}  # last frame of robot j in ours
+        self._contacts: set[int] = set()  # robots linked to us this step
         self.last_step = -1
 
     # --- map matching --------------------------------------------------------------
@@ -96,13 +97,23 @@ class Agent:
         sizes = (a.size, b.size)
         if entry is not None and entry.key == versions:
             return entry.match
+        failures = 0
         if entry is not None and entry.match is None and prior is None:
-            # A full search that failed is only worth repeating once the maps hold new
-            # landmarks (or after a while): the constellations barely change otherwise,
-            # and at paper scale these searches were most of the agents' time.
+            # A full search that failed is only worth repeating when an overlap became
+            # likely: the other robot is in contact now (robots in comms range see the
+            # same landmarks) and the maps gained landmarks; otherwise after a wait that
+            # doubles with every failure. At paper scale these searches, mostly between
+            # robots far apart, were most of the agents' time.
+            failures = entry.failures
             grown = (sizes[0] - entry.sizes[0]) + (sizes[1] - entry.sizes[1])
             asc = self.cfg.association
-            if grown < asc.retry_growth and self.last_step - entry.step < asc.retry_every:
+            wait = asc.retry_every * 2 ** min(failures - 1, 4)
+            near = (
+                int(b.robot) in self._contacts
+                if int(a.robot) == self.robot
+                else bool({int(a.robot), int(b.robot)} & self._contacts)
+            )
+            if not (near and grown >= asc.retry_growth) and self.last_step - entry.step < wait:
                 return None
         if self.known_association:
             m = match_known(
@@ -123,7 +134,9 @@ class Agent:
             )
         if m is not None and m.inliers < self.params.min_landmarks:
             m = None
-        self._matches[key] = _MatchEntry(versions, sizes, self.last_step, m)
+        self._matches[key] = _MatchEntry(
+            versions, sizes, self.last_step, m, 0 if m is not None else failures + 1
+        )
         return m
 
     def _refresh_neighborhood(self) -> NeighborhoodResult:
@@ -180,6 +193,7 @@ class Agent:
         if si.step <= self.last_step:
             raise ValueError(f"robot {self.robot}: step {si.step} after {self.last_step}")
         self.last_step = si.step
+        self._contacts = {int(c) for c in si.contacts}
         self.cache.receive_all(si.delivered)
         z = si.measurements.numpy("measurements")
 

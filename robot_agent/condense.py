@@ -161,10 +161,14 @@ def to_message(robot: int, version: int, condensed: Condensed, dtype: str = "<f8
 
 
 def from_message(cm: CondensedMap) -> Condensed:
-    """The numpy form of a (validated) CondensedMap: ``ids, lin_point, H, eta``."""
-    ids = cm.landmark_ids.numpy("landmark_ids").astype(np.int64)
+    """The numpy form of a CondensedMap validated by ``decode`` (or made here):
+    ``ids, lin_point, H, eta``. The finiteness scan is not repeated."""
+    ids = cm.landmark_ids.numpy("landmark_ids", check=False).astype(np.int64)
     n = ids.shape[0]
-    lp = cm.lin_point.numpy("lin_point").astype(float).reshape(n, 2)
-    h = unpack_upper(cm.information_upper.numpy("information_upper").astype(float), 2 * n)
-    eta = cm.information_vector.numpy("information_vector").astype(float).reshape(2 * n)
+    lp = cm.lin_point.numpy("lin_point", check=False).astype(float).reshape(n, 2)
+    h = unpack_upper(
+        cm.information_upper.numpy("information_upper", check=False).astype(float), 2 * n
+    )
+    eta = cm.information_vector.numpy("information_vector", check=False).astype(float)
+    eta = eta.reshape(2 * n)
     return Condensed(ids, lp, h, eta, int(cm.robot), int(cm.version))

@@ -119,9 +119,10 @@ class Recorder:
             )
         c_rmse = float("nan")
         last = ws.step == cfg.run.steps - 1
-        # ISAM2 every step (relinearizing as it goes keeps it near the batch optimum).
-        self.central.update()
+        # The reference is only read every centralized_every steps: fold the steps in then,
+        # with two extra relinearizations (per step it cost 0.2 s a step at 50 robots).
         if self.centralized_every and (ws.step % self.centralized_every == 0 or last):
+            self.central.update(extra_iterations=2)
             c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=self._fit)
         scores = {}
         rows = []
