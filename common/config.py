@@ -126,6 +126,12 @@ class AgentConfig:
     new_landmark_gate: float = _k(
         25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
     )
+    republish_shift: float = _k(
+        0.01, "m; a condensed map is a new version once a landmark moved this far ..."
+    )
+    republish_information: float = _k(
+        0.1, "fraction; ... or a landmark's information grew by this much (0 = always)"
+    )
     robust_kernel: float | None = _k(
         None, "whitened units or null; Huber threshold k on bearing-range factors (real data)"
     )
@@ -482,6 +488,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         source,
         "agent.new_landmark_gate",
         "must be >= agent.association_gate",
+    )
+    _check(a.republish_shift >= 0, source, "agent.republish_shift", "must be >= 0 m")
+    _check(
+        a.republish_information >= 0, source, "agent.republish_information", "must be >= 0"
     )
     _check(
         a.robust_kernel is None or a.robust_kernel > 0, source, "agent.robust_kernel",

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 
 import gtsam
+import numpy as np
 
 from common.config import Config
 from common.messages import (
@@ -220,11 +221,13 @@ class Agent:
         condense_time = 0.0
         if si.step % cfg.agent.condense_every == 0 or self.own is None:
             t1 = time.perf_counter()
-            self.own = condense(
+            fresh = condense(
                 sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
                 ids=sam.landmark_ids, robot=self.robot, version=si.step,
             )
-            self.cache.set_own(to_message(self.robot, si.step, self.own))
+            if self.own is None or self._changed(self.own, fresh):
+                self.own = fresh
+                self.cache.set_own(to_message(self.robot, si.step, fresh))
             condense_time = time.perf_counter() - t1
 
         nb_time = 0.0
@@ -277,6 +280,23 @@ class Agent:
             pose=(float(pose.x()), float(pose.y()), float(pose.theta())),
         )
         return out, report
+
+    def _changed(self, old: Condensed, new: Condensed) -> bool:
+        """Whether a fresh condensed map differs enough from the published one to be a new
+        version: other landmarks, a landmark moved by ``agent.republish_shift``, or
+        information grown by ``agent.republish_information`` (relative, on the diagonal).
+        An unchanged map keeps its version, so nobody re-sends, re-decodes or re-matches it.
+        """
+        a = self.cfg.agent
+        if old.size != new.size or not np.array_equal(old.ids, new.ids):
+            return True
+        if new.size == 0:
+            return False
+        if np.max(np.abs(new.mean - old.mean)) > a.republish_shift:
+            return True
+        d_old, d_new = np.diag(old.information), np.diag(new.information)
+        return bool(np.max(np.abs(d_new - d_old) / np.maximum(d_old, 1e-12))
+                    > a.republish_information)
 
     def _own_as_neighborhood(self) -> list[NeighborhoodLandmark]:
         """Before any neighborhood solve: the own condensed map, as the neighborhood."""
