@@ -1,19 +1,39 @@
-"""``ddfsim run [CONFIG] --mode memory --out DIR``: one whole experiment.
+"""``ddfsim run [CONFIG] [--mode pool|processes|memory] [--out DIR]``: one whole experiment.
 
 World, agents, link model, scoring; writes config.yaml, metrics.csv, summary.json,
 final_estimates.json and recording.rrd (Rerun; ``ddfsim view DIR``) to DIR and ends with a
-short summary table.
+short summary table. With no arguments: ``launch_configs/default.yaml`` in pool mode.
+
+Modes (one seed gives the same estimates in all three):
+
+- ``pool`` (default): a router, the world and ``--pools`` agent processes (robots split
+  in contiguous ranges), all local OS processes; every message crosses Zenoh.
+- ``processes``: the same with one agent process per robot.
+- ``memory``: world and every agent in this process over an in-memory bus (the fastest to
+  start; what sweeps use).
+
+In the process modes, ``--detach-robot N`` starts everything but robot N's agent and
+prints the command that runs it (with ``--debug``) in another terminal; see
+:mod:`ddfsim.launcher`. summary.json then also has ``processes``: role, pid and exit code
+of every OS process of the run.
+
+Exit codes: 0 done; 1 a process of the run failed (named on stderr); 2 bad config or
+arguments; 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
+import sys
 from pathlib import Path
 
 from ddfsim.cli import add_world_arguments, load_config
 
-MODES = ("memory",)
+MODES = ("pool", "processes", "memory")
+DEFAULT_MODE = "pool"
+DEFAULT_POOLS = 2
 
 
 def default_out(args: argparse.Namespace, cfg) -> Path:
@@ -23,11 +43,22 @@ def default_out(args: argparse.Namespace, cfg) -> Path:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_world_arguments(p, config_optional=True)
-    p.add_argument("--mode", choices=MODES, default="memory",
-                   help="memory: world and all agents in this process over an in-memory bus")
+    p.add_argument("--mode", choices=MODES, default=DEFAULT_MODE,
+                   help="pool (default): router, world and --pools agent processes over "
+                   "Zenoh; processes: one agent process per robot; memory: everything in "
+                   "this process over an in-memory bus")
+    p.add_argument("--pools", type=int, default=DEFAULT_POOLS, metavar="P",
+                   help=f"pool mode: agent processes, robots split in contiguous ranges "
+                   f"(default {DEFAULT_POOLS})")
+    p.add_argument("--detach-robot", type=int, default=None, metavar="ID",
+                   help="pool / processes: do not start robot ID's agent; print the command "
+                   "to run it yourself (e.g. under a debugger) in another terminal")
+    p.add_argument("--report-timeout", type=float, default=None, metavar="S",
+                   help="pool / processes: the world marks an agent silent for S seconds "
+                   "dead (default 30; 600 with --detach-robot)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/<config>_s<seed>)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
                    help="the Rerun recording is always written to DIR/recording.rrd; also "
                    "stream it to a viewer: spawn one, or connect to --rerun-url")
@@ -36,19 +67,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from ddfsim.runner import run_memory
-    from world_server.server import summary_table
-
     cfg = load_config(args)
     out = args.out or default_out(args, cfg)
-    bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
+    if args.mode == "memory":
+        if args.detach_robot is not None:
+            print("ddfsim run: --detach-robot needs --mode pool or processes", file=sys.stderr)
+            return 2
+        summary = _run_memory(args, cfg, out)
+    else:
+        summary = _run_processes(args, cfg, out)
+        if summary is None:
+            return 1
+    from world_server.server import summary_table
+
+    print(f"ddfsim run: {out}")
+    print(summary_table(summary))
+    if args.mode == "memory":
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+def _run_memory(args: argparse.Namespace, cfg, out: Path) -> dict:
+    from tqdm import tqdm
+
     from common.viz import RerunSink
-    from ddfsim.runner import new_run_id
+    from ddfsim.runner import new_run_id, run_memory
     from world_server.recorder import METRIC_COLUMNS
     from world_server.world import World
 
+    bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
     world = World(cfg, source=args.config)
     run_id = new_run_id()
     sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
@@ -59,7 +106,33 @@ def run(args: argparse.Namespace) -> int:
     finally:
         sink.close()
     bar.close()
-    print(f"ddfsim run: {out}")
-    print(summary_table(summary))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return 0
+    return summary
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    # Same path as Ctrl-C: the launcher stops every child before exiting.
+    raise KeyboardInterrupt
+
+
+def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
+    from ddfsim.launcher import Launcher, LaunchError
+    from ddfsim.runner import new_run_id
+
+    try:
+        launcher = Launcher(
+            cfg=cfg, mode=args.mode, out=out, run_id=new_run_id(), config=args.config,
+            overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
+            detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
+            rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet,
+        )
+    except ValueError as exc:
+        print(f"ddfsim run: {exc}", file=sys.stderr)
+        sys.exit(2)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return launcher.run()
+    except LaunchError as exc:
+        print(f"ddfsim run: {exc}; the run is stopped", file=sys.stderr)
+        return None
+    finally:
+        signal.signal(signal.SIGTERM, previous)

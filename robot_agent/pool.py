@@ -3,7 +3,12 @@
 The paper ran 50 robots by stepping every mapper in series in one process; a pool does the
 same, over the same protocol as one agent per process. Inputs are drained at step
 boundaries and handled in (step, robot) order, never on a transport callback thread.
-A message that fails decoding is dropped, logged and counted; the pool goes on.
+A message that fails decoding is dropped, logged and counted; the pool goes on. The count
+travels to the world in each robot's ``StepReport.metrics.rejected`` (cumulative), so the
+run's summary shows agent-side rejections too.
+
+Handshake (the order matters over Zenoh): every subscription is declared before the
+liveliness tokens, so once the world sees a robot's token its input key is routable.
 """
 
 from __future__ import annotations
@@ -11,6 +16,10 @@ from __future__ import annotations
 import logging
 import time
 
+import msgspec
+import yaml
+
+from common import config as cfgmod
 from common import keys
 from common.config import Config
 from common.messages import (
@@ -24,11 +33,21 @@ from robot_agent.agent import Agent
 
 log = logging.getLogger("ddfsim.agent")
 
+# Control commands an agent understands; anything else on the control key is rejected.
+CONTROL_COMMANDS = ("start", "stop")
+# Config keys an agent's estimates do not depend on (the world alone decides when the run
+# ends), so an agent started without the world's --steps still runs.
+CONFIG_KEYS_NOT_CHECKED = frozenset({("run", "steps")})
+
 
 class AgentPool:
     """Agents for ``robot_ids`` of run ``run_id`` on ``bus``.
 
-    ``debug``: log every input, output and timing of each agent at INFO.
+    ``declare_tokens``: hold one liveliness token per robot (process modes; memory mode
+    has no liveliness). ``debug``: log every input, output and timing of each agent at
+    INFO. ``rejected`` is the total of dropped messages, ``rejected_by_robot`` the same per
+    robot (a rejected control message is charged to the pool's lowest robot id, so the
+    per-robot counts still add up to the total).
     """
 
     def __init__(
@@ -40,6 +59,8 @@ class AgentPool:
         declare_tokens: bool = True,
         debug: bool = False,
     ) -> None:
+        if not robot_ids:
+            raise ValueError("robot_ids: an agent pool needs at least one robot")
         self.cfg = cfg
         self.bus = bus
         self.run_id = run_id
@@ -47,68 +68,159 @@ class AgentPool:
         self.agents = {rid: Agent(rid, cfg) for rid in sorted(robot_ids)}
         self._subs = {rid: bus.subscribe(keys.in_key(run_id, rid)) for rid in self.agents}
         self._control = bus.subscribe(keys.control_key(run_id))
+        # Tokens last: see the module docstring.
         self._tokens = (
             [bus.declare_token(keys.alive_key(run_id, rid)) for rid in self.agents]
             if declare_tokens
             else []
         )
         self.rejected = 0
+        self.rejected_by_robot = {rid: 0 for rid in self.agents}
         self.stopped = False
+        # Set when the world's start Control carries another config than ours: the pool
+        # stops without stepping further (its estimates would not be the run's).
+        self.refused: str | None = None
+        self.steps_run = 0
         self.last_step = {rid: -1 for rid in self.agents}
+        self._last_done = time.perf_counter()
+
+    def _reject(self, rid: int, why: str) -> None:
+        self.rejected += 1
+        self.rejected_by_robot[rid] += 1
+        log.warning("robot %d: rejected %s", rid, why)
 
     def poll(self) -> int:
-        """Handle every input received so far; returns how many steps were run."""
+        """Handle every input received so far; returns how many steps were run.
+
+        Control first: the world's start (and its config) precedes its first input.
+        """
         inputs: list[StepInput] = []
+        batch: set[tuple[int, int]] = set()
         cap = self.cfg.comms.max_message_bytes
+        self._poll_control(cap)
+        if self.refused is not None:
+            return 0
         for rid, sub in self._subs.items():
             for key, payload in sub.drain():
                 try:
                     si = decode(payload, StepInput, robot=rid, max_bytes=cap)
                 except MessageError as exc:
-                    self.rejected += 1
-                    log.warning("robot %d: rejected input on %s: %s", rid, key, exc)
+                    self._reject(rid, f"input on {key}: {exc}")
                     continue
-                if si.step <= self.last_step[rid]:
-                    self.rejected += 1
-                    log.warning("robot %d: stale input for step %d", rid, si.step)
+                # Lockstep: the world sends a live robot every step in order, the next only
+                # after this one's report, so anything but the next step (a replay, a
+                # second copy in this batch, a skip) is not the world's and is dropped.
+                # So is a step that contradicts itself (odometry exactly after step 0),
+                # which the agent would otherwise fail on.
+                expected = self.last_step[rid] + 1
+                if si.step != expected or (rid, si.step) in batch:
+                    self._reject(rid, f"input for step {si.step} on {key}, expected step "
+                                 f"{expected} once")
                     continue
+                if (si.odometry is None) != (si.step == 0):
+                    self._reject(rid, f"input for step {si.step} on {key}: odometry "
+                                 f"{'missing' if si.odometry is None else 'at step 0'}")
+                    continue
+                batch.add((rid, si.step))
                 inputs.append(si)
         inputs.sort(key=lambda s: (s.step, s.robot))
         for si in inputs:
             self._step(si)
-        for _key, payload in self._control.drain():
-            try:
-                ctl = decode(payload, Control)
-            except MessageError as exc:
-                self.rejected += 1
-                log.warning("rejected control message: %s", exc)
-                continue
-            if ctl.command == "stop" and ctl.run == self.run_id:
-                self.stopped = True
         return len(inputs)
+
+    def _poll_control(self, cap: int) -> None:
+        first = next(iter(self.agents))
+        for key, payload in self._control.drain():
+            try:
+                ctl = decode(payload, Control, max_bytes=cap)
+            except MessageError as exc:
+                self._reject(first, f"control message on {key}: {exc}")
+                continue
+            if ctl.run != self.run_id or ctl.command not in CONTROL_COMMANDS:
+                self._reject(first, f"control message on {key}: run {ctl.run!r}, "
+                             f"command {ctl.command!r}")
+                continue
+            if ctl.command == "stop":
+                self.stopped = True
+            elif ctl.command == "start" and ctl.config_yaml:
+                self._check_config(ctl.config_yaml)
+
+    def _check_config(self, config_yaml: str) -> None:
+        """Compare the world's config with ours; on a difference set ``refused``."""
+        try:
+            theirs = yaml.safe_load(config_yaml)
+        except yaml.YAMLError:
+            theirs = None
+        if not isinstance(theirs, dict):
+            self.refused = "the world's start Control carries no readable config"
+        else:
+            # Through YAML both ways, so the two sides compare in the same types.
+            ours = yaml.safe_load(yaml.safe_dump(cfgmod.to_dict(self.cfg), sort_keys=False))
+            diff = sorted(
+                f"{sec}.{key}: world {theirs.get(sec, {}).get(key)!r}, agent {val!r}"
+                for sec, body in ours.items() for key, val in body.items()
+                if (sec, key) not in CONFIG_KEYS_NOT_CHECKED
+                and (not isinstance(theirs.get(sec), dict) or theirs[sec].get(key) != val)
+            )
+            if not diff:
+                return
+            self.refused = "config differs from the world's: " + "; ".join(diff)
+        log.error("robots %s: %s", list(self.agents), self.refused)
+        self.stopped = True
 
     def _step(self, si: StepInput) -> None:
         agent = self.agents[si.robot]
         t0 = time.perf_counter()
+        waited = t0 - self._last_done
         out, report = agent.step(si)
         self.last_step[si.robot] = si.step
+        self.steps_run += 1
+        n_rejected = self.rejected_by_robot[si.robot]
+        if n_rejected:
+            # The agent (a pure module) knows nothing of the transport; the pool, which
+            # does the dropping, fills in the count.
+            report = msgspec.structs.replace(
+                report, metrics=msgspec.structs.replace(report.metrics, rejected=n_rejected)
+            )
         # Outgoing first, then the report the world's barrier waits on.
-        self.bus.publish(keys.out_key(self.run_id, si.robot), encode(out))
-        self.bus.publish(keys.report_key(self.run_id, si.robot), encode(report))
+        out_bytes = encode(out)
+        report_bytes = encode(report)
+        self.bus.publish(keys.out_key(self.run_id, si.robot), out_bytes)
+        self.bus.publish(keys.report_key(self.run_id, si.robot), report_bytes)
+        done = time.perf_counter()
+        self._last_done = done
         if self.debug:
             m = report.metrics
+            odo = si.odometry
             log.info(
-                "robot %d step %d: %d measurements, %d delivered maps, contacts %s -> "
-                "%d messages out; local %d landmarks, neighborhood %d robots / %d landmarks / "
-                "%d correspondences; local %.1f ms, neighborhood %.1f ms, total %.1f ms",
-                si.robot, si.step, si.measurements.shape[0], len(si.delivered), si.contacts,
-                len(out.messages), m.local_landmarks, m.neighborhood_robots,
-                m.neighborhood_landmarks, m.correspondences, 1e3 * m.local_time_s,
-                1e3 * m.neighborhood_time_s, 1e3 * (time.perf_counter() - t0),
+                "robot %d step %d in: odometry %s, %d measurements, %d delivered maps "
+                "from %s (%d B), contacts %s; waited %.1f ms",
+                si.robot, si.step,
+                "none" if odo is None else f"[{odo.dx:.3f} {odo.dy:.3f} {odo.dtheta:.4f}]",
+                si.measurements.shape[0], len(si.delivered),
+                sorted({mm.sender for mm in si.delivered}),
+                sum(len(encode(mm)) for mm in si.delivered), si.contacts,
+                1e3 * waited,
+            )
+            log.info(
+                "robot %d step %d out: %d messages to %s (%d B), report %d B; local %d "
+                "landmarks, neighborhood %d robots / %d landmarks / %d correspondences "
+                "(%d iterations), cache %d maps, %d rejected so far; local %.1f ms, "
+                "condense %.1f ms, neighborhood %.1f ms, step total %.1f ms",
+                si.robot, si.step, len(out.messages), [mm.to for mm in out.messages],
+                len(out_bytes), len(report_bytes), m.local_landmarks, m.neighborhood_robots,
+                m.neighborhood_landmarks, m.correspondences, m.neighborhood_iterations,
+                m.cache_size, n_rejected, 1e3 * m.local_time_s, 1e3 * m.condense_time_s,
+                1e3 * m.neighborhood_time_s, 1e3 * (done - t0),
             )
 
-    def serve(self, idle_timeout_s: float | None = None) -> None:
-        """Step agents as inputs arrive until the world says stop (or an idle timeout)."""
+    def serve(self, idle_timeout_s: float | None = None) -> bool:
+        """Step agents as inputs arrive until the world says stop (or an idle timeout).
+
+        Returns True when stopped by the world's stop Control, False on the idle timeout
+        (no input for ``idle_timeout_s`` seconds; None = wait forever) or when the pool
+        refused the world's config (``refused`` says why).
+        """
         last = time.monotonic()
         subs = list(self._subs.values())
         while not self.stopped:
@@ -117,11 +229,20 @@ class AgentPool:
                 continue
             if idle_timeout_s is not None and time.monotonic() - last > idle_timeout_s:
                 log.warning("no input for %.0f s: stopping", idle_timeout_s)
-                return
-            # Wait on any of our subscriptions; the control key is polled each round.
-            subs[0].wait(0.02) if len(subs) == 1 else time.sleep(0.002)
+                return False
+            if len(subs) == 1:
+                # One robot: block on its input (the control key is polled each round).
+                subs[0].wait(0.02)
+            else:
+                # A Bus waits on one subscription at a time; a short sleep keeps the
+                # latency to a couple of milliseconds per step for any number of robots.
+                time.sleep(0.002)
+        return self.refused is None
 
     def close(self) -> None:
+        """Withdraw the liveliness tokens and close the subscriptions (idempotent)."""
         for tok in self._tokens:
             tok.undeclare()
         self._tokens = []
+        for sub in (*self._subs.values(), self._control):
+            sub.close()

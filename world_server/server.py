@@ -18,10 +18,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import yaml
 
+from common import config as cfgmod
 from common import keys
 from common.config import Config
 from common.messages import (
+    SCHEMA_VERSION,
+    Control,
     MessageError,
     Outgoing,
     StepReport,
@@ -86,6 +90,8 @@ class WorldServer:
         self._alive_ids: set[int] = set()
         self._pending_reports: dict[tuple[int, int], StepReport] = {}
         self._pending_outs: dict[tuple[int, int], Outgoing] = {}
+        # Last cumulative Metrics.rejected of each robot: what its agent process dropped.
+        self.agent_rejected: dict[int, int] = {}
 
     # --- bus plumbing --------------------------------------------------------------
 
@@ -143,19 +149,29 @@ class WorldServer:
             self._alive.wait(0.05)
 
     def _barrier(self, step: int) -> None:
-        """Wait for Outgoing + StepReport of ``step`` from every live robot."""
+        """Wait for Outgoing + StepReport of ``step`` from every live robot.
+
+        A robot still missing one is marked dead from ``step`` on when its liveliness
+        token is gone (process modes) or when ``report_timeout_s`` has passed. Tokens are
+        drained before messages: an agent's last messages reach us before its token's
+        removal does (same router, same link), so a robot that did complete ``step`` just
+        before dying keeps that step and is marked dead from the next one.
+        """
         deadline = time.monotonic() + self.opt.report_timeout_s
         while True:
-            self._drain_agents()
             if self.opt.wait_for_tokens:
                 self._drain_alive()
-                for rid in sorted(self.live - self._alive_ids):
-                    self._mark_dead(rid, step, "liveliness token gone")
+            self._drain_agents()
             waiting = [
                 r
                 for r in sorted(self.live)
                 if (r, step) not in self._pending_reports or (r, step) not in self._pending_outs
             ]
+            if self.opt.wait_for_tokens:
+                for rid in waiting:
+                    if rid not in self._alive_ids:
+                        self._mark_dead(rid, step, "liveliness token gone")
+                waiting = [r for r in waiting if r in self.live]
             if not waiting:
                 return
             if time.monotonic() > deadline:
@@ -172,62 +188,107 @@ class WorldServer:
 
     # --- the tick loop -------------------------------------------------------------
 
-    def run(self) -> dict:
-        """Run every step, write the outputs, return the summary."""
+    def _send_inputs(self, ws) -> dict[int, tuple[int, int]]:
+        """Publish step ``ws.step``'s StepInput to every live robot; returns, per robot,
+        the (bytes, count) of the map messages delivered to it in that input."""
         cfg = self.cfg
-        known_assoc = cfg.association.mode == "known"
+        k = ws.step
+        delivered = self.queue.deliver(k)
+        inbound: dict[int, tuple[int, int]] = {}
+        for rid in sorted(self.live):
+            msgs = delivered.get(rid, [])
+            si = self.world.step_input(
+                ws,
+                rid,
+                [m for m, _ in msgs],
+                known_association=cfg.association.mode == "known",
+                known_start=cfg.agent.known_start,
+            )
+            inbound[rid] = (sum(n for _, n in msgs), len(msgs))
+            self.bus.publish(keys.in_key(self.run_id, rid), encode(si))
+        for rid, msgs in delivered.items():
+            if rid not in self.live:
+                self.counters.messages_dropped += len(msgs)
+        return inbound
+
+    def _gate(self, ws) -> dict[int, StepReport]:
+        """Take step ``ws.step``'s reports and gate its outgoing messages (after the
+        barrier); returns the reports of the robots still live."""
+        k = ws.step
+        links = {(int(a), int(b)) for a, b in ws.links}
+        reports: dict[int, StepReport] = {}
+        for rid in sorted(self.live):
+            reports[rid] = self._pending_reports.pop((rid, k))
+            self.agent_rejected[rid] = reports[rid].metrics.rejected
+            out = self._pending_outs.pop((rid, k))
+            for mm in out.messages:
+                if mm.to not in self.live:
+                    self.counters.messages_no_link += 1
+                    continue
+                # Bytes on the wire: the serialized map message, as a relay would send it.
+                status = self.queue.submit(k, rid, mm.to, mm, len(encode(mm)), links)
+                if status == "dropped":
+                    self.counters.messages_dropped += 1
+                elif status == "no_link":
+                    self.counters.messages_no_link += 1
+        for key in [key for key in self._pending_reports if key[1] <= k]:
+            del self._pending_reports[key]
+        for key in [key for key in self._pending_outs if key[1] <= k]:
+            del self._pending_outs[key]
+        return reports
+
+    def run(self) -> dict:
+        """Run every step, write the outputs, return the summary.
+
+        With agents in other processes (no ``pump``) the loop is pipelined: once step k's
+        barrier and gating are done, step k+1's inputs go out *before* step k is scored
+        and recorded, so the agents compute k+1 while the world records k. Nothing an
+        agent sees changes (the inputs of k+1 depend only on the world, the link queue
+        and the live set, all final at that point), so estimates equal memory mode's,
+        where the in-process agents leave nothing to overlap and the loop is sequential.
+        """
+        cfg = self.cfg
+        steps = cfg.run.steps
+        pipelined = self.opt.pump is None
         t0 = time.perf_counter()
         self.wait_for_agents()
+        if self.opt.wait_for_tokens:
+            # Agents in other processes load their config themselves; they check it against
+            # this one and refuse to run on a mismatch (a forgotten --set, another seed).
+            self.bus.publish(keys.control_key(self.run_id), encode(Control(
+                v=SCHEMA_VERSION, command="start", run=self.run_id,
+                config_yaml=yaml.safe_dump(cfgmod.to_dict(cfg), sort_keys=False))))
         wall_start = time.perf_counter()
-        for _ in range(cfg.run.steps):
-            ws = self.world.step()
+        ws = self.world.step() if steps > 0 else None
+        inbound = self._send_inputs(ws) if ws is not None else {}
+        for i in range(steps):
             k = ws.step
-            delivered = self.queue.deliver(k)
-            inbound: dict[int, tuple[int, int]] = {}
-            for rid in sorted(self.live):
-                msgs = delivered.get(rid, [])
-                si = self.world.step_input(
-                    ws,
-                    rid,
-                    [m for m, _ in msgs],
-                    known_association=known_assoc,
-                    known_start=cfg.agent.known_start,
-                )
-                inbound[rid] = (sum(n for _, n in msgs), len(msgs))
-                self.bus.publish(keys.in_key(self.run_id, rid), encode(si))
-            for rid, msgs in delivered.items():
-                if rid not in self.live:
-                    self.counters.messages_dropped += len(msgs)
             if self.opt.pump is not None:
                 self.opt.pump()
             self._barrier(k)
-            links = {(int(a), int(b)) for a, b in ws.links}
-            reports: dict[int, StepReport] = {}
-            for rid in sorted(self.live):
-                reports[rid] = self._pending_reports.pop((rid, k))
-                out = self._pending_outs.pop((rid, k))
-                for mm in out.messages:
-                    if mm.to not in self.live:
-                        self.counters.messages_no_link += 1
-                        continue
-                    # Bytes on the wire: the serialized map message, as a relay would send it.
-                    status = self.queue.submit(k, rid, mm.to, mm, len(encode(mm)), links)
-                    if status == "dropped":
-                        self.counters.messages_dropped += 1
-                    elif status == "no_link":
-                        self.counters.messages_no_link += 1
-            for key in [key for key in self._pending_reports if key[1] <= k]:
-                del self._pending_reports[key]
-            for key in [key for key in self._pending_outs if key[1] <= k]:
-                del self._pending_outs[key]
+            reports = self._gate(ws)
             for rid, (nbytes, nmsgs) in inbound.items():
                 if rid in reports:
                     self.counters.bytes_delivered += nbytes
                     self.counters.messages_delivered += nmsgs
-            self.recorder.record_step(ws, reports, inbound, self.live)
+                else:
+                    # Sent to a robot that died during the step: never applied.
+                    self.counters.messages_dropped += nmsgs
+            live = set(self.live)
+            nxt = nxt_inbound = None
+            if pipelined and i + 1 < steps:
+                nxt = self.world.step()
+                nxt_inbound = self._send_inputs(nxt)
+            self.recorder.record_step(ws, reports, inbound, live)
             if self.opt.on_step is not None:
                 self.opt.on_step(k)
+            if i + 1 < steps:
+                if nxt is None:
+                    nxt = self.world.step()
+                    nxt_inbound = self._send_inputs(nxt)
+                ws, inbound = nxt, nxt_inbound
         wall = time.perf_counter() - wall_start
+        self.recorder.extra["agent_messages_rejected"] = sum(self.agent_rejected.values())
         return self.recorder.finish(
             counters=self.counters,
             dead_since=self.dead_since,
@@ -235,39 +296,74 @@ class WorldServer:
             setup_s=wall_start - t0,
         )
 
-    def stop_agents(self) -> None:
-        """Tell every agent process the run is over."""
-        from common.messages import SCHEMA_VERSION, Control
+    def stop_agents(self, wait_s: float = 0.0) -> list[int]:
+        """Tell every agent process the run is over; returns the robots still alive.
 
+        ``wait_s`` > 0 (process modes): wait up to that long for every agent's liveliness
+        token to go, i.e. for the agents to have received the stop and left, so closing
+        the world's session right after cannot lose the stop on its way out.
+        """
         self.bus.publish(
             keys.control_key(self.run_id),
             encode(Control(v=SCHEMA_VERSION, command="stop", run=self.run_id)),
         )
+        if wait_s <= 0 or not self.opt.wait_for_tokens:
+            return []
+        deadline = time.monotonic() + wait_s
+        while True:
+            self._drain_alive()
+            alive = sorted(self._alive_ids & set(self.robots))
+            left = deadline - time.monotonic()
+            if not alive or left <= 0:
+                return alive
+            self._alive.wait(min(left, 0.05))
+
+
+def _num(x, fmt: str, unit: str = "") -> str:
+    """``x`` formatted, or ``n/a`` when it is missing (no report was ever scored)."""
+    return "n/a" if x is None else f"{x:{fmt}}{unit}"
 
 
 def summary_table(summary: dict) -> str:
     """A short human-readable table of a run's summary."""
     rm = summary["landmark_rmse_m"]
+    cor = summary["correspondences"]
     rows = [
         ("mode", summary.get("mode", "")),
         ("robots x steps", f"{summary['robots']} x {summary['steps']}"),
         ("wall time", f"{summary['wall_s']:.1f} s"),
-        ("landmark RMSE local", f"{rm['local']:.3f} m"),
-        ("landmark RMSE neighborhood", f"{rm['neighborhood']:.3f} m"),
-        ("landmark RMSE centralized", f"{rm['centralized']:.3f} m"),
-        ("NEES neighborhood", f"{summary['nees_neighborhood']:.2f} (2.0 = consistent)"),
+        ("landmark RMSE local", _num(rm["local"], ".3f", " m")),
+        ("landmark RMSE neighborhood", _num(rm["neighborhood"], ".3f", " m")),
+        ("landmark RMSE centralized", _num(rm["centralized"], ".3f", " m")),
+        ("NEES neighborhood", _num(summary["nees_neighborhood"], ".2f", " (2.0 = consistent)")),
         (
             "correspondences P / R",
-            f"{summary['correspondences']['precision']:.3f} / "
-            f"{summary['correspondences']['recall']:.3f}",
+            f"{_num(cor['precision'], '.3f')} / {_num(cor['recall'], '.3f')}",
         ),
         ("bytes delivered", f"{summary['bytes_delivered']:,}"),
         ("messages dropped / rejected",
          f"{summary['messages_dropped']} / {summary['messages_rejected']}"),
         ("dead robots", ", ".join(map(str, summary["dead_robots"])) or "none"),
     ]
+    # Rows of the process modes only, so memory mode's table reads as before.
+    if summary.get("agent_messages_rejected"):
+        rows.insert(-1, ("rejected by agents", str(summary["agent_messages_rejected"])))
+    if summary.get("processes"):
+        procs = summary["processes"]
+        failed = [p["role"] for p in procs if p.get("exit_code") not in (0, None)]
+        rows.append(("processes", f"{len(procs)} ({', '.join(_roles(procs))})"
+                     + (f"; exited non-zero: {', '.join(failed)}" if failed else "")))
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"  {a.ljust(w)}  {b}" for a, b in rows)
+
+
+def _roles(procs: list[dict]) -> list[str]:
+    """``router, world, 5 agents`` rather than every role."""
+    kinds: dict[str, int] = {}
+    for p in procs:
+        kind = p["role"].split()[0]
+        kinds[kind] = kinds.get(kind, 0) + 1
+    return [k if n == 1 else f"{n} {k}s" for k, n in kinds.items()]
 
 
 def _nan_to_none(x: float) -> float | None:

@@ -1,0 +1,29 @@
+# The ddfsim image: world and agent services of docker-compose.yml (the router service uses
+# the eclipse/zenoh image instead). Build: docker build -t ddfsim:latest .
+FROM python:3.11-slim
+
+# gtsam and shapely ship manylinux wheels; nothing to compile.
+ENV PIP_NO_CACHE_DIR=1 \
+    PYTHONUNBUFFERED=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    OMP_NUM_THREADS=1
+
+WORKDIR /app
+# Dependencies first (pinned in pyproject.toml, eclipse-zenoh among them), so editing the
+# code does not reinstall them.
+COPY pyproject.toml README.md ./
+COPY common/__init__.py common/
+COPY ddfsim/__init__.py ddfsim/
+COPY robot_agent/__init__.py robot_agent/
+COPY world_server/__init__.py world_server/
+RUN pip install -e .
+COPY common common
+COPY ddfsim ddfsim
+COPY robot_agent robot_agent
+COPY world_server world_server
+COPY launch_configs launch_configs
+# Editable install on purpose: the code finds launch_configs/ (configs and the zenoh
+# client config) next to its own source, i.e. in /app, where compose also mounts it.
+RUN pip install --no-deps -e .
+
+CMD ["ddfsim", "--help"]

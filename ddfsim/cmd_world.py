@@ -1,0 +1,146 @@
+"""``ddfsim world CONFIG --connect ENDPOINT --run-id ID --out DIR``: the world server process.
+
+Opens a Zenoh client session on the router at ENDPOINT, waits for every robot's liveliness
+token (``--join-timeout``), runs the tick loop (:class:`world_server.server.WorldServer`),
+writes the run folder (config.yaml, metrics.csv, summary.json, final_estimates.json,
+recording.rrd: the same files as ``ddfsim run --mode memory``), publishes the stop Control
+and waits briefly for the agents to leave, then prints the summary table.
+
+Joins and leaves come from liveliness tokens; the session lease is lowered to 2 s
+(:func:`common.transport.zenoh_client_config`), so a hung agent process is seen gone in
+about 2 s and a killed one at once. An agent that holds its token but stays silent is
+marked dead by ``--report-timeout``. Either way the robot is dead from that step on
+(summary.json ``dead_robots`` / ``dead_since``) and the run goes on without it.
+
+Exit codes: 0 done; 1 cannot connect; 2 bad config; 3 agents did not join in time;
+130 / 143 interrupted (SIGINT / SIGTERM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+from ddfsim.cli import add_world_arguments, load_config
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+EXIT_CONNECT = 1
+EXIT_JOIN = 3
+EXIT_SIGTERM = 143
+MODES = ("processes", "pool")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_world_arguments(p)
+    p.add_argument("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT",
+                   help=f"the router's endpoint (default {DEFAULT_CONNECT})")
+    p.add_argument("--run-id", required=True, metavar="ID",
+                   help="run id (key prefix ddf/ID/...); every agent of the run uses the same")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="run folder (default: runs/<config>_s<seed>)")
+    p.add_argument("--report-timeout", type=float, default=30.0, metavar="S",
+                   help="a live agent that sends no report for S seconds is marked dead from "
+                   "that step on; the run goes on (default 30)")
+    p.add_argument("--join-timeout", type=float, default=60.0, metavar="S",
+                   help="how long to wait for every robot's liveliness token before step 0 "
+                   "(default 60)")
+    p.add_argument("--mode", choices=MODES, default="processes",
+                   help="the layout recorded as summary.json 'mode' (the launcher sets it)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--no-table", action="store_true",
+                   help="do not print the summary table (the launcher prints its own)")
+    p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
+                   help="the Rerun recording is always written to DIR/recording.rrd; also "
+                   "stream it to a viewer: spawn one, or connect to --rerun-url")
+    p.add_argument("--rerun-url", default=None, metavar="URL",
+                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    # Unwind like Ctrl-C does, so the finally blocks publish stop and close the session.
+    raise SystemExit(EXIT_SIGTERM)
+
+
+def _progress(total: int, quiet: bool):
+    """A step callback printing a line every tenth of the run (plain lines: the launcher
+    prefixes them, and a carriage-return progress bar would garble that)."""
+    every = max(1, total // 10)
+    t0 = time.perf_counter()
+
+    def on_step(k: int) -> None:
+        if not quiet and ((k + 1) % every == 0 or k + 1 == total):
+            print(f"step {k + 1}/{total} ({time.perf_counter() - t0:.1f} s since start)",
+                  flush=True)
+
+    return on_step
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from common import keys
+    from common.transport import ZenohBus
+    from common.viz import RerunSink
+    from ddfsim.cmd_run import default_out
+    from world_server.recorder import METRIC_COLUMNS, Recorder
+    from world_server.server import ServerOptions, WorldServer, summary_table
+    from world_server.world import World
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("ddfsim").setLevel(logging.INFO)
+    cfg = load_config(args)
+    keys.check_run(args.run_id)
+    out = args.out or default_out(args, cfg)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    world = World(cfg, source=args.config)
+    try:
+        bus = ZenohBus.connect(args.connect)
+    except (zenoh.ZError, ValueError) as exc:
+        print(f"ddfsim world: cannot connect to {args.connect}: {exc}", file=sys.stderr)
+        return EXIT_CONNECT
+    server = None
+    sink = None
+    completed = False
+    try:
+        sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
+                         viewer=args.rerun, url=args.rerun_url, recording_id=args.run_id)
+        recorder = Recorder(cfg, out, world, mode=args.mode, sinks=[sink])
+        recorder.extra["run_id"] = args.run_id
+        server = WorldServer(
+            cfg, bus, args.run_id, world, recorder,
+            ServerOptions(
+                report_timeout_s=args.report_timeout,
+                join_timeout_s=args.join_timeout,
+                wait_for_tokens=True,
+                on_step=_progress(cfg.run.steps, args.quiet),
+            ),
+        )
+        print(f"world: run {args.run_id}, {cfg.robots.count} robots x {cfg.run.steps} steps, "
+              f"waiting for the agents on {args.connect}", flush=True)
+        try:
+            summary = server.run()
+            completed = True
+        except TimeoutError as exc:
+            print(f"ddfsim world: {exc}", file=sys.stderr)
+            return EXIT_JOIN
+    finally:
+        if sink is not None:
+            sink.close()
+        if server is not None:
+            # Always tell the agents, also after a failure: they exit instead of idling.
+            # Waiting for them to leave only after a full run; an interrupt should be quick.
+            try:
+                left = server.stop_agents(wait_s=5.0 if completed else 0.0)
+                if left:
+                    print(f"world: agents {left} still up 5 s after stop", flush=True)
+            except Exception as exc:  # the stop is best effort; the outcome is decided
+                print(f"world: could not publish stop: {exc}", file=sys.stderr)
+        bus.close()
+    print(f"ddfsim world: {out}", flush=True)
+    if not args.no_table:
+        print(summary_table(summary), flush=True)
+    return 0
