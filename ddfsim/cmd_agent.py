@@ -79,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run id the world was started with (key prefix ddf/ID/...)")
     p.add_argument("--debug", action="store_true",
                    help="log every step's inputs, outputs and timings (timestamped)")
+    p.add_argument("--rerun", choices=("none", "connect"), default="none",
+                   help="with --debug: stream the agent's internals (own frame, neighborhood "
+                   "graph, correspondences, cache versions) to a Rerun viewer")
+    p.add_argument("--rerun-url", default=None, metavar="URL",
+                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+    p.add_argument("--rerun-save", default=None, metavar="FILE",
+                   help="also write the debug stream to this .rrd file")
     p.add_argument("--idle-timeout", type=float, default=600.0, metavar="S",
                    help="exit (code 1) when no input came for S seconds; 0 = wait forever "
                    "(default 600)")
@@ -119,8 +126,25 @@ def run(args: argparse.Namespace) -> int:
         print(f"ddfsim agent: cannot connect to {args.connect}: {exc}", file=sys.stderr)
         return 1
     pool = None
+    streams = {}
+    on_step = None
+    if args.debug and (args.rerun == "connect" or args.rerun_save):
+        from common.viz import DEFAULT_URL, AgentDebugStream
+
+        url = (args.rerun_url or DEFAULT_URL) if args.rerun == "connect" else None
+        for r in robots:
+            save = args.rerun_save
+            if save and len(robots) > 1:
+                save = str(save).replace(".rrd", f"_{r}.rrd")
+            streams[r] = AgentDebugStream(url, r, save=save)
+
+        def on_step(agent, si, report):
+            streams[agent.robot].log_agent(
+                si.step, report, {r: agent.cache.get(r) for r in agent.cache.robots()}
+            )
     try:
-        pool = AgentPool(cfg, robots, bus, args.run_id, declare_tokens=True, debug=args.debug)
+        pool = AgentPool(cfg, robots, bus, args.run_id, declare_tokens=True, debug=args.debug,
+                         on_step=on_step)
         print(f"{name}: ready on run {args.run_id} via {args.connect}", flush=True)
         stopped = pool.serve(idle_timeout_s=args.idle_timeout or None)
         if pool.refused is not None:
@@ -132,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
               f"{steps} steps; {pool.rejected} messages rejected", flush=True)
         return 0 if stopped else EXIT_IDLE
     finally:
+        for stream in streams.values():
+            stream.close()
         if pool is not None:
             pool.close()
         bus.close()

@@ -58,10 +58,14 @@ class AgentPool:
         run_id: str,
         declare_tokens: bool = True,
         debug: bool = False,
+        on_step=None,
     ) -> None:
+        """``on_step(agent, step_input, report)``: called after each agent step (the debug
+        viewer stream hooks in here; the pool stays free of viewer code)."""
         if not robot_ids:
             raise ValueError("robot_ids: an agent pool needs at least one robot")
         self.cfg = cfg
+        self.on_step = on_step
         self.bus = bus
         self.run_id = run_id
         self.debug = debug
@@ -189,6 +193,8 @@ class AgentPool:
         self.bus.publish(keys.report_key(self.run_id, si.robot), report_bytes)
         done = time.perf_counter()
         self._last_done = done
+        if self.on_step is not None:
+            self.on_step(agent, si, report)
         if self.debug:
             m = report.metrics
             odo = si.odometry
