@@ -1,0 +1,98 @@
+"""Scaling: robot-steps per second as the team grows at the density of paper_50.
+
+    python bench/bench_scaling.py [--robots 25 50 100 200] [--steps 200] [--mode pool]
+                                  [--pools 2] [--config launch_configs/paper_50.yaml]
+
+For each team size N the area side is scaled by sqrt(N / 50) and the obstacle and landmark
+counts by N / 50, so robots, landmarks and obstacles keep the density of paper_50.yaml.
+Each size runs ``--steps`` steps (pool mode by default: every message over Zenoh) and
+prints wall time, robot-steps per second, the per-robot-step cost relative to the smallest
+team, and the peak resident memory of the whole process tree (psutil, sampled).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.config import load  # noqa: E402
+
+
+def scaled(config: str, n: int) -> list[str]:
+    base = load(config)
+    f = n / base.robots.count
+    return [
+        f"robots.count={n}",
+        f"world.size={base.world.size * math.sqrt(f):.3f}",
+        f"world.obstacles={round(base.world.obstacles * f)}",
+        f"world.landmarks={round(base.world.landmarks * f)}",
+        f"robots.start_distance_max={base.robots.start_distance_max * math.sqrt(f):.3f}",
+    ]
+
+
+def peak_rss(proc: psutil.Process, stop: threading.Event, out: list[int]) -> None:
+    peak = 0
+    while not stop.is_set():
+        try:
+            procs = [proc] + proc.children(recursive=True)
+            peak = max(peak, sum(p.memory_info().rss for p in procs if p.is_running()))
+        except psutil.Error:
+            pass
+        stop.wait(0.5)
+    out.append(peak)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", type=int, nargs="+", default=[25, 50, 100, 200])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--mode", default="pool", choices=("pool", "memory", "processes"))
+    ap.add_argument("--pools", type=int, default=2)
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
+    args = ap.parse_args()
+    rows = []
+    for n in args.robots:
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [sys.executable, "-m", "ddfsim", "run", args.config, "--mode", args.mode,
+                   "--steps", str(args.steps), "--out", tmp, "--quiet"]
+            if args.mode == "pool":
+                cmd += ["--pools", str(args.pools)]
+            for s in scaled(args.config, n):
+                cmd += ["--set", s]
+            t0 = time.perf_counter()
+            proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+            stop, peak = threading.Event(), []
+            th = threading.Thread(target=peak_rss, args=(proc, stop, peak))
+            th.start()
+            rc = proc.wait()
+            stop.set()
+            th.join()
+            wall = time.perf_counter() - t0
+            if rc != 0:
+                print(f"{n} robots: run failed with exit code {rc}")
+                continue
+            s = json.loads((Path(tmp) / "summary.json").read_text())
+        cost = s["wall_s"] / (n * args.steps)
+        rows.append((n, wall, s["wall_s"], n * args.steps / s["wall_s"], cost, peak[0]))
+        base = rows[0][4]
+        print(f"{n:5d} robots: wall {wall:7.1f} s (loop {s['wall_s']:7.1f} s), "
+              f"{n * args.steps / s['wall_s']:7.1f} robot-steps/s, per robot-step "
+              f"{1e3 * cost:6.1f} ms = {cost / base:4.2f} x the {rows[0][0]}-robot cost, "
+              f"peak memory {peak[0] / 2**30:5.2f} GB", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
