@@ -53,14 +53,17 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         """
         if self.dtype not in _DTYPES:
             raise MessageError(f"{field}: unsupported dtype {self.dtype!r}")
-        if any(s < 0 for s in self.shape):
-            raise MessageError(f"{field}: negative shape {self.shape}")
+        if len(self.shape) > 4 or any(not 0 <= s < 2**31 for s in self.shape):
+            raise MessageError(f"{field}: bad shape {self.shape}")
         itemsize = np.dtype(self.dtype).itemsize
         if math.prod(self.shape) * itemsize != len(self.data):
             raise MessageError(
                 f"{field}: shape {self.shape} x {itemsize} B != {len(self.data)} B of data"
             )
-        arr = np.frombuffer(self.data, dtype=np.dtype(self.dtype)).reshape(self.shape)
+        try:
+            arr = np.frombuffer(self.data, dtype=np.dtype(self.dtype)).reshape(self.shape)
+        except (ValueError, OverflowError) as exc:  # e.g. a zero dimension beside a huge one
+            raise MessageError(f"{field}: shape {self.shape}: {exc}") from None
         if check and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             raise MessageError(f"{field}: non-finite values")
         return arr

@@ -29,18 +29,21 @@ import time
 from dataclasses import dataclass
 
 import gtsam
+import msgspec
 import numpy as np
 
 from common.config import Config
 from common.messages import (
     SCHEMA_VERSION,
     Array,
+    CondensedMap,
     MapMessage,
     Metrics,
     NeighborhoodLandmark,
     Outgoing,
     StepInput,
     StepReport,
+    unpack_upper,
 )
 from common.rng import generator
 from robot_agent.association import (
@@ -56,6 +59,25 @@ from robot_agent.cache import MapCache
 from robot_agent.condense import Condensed, condense, to_message
 from robot_agent.local_sam import LocalSAM
 from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve_neighborhood
+
+
+def _implausible(cm: CondensedMap, step: int, robots: int) -> str | None:
+    """Why ``cm`` cannot be a robot's condensed map at ``step``, or None."""
+    if not 0 <= cm.robot < robots:
+        return f"origin robot {cm.robot} not in the team"
+    if cm.version > step:
+        return f"version {cm.version} is after step {step}"
+    ids = cm.landmark_ids.numpy(check=False)
+    if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= 2**32):
+        return "landmark id out of range"
+    n = 2 * ids.shape[0]
+    if n:
+        h = unpack_upper(cm.information_upper.numpy(check=False).astype(float), n)
+        try:
+            np.linalg.cholesky(h)
+        except np.linalg.LinAlgError:
+            return "information matrix not positive definite"
+    return None
 
 
 @dataclass
@@ -86,6 +108,8 @@ class Agent:
         self.neighborhood: NeighborhoodResult | None = None
         self._matches: dict[tuple[int, int], _MatchEntry] = {}
         self._contacts: set[int] = set()  # robots linked to us this step
+        self.rejected = 0  # delivered maps dropped as implausible (see _screen)
+        self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
 
     # --- map matching --------------------------------------------------------------
@@ -195,7 +219,7 @@ class Agent:
             raise ValueError(f"robot {self.robot}: step {si.step} after {self.last_step}")
         self.last_step = si.step
         self._contacts = {int(c) for c in si.contacts}
-        self.cache.receive_all(si.delivered)
+        self.cache.receive_all(self._screen(si.delivered, si.step))
         z = si.measurements.numpy("measurements")
 
         t0 = time.perf_counter()
@@ -208,7 +232,8 @@ class Agent:
             )
         sam = self.sam
         if self.known is not None:
-            assert si.landmark_ids is not None, "known association needs landmark ids"
+            if si.landmark_ids is None:
+                raise ValueError("association.mode known: the input carries no landmark ids")
             ids = self.known(si.landmark_ids.numpy("landmark_ids")).ids
         else:
             ids = associate_local(
@@ -234,9 +259,14 @@ class Agent:
         iterations = 0
         if si.step % cfg.neighborhood.refresh_every == 0 and self.own.size > 0:
             t2 = time.perf_counter()
-            self.neighborhood = self._refresh_neighborhood()
+            try:
+                self.neighborhood = self._refresh_neighborhood()
+                iterations = self.neighborhood.iterations
+            except (np.linalg.LinAlgError, RuntimeError, ValueError):
+                # An ill-posed neighborhood (gtsam's IndeterminateSystem is a RuntimeError)
+                # keeps the previous solution; the robot goes on mapping.
+                self.neighborhood_failures += 1
             nb_time = time.perf_counter() - t2
-            iterations = self.neighborhood.iterations
 
         messages = []
         for contact in si.contacts:
@@ -266,6 +296,7 @@ class Agent:
             bytes_in=0,  # bytes are counted by the world, which sees the wire
             messages_in=len(si.delivered),
             cache_size=len(self.cache),
+            rejected=self.rejected,
         )
         report = StepReport(
             v=SCHEMA_VERSION,
@@ -280,6 +311,29 @@ class Agent:
             pose=(float(pose.x()), float(pose.y()), float(pose.theta())),
         )
         return out, report
+
+    def _screen(self, delivered: list[MapMessage], step: int) -> list[MapMessage]:
+        """Drop (and count in ``rejected``) delivered maps the cache would take but that
+        cannot be a real robot's condensed map: an unknown origin, a version from the
+        future (it would shadow that robot's real maps forever), landmark ids outside the
+        key range, or an information matrix that is not positive definite (it would break
+        every neighborhood it enters). Decode has already checked types and shapes."""
+        out = []
+        for mm in delivered:
+            keep = []
+            for cm in mm.maps:
+                cached = self.cache.version(cm.robot)
+                if cached is not None and cm.version <= cached:
+                    keep.append(cm)  # the cache ignores it anyway
+                    continue
+                why = _implausible(cm, step, self.cfg.robots.count)
+                if why is None:
+                    keep.append(cm)
+                else:
+                    self.rejected += 1
+            out.append(mm if len(keep) == len(mm.maps) else msgspec.structs.replace(
+                mm, maps=keep))
+        return out
 
     def _changed(self, old: Condensed, new: Condensed) -> bool:
         """Whether a fresh condensed map differs enough from the published one to be a new

@@ -155,6 +155,8 @@ class AgentPool:
             theirs = yaml.safe_load(config_yaml)
         except yaml.YAMLError:
             theirs = None
+        if isinstance(theirs, dict) and not all(isinstance(v, dict) for v in theirs.values()):
+            theirs = None  # e.g. "agent: 5": not a config, refuse rather than crash
         if not isinstance(theirs, dict):
             self.refused = "the world's start Control carries no readable config"
         else:
@@ -176,15 +178,25 @@ class AgentPool:
         agent = self.agents[si.robot]
         t0 = time.perf_counter()
         waited = t0 - self._last_done
-        out, report = agent.step(si)
+        try:
+            out, report = agent.step(si)
+        except Exception as exc:  # noqa: BLE001 - one robot's failure must not end the pool
+            # The input is dropped and counted; this robot sends no report, so the world
+            # marks it dead (report timeout) while the pool's other robots go on.
+            self._reject(si.robot, f"step {si.step} failed: {type(exc).__name__}: {exc}")
+            self.last_step[si.robot] = si.step
+            return
         self.last_step[si.robot] = si.step
         self.steps_run += 1
         n_rejected = self.rejected_by_robot[si.robot]
         if n_rejected:
-            # The agent (a pure module) knows nothing of the transport; the pool, which
-            # does the dropping, fills in the count.
+            # The agent counts the maps it screened out; the pool, which drops malformed
+            # transport messages, adds its own count.
             report = msgspec.structs.replace(
-                report, metrics=msgspec.structs.replace(report.metrics, rejected=n_rejected)
+                report,
+                metrics=msgspec.structs.replace(
+                    report.metrics, rejected=report.metrics.rejected + n_rejected
+                ),
             )
         # Outgoing first, then the report the world's barrier waits on.
         out_bytes = encode(out)

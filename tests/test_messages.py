@@ -164,3 +164,9 @@ def test_non_finite_neighborhood_landmark_rejected():
     with pytest.raises(MessageError, match="non-finite"):
         decode(encode(msgspec.structs.replace(rep, neighborhood=good + [bad])),
                StepReport, robot=0)
+
+
+def test_degenerate_shapes_rejected_not_crashing():
+    for shape in [(0, 2**63), (0, 2**40), (1, 1, 1, 1, 1), (-1,)]:
+        with pytest.raises(MessageError):
+            Array(dtype="<f8", shape=shape, data=b"").numpy()

@@ -171,8 +171,11 @@ class Scorer:
             # Error in the robot's frame, where the covariance is expressed.
             err_r = err_w @ rot
             cov = np.asarray(n_cov).reshape(-1, 2, 2)
-            sol = np.linalg.solve(cov, err_r[:, :, None])[:, :, 0]
-            out.nees_neighborhood = float(np.mean(np.sum(err_r * sol, axis=1)))
+            # Only positive-definite covariances have a NEES (a report may carry others).
+            pd = (cov[:, 0, 0] > 0) & (np.linalg.det(cov) > 0)
+            if pd.any():
+                sol = np.linalg.solve(cov[pd], err_r[pd][:, :, None])[:, :, 0]
+                out.nees_neighborhood = float(np.mean(np.sum(err_r[pd] * sol, axis=1)))
         self.last[robot] = out
         self.last_corr[robot] = self.correspondence_counts(report)
         return out

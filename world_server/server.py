@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 import yaml
 
@@ -111,7 +112,9 @@ class WorldServer:
             else:
                 self._alive_ids.discard(rid)
 
-    def _drain_agents(self) -> None:
+    def _drain_agents(self, step: int | None = None) -> None:
+        """Decode what the agents sent; with ``step``, only messages of that step are kept
+        (an early or late one is rejected and counted, never stored)."""
         cap = self.cfg.comms.max_message_bytes
         for sub, kind, store in (
             (self._outs, Outgoing, self._pending_outs),
@@ -126,6 +129,9 @@ class WorldServer:
                     msg = decode(payload, kind, robot=rid, max_bytes=cap)
                 except MessageError as exc:
                     self._reject(key, str(exc))
+                    continue
+                if step is not None and msg.step != step:
+                    self._reject(key, f"{kind.__name__} for step {msg.step} while at {step}")
                     continue
                 if (rid, msg.step) in store:
                     self._reject(key, f"duplicate {kind.__name__} for step {msg.step}")
@@ -161,7 +167,7 @@ class WorldServer:
         while True:
             if self.opt.wait_for_tokens:
                 self._drain_alive()
-            self._drain_agents()
+            self._drain_agents(step)
             waiting = [
                 r
                 for r in sorted(self.live)
@@ -204,6 +210,11 @@ class WorldServer:
                 known_association=cfg.association.mode == "known",
                 known_start=cfg.agent.known_start,
             )
+            if any(c not in self.live for c in si.contacts):
+                # A dead robot's body is no contact: nobody should send to it.
+                si = msgspec.structs.replace(
+                    si, contacts=[c for c in si.contacts if c in self.live]
+                )
             inbound[rid] = (sum(n for _, n in msgs), len(msgs))
             self.bus.publish(keys.in_key(self.run_id, rid), encode(si))
         for rid, msgs in delivered.items():
@@ -218,10 +229,22 @@ class WorldServer:
         links = {(int(a), int(b)) for a, b in ws.links}
         reports: dict[int, StepReport] = {}
         for rid in sorted(self.live):
-            reports[rid] = self._pending_reports.pop((rid, k))
-            self.agent_rejected[rid] = reports[rid].metrics.rejected
+            rep = self._pending_reports.pop((rid, k))
             out = self._pending_outs.pop((rid, k))
-            for mm in out.messages:
+            n_meas = len(ws.truth_ids[rid])
+            if rep.associations.shape != (n_meas,) or rep.local_xy.shape != (
+                rep.local_ids.shape[0], 2,
+            ):
+                # Well formed but not about this step's measurements: unusable for
+                # scoring; the robot is broken, so it is dead from here on.
+                self._reject(keys.report_key(self.run_id, rid),
+                             f"{rep.associations.shape[0]} associations for {n_meas} "
+                             "measurements (or local map shapes disagree)")
+                self._mark_dead(rid, k, "inconsistent report")
+                continue
+            reports[rid] = rep
+            self.agent_rejected[rid] = rep.metrics.rejected
+            for mm in out.messages if rid in reports else []:
                 if mm.to not in self.live:
                     self.counters.messages_no_link += 1
                     continue
