@@ -38,20 +38,23 @@ def command(data: Path, mode: str, out: Path, args: argparse.Namespace) -> list[
 
 def row(mode: str, s: dict) -> str:
     rm = s["landmark_rmse_m"]
-    t = s.get("trajectory_rmse_m")
     return (
         f"| {mode} | {rm['local']:.3f} | {rm['neighborhood']:.3f} | {rm['centralized']:.3f} "
-        f"| {'n/a' if t is None else f'{t:.3f}'} "
+        f"| {_f(s.get('trajectory_rmse_m'))} / {_f(s.get('trajectory_rmse_fit_m'))} "
         f"| {s['local_association']['precision']:.3f} / {s['local_association']['recall']:.3f} "
         f"| {s['correspondences']['precision']:.3f} / {s['correspondences']['recall']:.3f} "
         f"| {s['bytes_delivered'] / 1e6:.1f} | {s['wall_s']:.0f} | {s.get('cpu_s', 0):.0f} |"
     )
 
 
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
 HEADER = (
     "| association | landmark RMSE local (m) | neighborhood (m) | centralized (m) "
-    "| trajectory RMSE vs Vicon (m) | local assoc. P / R | correspondences P / R "
-    "| MB delivered | wall (s) | CPU (s) |\n"
+    "| trajectory RMSE vs Vicon, scoring frame / own fit (m) | local assoc. P / R "
+    "| correspondences P / R | MB delivered | wall (s) | CPU (s) |\n"
     "|---|---|---|---|---|---|---|---|---|---|"
 )
 

@@ -23,8 +23,9 @@ summary.json also has, beyond ``ddfsim run``'s keys:
 - ``trajectory_rmse_m``: the mean over robots of the absolute trajectory error of each
   robot's online pose estimates (the ``pose`` of every StepReport) against the dataset's
   truth (Vicon), after mapping them to the world through the robot's scoring transform
-  (``frame_to_world`` in final_estimates.json); ``trajectory_rmse_m_per_robot``. See
-  :mod:`world_server.trajectory`.
+  (``frame_to_world`` in final_estimates.json); ``trajectory_rmse_m_per_robot``;
+  ``trajectory_rmse_fit_m``, the same after fitting each trajectory itself (the shape
+  error alone). See :mod:`world_server.trajectory`.
 - ``dataset``: kind, folder, replay step and span, the Vicon coordinates of the world
   origin, and how many detections the replay dropped and why.
 - ``cpu_s``: CPU seconds of this process for the run (wall time depends on the machine's
@@ -231,9 +232,11 @@ def replay_world(
 def summary_rows(summary: dict) -> str:
     """The replay's rows beyond ``ddfsim run``'s summary table (same layout)."""
     t = summary.get("trajectory_rmse_m")
+    tf = summary.get("trajectory_rmse_fit_m")
     d = summary.get("dataset", {})
     rows = [
         ("trajectory RMSE (online)", "n/a" if t is None else f"{t:.3f} m"),
+        ("  own rigid fit", "n/a" if tf is None else f"{tf:.3f} m"),
         ("CPU time", f"{summary.get('cpu_s', float('nan')):.1f} s"),
         ("dataset", f"{d.get('kind', '')} {d.get('path', '')}"),
         ("replay", f"{d.get('steps_available', 0)} steps of {d.get('dt_s', 0)} s available"),

@@ -1,42 +1,81 @@
 # Replay of the UTIAS MRCLAM dataset, run 6 (5 robots, 15 landmarks, Vicon truth):
-# world_server/replay.py, ReplayWorld(cfg, dataset_dir). The world section is not used by
-# the replay (the scenario comes from the dataset). Every key: common/config.py.
+# `ddfsim replay mrclam DATASET_DIR` (world_server/replay.py, ReplayWorld(cfg, dataset_dir)).
+# The world section is not used by the replay (the scenario comes from the dataset). Every
+# key: common/config.py.
+#
+# Step and schedules, chosen for run time at unchanged accuracy (full replay of run 6 with
+# known association, `ddfsim replay mrclam DIR --set association.mode=known`, measured here
+# with each run on one core of this 2-core machine; Rerun drawing every 5th step unless
+# said otherwise):
+#   replay.dt 0.2 s, condense / refresh every 10 steps (2 s): CPU 395 s (drawing every 10th
+#     step; 485 s drawing every step), neighborhood RMSE 0.031 m, centralized 0.037 m;
+#   replay.dt 0.2 s, condense / refresh every 25 steps (5 s): CPU 313 s, the same RMSEs,
+#     online trajectory error 0.300 m;
+#   replay.dt 0.4 s, condense / refresh every 10 steps (4 s):  CPU 144 s (160 s drawing every
+#     2nd step, the command's default), neighborhood RMSE 0.033 m, centralized 0.037 m,
+#     online trajectory error 0.304 m;
+#   replay.dt 0.5 s, condense / refresh every 2 steps (1 s), drawing every step: CPU 254 s,
+#     neighborhood RMSE 0.037 m, centralized 0.040 m.
+# The run's cost grows with the square of the pose count (every local update, condense and
+# the centralized reference touch every pose so far), so the step is the strong lever; 0.4 s
+# keeps the centralized optimum (bench/mrclam_centralized.py: 0.0376 m at 0.2 s, 0.0400 m
+# at 0.4 s, 0.0416 m at 0.5 s, from dead reckoning) and the agents' accuracy within 6 %.
 base: default.yaml
 robots:
   count: 5                    # the run's 5 robots
 motion:
-  dt: 0.2                     # s; = replay.dt
+  dt: 0.4                     # s; = replay.dt
   # Odometry (integrated commanded velocities, replay.odometry_lag applied) against the
-  # Vicon motion between the same step times, bench/measure_mrclam_noise.py: per 0.2 s step
-  # the forward error std is 0.0028 m (lateral 0.0007 m; one sigma per axis, so the larger)
-  # and the heading error std 0.0111 rad. The errors are correlated in time (over 5 s
-  # windows the per-step equivalent is 0.006 m / 0.0125 rad), but these per-step values
-  # gave the better centralized solve (bench/mrclam_centralized.py, prior at robot 1's
-  # start: landmark RMSE 0.039 m against 0.055 m with the 5 s values; 0.038 m now).
-  odometry_sigma_xy: 0.0028   # m per step, per axis
-  odometry_sigma_theta: 0.0111  # rad per step
+  # Vicon motion between the same step times, bench/measure_mrclam_noise.py --dt 0.4
+  # --lag 0.17: per 0.4 s step the forward error std is 0.0049 m (lateral 0.0011 m; one
+  # sigma per axis, so the larger) and the heading error std 0.0171 rad. (At --dt 0.2:
+  # 0.0028 m / 0.0111 rad per 0.2 s step, the same per second.) The errors are correlated
+  # in time (over 2 s windows the per-step equivalent is 0.0078 m / 0.0166 rad), but the
+  # per-step values gave the better centralized solve (bench/mrclam_centralized.py, prior
+  # at robot 1's start: landmark RMSE 0.039 m against 0.055 m with the 5 s values, at
+  # 0.2 s steps).
+  odometry_sigma_xy: 0.0049   # m per step, per axis
+  odometry_sigma_theta: 0.0171  # rad per step
 sensing:
   # Detections as delivered at their step (replay.compensate on, through the lagged
   # odometry) against truth from the Vicon pose at the step and the surveyed landmark,
-  # bench/measure_mrclam_noise.py: bearing std 0.0127 rad (0.0144 uncompensated) and range
-  # std 0.178 m once the 0.1 % gross outliers (bearing off by ~3 rad or range by ~3 m) are
-  # left out; robust (1.4826 MAD) 0.0087 rad and 0.126 m. Range noise grows with range
-  # (robust 0.05 m under 2 m, 0.2 m at 4-8 m). The outliers need a robust kernel.
+  # bench/measure_mrclam_noise.py --dt 0.4: bearing std 0.0136 rad (0.0183 uncompensated;
+  # 0.0127 at 0.2 s steps) and range std 0.178 m once the 0.1 % gross outliers (bearing off
+  # by ~3 rad or range by ~3 m) are left out; robust (1.4826 MAD) 0.0091 rad and 0.127 m.
+  # Range noise grows with range (robust 0.05 m under 2 m, 0.2 m at 4-8 m; ranges are
+  # quantized, in steps of about 0.18 m at 7 m). The outliers need a robust kernel
+  # (agent.robust_kernel).
   sigma_range: 0.178          # m
-  sigma_bearing: 0.0127       # rad
+  sigma_bearing: 0.0136       # rad
   range: 10.0                 # m; the longest detection of run 6 is 8.6 m: none dropped
   fov: null                   # not applied by the replay (the camera had its own)
   line_of_sight: false        # not applied by the replay: no obstacles are known
 comms:
   range: 10.0                 # m; the room is about 11 m across: nearly always linked
   line_of_sight: false
+agent:
+  # Huber threshold (in sigmas) on the bearing-range factors: the usual 95 %-efficiency
+  # value; it bounds the pull of the gross outliers above. The centralized reference uses
+  # the same kernel (world_server/scoring.py), so the comparison stays fair.
+  robust_kernel: 1.345
+  # Condense every 10 steps (4 s of data): each condense linearizes the whole local graph,
+  # so its cost grows with the run; the maps change little in 4 s (the robots drive at
+  # about 0.1-0.2 m/s) and the last condense is at most 9 steps before the end.
+  condense_every: 10
+neighborhood:
+  k: 5                        # the whole team: 5 robots
+  # Re-solve with the condense schedule: a refresh between two condenses would only see
+  # the same maps again (or another robot's newer one, arriving at most 10 steps later).
+  refresh_every: 10
 replay:
-  dt: 0.2                     # s
+  dt: 0.4                     # s; see the top of this file
   robots_as: drop             # detections of other robots are dropped (counted)
   compensate: true
-  # Fitted against Vicon (bench/measure_mrclam_noise.py): the heading error std per step is
-  # smallest at 0.17 s (0.011 rad, against 0.0205 rad without the lag).
+  # Fitted against Vicon (bench/measure_mrclam_noise.py): the heading error std per 0.2 s
+  # step is smallest at 0.17 s (0.011 rad, against 0.0205 rad without the lag); the fit at
+  # 0.4 s steps gives 0.20 s with almost the same std (0.0165 against 0.0171 rad), so the
+  # finer fit is kept.
   odometry_lag: 0.17          # s
   until: truth                # end where robot 1's Vicon truth ends (756 s)
 run:
-  steps: 3780                 # every step of replay.until: truth at 0.2 s
+  steps: 1890                 # every step of replay.until: truth at 0.4 s

@@ -45,7 +45,9 @@ def run():
 
 
 def _cfg(**over):
-    base = {"sensing.range": 10.0, "run.steps": 0}
+    # These tests were written for (and their numbers measured at) 0.2 s steps, the
+    # dataset's native rhythm; mrclam.yaml replays at 0.4 s for run time (see its header).
+    base = {"sensing.range": 10.0, "run.steps": 0, "replay.dt": 0.2, "motion.dt": 0.2}
     base.update(over)
     return cfgmod.load("mrclam.yaml", base)
 
@@ -379,6 +381,8 @@ def test_until_odometry_holds_robot_1(run):
 
 def test_mrclam_launch_config_loads():
     cfg = cfgmod.load("mrclam.yaml")
-    assert cfg.replay.dt == cfg.motion.dt == 0.2
-    assert cfg.robots.count == 5 and cfg.run.steps == 3780
+    assert cfg.replay.dt == cfg.motion.dt == 0.4
+    # Every step of replay.until: truth (755.9 s) at 0.4 s.
+    assert cfg.robots.count == 5 and cfg.run.steps == 1890
+    assert cfg.agent.robust_kernel is not None
     assert not cfg.sensing.line_of_sight and not cfg.comms.line_of_sight

@@ -13,6 +13,9 @@ steps, and scores them once the run is over:
   comparable between simulated and replayed runs.
 - *Trajectory RMSE* (the absolute trajectory error, ATE): root mean square of the aligned
   position errors over every step the robot reported. Headings are not part of it.
+- *Trajectory RMSE after its own fit* (``trajectory_rmse_fit_m``, evo's ``ape --align``):
+  the same after the least-squares rigid 2D fit of the trajectory itself onto the truth;
+  the shape error alone, without the error of the frame the map was fitted in.
 
 Works for any world (simulated or a dataset replay): only ``WorldStep.poses`` (the true
 poses, world frame) and the reports are used. :class:`TrajectoryLog` has the recorder
@@ -31,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from common.messages import StepReport
+from world_server.scoring import rigid_fit
 
 
 def se2_apply(transform: tuple[float, float, float], xy: np.ndarray) -> np.ndarray:
@@ -54,6 +58,19 @@ def trajectory_rmse(
     if not ok.any():
         return float("nan")
     err = se2_apply(frame_to_world, est[ok]) - tru[ok]
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def trajectory_rmse_fit(estimates: np.ndarray, truth: np.ndarray) -> float:
+    """ATE after the least-squares rigid 2D fit of ``estimates`` onto ``truth`` (as
+    :func:`trajectory_rmse`, NaN rows skipped); NaN with fewer than 3 rows."""
+    est = np.asarray(estimates, float).reshape(len(estimates), -1)[:, :2]
+    tru = np.asarray(truth, float).reshape(len(truth), -1)[:, :2]
+    ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(tru), axis=1)
+    if ok.sum() < 3:
+        return float("nan")
+    rot, trans = rigid_fit(est[ok], tru[ok])
+    err = est[ok] @ rot.T + trans - tru[ok]
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
@@ -118,15 +135,17 @@ class TrajectoryLog:
     def summary(
         self, transforms: Mapping[int, tuple[float, float, float]] | None = None
     ) -> dict[str, Any]:
-        """``trajectory_rmse_m`` (mean over robots with an aligned frame, or None) and
-        ``trajectory_rmse_m_per_robot`` (robot id as a string -> m or None)."""
+        """``trajectory_rmse_m`` (mean over robots with an aligned frame, or None),
+        ``trajectory_rmse_m_per_robot`` (robot id as a string -> m or None) and
+        ``trajectory_rmse_fit_m`` (mean over robots, each trajectory fitted itself)."""
         per = self.rmse(transforms)
-        ok = [v for v in per.values() if math.isfinite(v)]
+        fit = [trajectory_rmse_fit(*self.arrays(r)[1:]) for r in sorted(self._rows)]
         return {
-            "trajectory_rmse_m": float(np.mean(ok)) if ok else None,
+            "trajectory_rmse_m": _mean(per.values()),
             "trajectory_rmse_m_per_robot": {
                 str(r): (v if math.isfinite(v) else None) for r, v in per.items()
             },
+            "trajectory_rmse_fit_m": _mean(fit),
         }
 
     def finish(self, summary: dict) -> None:
@@ -134,3 +153,8 @@ class TrajectoryLog:
         already put a ``trajectory_rmse_m`` there (then its numbers are kept)."""
         if "trajectory_rmse_m" not in summary:
             summary.update(self.summary())
+
+
+def _mean(values) -> float | None:
+    ok = [float(v) for v in values if math.isfinite(v)]
+    return float(np.mean(ok)) if ok else None

@@ -1,0 +1,304 @@
+"""``ddfsim replay``: UTIAS MRCLAM run 6 through the same agents, end to end.
+
+The dataset is not committed: the tests that need it look for it at
+``../shared/data/mrclam6`` relative to the repository and skip, saying where they looked,
+when it is absent. Each association mode is replayed once, in full (every step of
+``launch_configs/mrclam.yaml``: 1890 steps of 0.4 s x 5 robots, about 2.5 min each here),
+by a module-scoped fixture that the tests of that mode share; those runs are what makes
+these tests slow.
+
+What is held (DESIGN.md "Real data"; the frames are the robots' own, so every map is
+scored after the scorer's rigid 2D fit onto the surveyed landmarks):
+
+- known association (barcodes as truth ids): the centralized reference within 0.08 m and
+  the mean neighborhood RMSE within 1.3 x the centralized one;
+- unlabeled association (the barcodes hidden): within 2 x the centralized one;
+- maps travel: a robot holds, in its neighborhood map, landmarks it has never measured
+  (checked at checkpoints during the run: by the end of run 6 every robot has measured
+  every landmark itself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import config as cfgmod
+from common.messages import Odometry
+from ddfsim import cli
+from ddfsim.cmd_replay import EveryNth, build_world, replay_world
+from world_server.trajectory import TrajectoryLog, se2_apply, trajectory_rmse
+
+DATA = Path(__file__).resolve().parents[2] / "shared/data/mrclam6"
+HAVE_DATA = (DATA / "Barcodes.dat").is_file()
+needs_data = pytest.mark.skipif(
+    not HAVE_DATA,
+    reason=f"MRCLAM run 6 not found at {DATA} (the dataset is not committed; put the run "
+    f"folder there to run these tests)",
+)
+
+CHECK_EVERY = 100  # steps between the map-travel checkpoints
+NEAR_M = 0.3  # m; a neighborhood landmark this close to a true one "is" that landmark
+TRAVEL_STEPS = 100  # steps another robot must have held a landmark before we expect it
+
+
+class TravelProbe:
+    """A recorder sink: at every ``CHECK_EVERY``-th step, which landmarks each robot's
+    neighborhood holds (nearest true landmark within ``NEAR_M`` after the robot's scoring
+    transform) that the robot itself has never measured.
+
+    ``cases``: list of ``(step, robot, truth id, held)`` for every landmark the robot has
+    never measured and some other robot had measured at least ``TRAVEL_STEPS`` earlier.
+    """
+
+    def __init__(self, landmarks: np.ndarray, robots: int) -> None:
+        self.landmarks = np.asarray(landmarks, float)
+        self.first_seen = np.full((robots, len(self.landmarks)), -1, dtype=np.int64)
+        self.cases: list[tuple[int, int, int, bool]] = []
+
+    def record_step(self, ws, reports, scores, rows) -> None:
+        k = int(ws.step)
+        for r, ids in enumerate(ws.truth_ids):
+            for t in np.unique(np.asarray(ids, dtype=np.int64)).tolist():
+                if self.first_seen[r, t] < 0:
+                    self.first_seen[r, t] = k
+        if k % CHECK_EVERY or k == 0:
+            return
+        for r, rep in sorted(reports.items()):
+            sc = scores.get(r)
+            if sc is None or sc.alignment == "none" or not rep.neighborhood:
+                continue
+            xy = se2_apply(sc.transform, np.array([nl.xy for nl in rep.neighborhood]))
+            d = np.linalg.norm(xy[:, None, :] - self.landmarks[None], axis=-1)
+            nearest = d.argmin(axis=1)
+            held = {int(t) for t, dm in zip(nearest, d.min(axis=1), strict=True) if dm <= NEAR_M}
+            others = np.delete(self.first_seen, r, axis=0)
+            for t in range(len(self.landmarks)):
+                if self.first_seen[r, t] >= 0:
+                    continue
+                seen = others[:, t][others[:, t] >= 0]
+                if seen.size and k - seen.min() >= TRAVEL_STEPS:
+                    self.cases.append((k, r, t, t in held))
+
+    def finish(self, summary) -> None:
+        pass
+
+
+def _replay(mode: str, tmp_path_factory):
+    if not HAVE_DATA:
+        pytest.skip(f"MRCLAM run 6 not found at {DATA}")
+    cfg = cfgmod.load("mrclam.yaml", {"association.mode": mode})
+    out = tmp_path_factory.mktemp(f"replay_{mode}")
+    cfg, world = build_world("mrclam", cfg, DATA)
+    probe = TravelProbe(world.scenario.landmarks, cfg.robots.count)
+    # The recording is written but drawn every 25th step: drawing costs ~5 ms per robot
+    # and step, 20 s of each run at the command's default (every 2nd step).
+    summary = replay_world("mrclam", DATA, cfg, world, out, sinks=[probe], rerun_every=25)
+    return summary, out, probe
+
+
+@pytest.fixture(scope="module")
+def known(tmp_path_factory):
+    """The full replay with known association (the barcodes given to the agents)."""
+    return _replay("known", tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def unlabeled(tmp_path_factory):
+    """The full replay with unlabeled association (the barcodes hidden)."""
+    return _replay("unlabeled", tmp_path_factory)
+
+
+# --- the full replays (slow) ---------------------------------------------------------------
+
+
+@needs_data
+@pytest.mark.slow
+def test_replay_completes_with_every_output(known):
+    summary, out, _ = known
+    for name in ("config.yaml", "summary.json", "metrics.csv", "final_estimates.json",
+                 "recording.rrd"):
+        assert (out / name).is_file(), name
+    on_disk = json.loads((out / "summary.json").read_text())
+    steps = cfgmod.load("mrclam.yaml").run.steps  # every step of run 6 at replay.dt
+    assert on_disk["steps"] == on_disk["dataset"]["steps_available"] == steps
+    assert on_disk["robots"] == 5
+    assert on_disk["mode"] == "memory" and on_disk["dead_robots"] == []
+    # Frames are the robots' own: every map is scored after a rigid fit.
+    assert on_disk["alignment"] == "rigid_fit"
+    assert on_disk["dataset"]["kind"] == "mrclam"
+    assert on_disk["dataset"]["kept_detections"] > 10_000
+    assert math.isfinite(on_disk["trajectory_rmse_m"])
+    assert set(on_disk["trajectory_rmse_m_per_robot"]) == {str(r) for r in range(5)}
+    assert (out / "metrics.csv").read_text().count("\n") == 1 + steps * 5
+    final = json.loads((out / "final_estimates.json").read_text())
+    assert all(r["alignment"] == "rigid_fit" for r in final["robots"].values())
+
+
+@needs_data
+@pytest.mark.slow
+def test_known_association_accuracy(known):
+    summary, _, _ = known
+    rm = summary["landmark_rmse_m"]
+    assert rm["centralized"] <= 0.08, rm
+    assert rm["neighborhood"] <= 1.3 * rm["centralized"], rm
+    assert summary["correspondences"]["precision"] == 1.0
+
+
+# Measured with the agents of this writing: neighborhood 1.04 m against a centralized
+# 0.037 m. Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart, and the
+# agents' greedy nearest-neighbour local association splits and merges them (each robot
+# ends with 15-39 local landmarks for 15, local maps off by 0.7-1.7 m, where the same
+# local SAM with the barcodes is within 0.04-0.12 m). The target stands; strict, so the
+# marker must go once the agents reach it.
+UNLABELED_XFAIL = pytest.mark.xfail(
+    strict=True,
+    reason="unlabeled local association fails on run 6's landmark clusters (robot_agent/"
+    "association.py); see the report of the replay issue",
+)
+
+
+@needs_data
+@pytest.mark.slow
+@UNLABELED_XFAIL
+def test_unlabeled_association_accuracy(unlabeled):
+    summary, _, _ = unlabeled
+    rm = summary["landmark_rmse_m"]
+    assert rm["centralized"] <= 0.08, rm
+    assert rm["neighborhood"] <= 2.0 * rm["centralized"], rm
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["known", pytest.param("unlabeled", marks=UNLABELED_XFAIL)])
+def test_landmarks_a_robot_never_saw_reach_its_map(mode, request):
+    """Robots 0 and 3 first measure landmarks 0-7 140 to 540 s into the run: before that,
+    the robots that did map them must have put them in their neighborhood maps."""
+    summary, out, probe = request.getfixturevalue(mode)
+    assert probe.cases, "no robot lacked a landmark another robot had mapped"
+    held = [c for c in probe.cases if c[3]]
+    robots = {c[1] for c in held}
+    print(f"{mode}: {len(held)} of {len(probe.cases)} (checkpoint, robot, landmark never "
+          f"measured by it) held within {NEAR_M} m, robots {sorted(robots)}")
+    assert len(robots) >= 2, probe.cases
+    assert len(held) >= 0.5 * len(probe.cases), (len(held), len(probe.cases))
+
+
+# --- fast: the command line and the trajectory error ----------------------------------------
+
+
+def test_trajectory_rmse_aligns_through_the_frame():
+    th = 0.3
+    tf = (2.0, -1.0, th)
+    own = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    world = se2_apply(tf, own)
+    assert trajectory_rmse(own, world, tf) == pytest.approx(0.0, abs=1e-12)
+    assert trajectory_rmse(own, world + [0.3, 0.4], tf) == pytest.approx(0.5)
+    # Steps a robot did not report are skipped.
+    est = np.vstack([own, [np.nan, np.nan]])
+    assert trajectory_rmse(est, np.vstack([world, [0, 0]]), tf) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_trajectory_log_summary():
+    from types import SimpleNamespace as NS
+
+    log = TrajectoryLog()
+    for k in range(3):
+        ws = NS(step=k, poses=np.array([[k, 0.0, 0.0], [0.0, k, 0.0]]))
+        reports = {0: NS(pose=(k + 0.1, 0.0, 0.0)), 1: NS(pose=None)}
+        scores = {0: NS(alignment="rigid_fit", transform=(0.0, 0.0, 0.0)),
+                  1: NS(alignment="none", transform=(0.0, 0.0, 0.0))}
+        log.record_step(ws, reports, scores)
+    s = log.summary()
+    assert s["trajectory_rmse_m"] == pytest.approx(0.1)
+    assert s["trajectory_rmse_m_per_robot"] == {"0": pytest.approx(0.1)}
+    # Fitted itself, the trajectory's constant 0.1 m offset is gone.
+    assert s["trajectory_rmse_fit_m"] == pytest.approx(0.0, abs=1e-9)
+    summary = {"trajectory_rmse_m": 1.0}
+    log.finish(summary)
+    assert summary == {"trajectory_rmse_m": 1.0}  # the recorder's own number wins
+
+
+def test_every_nth_sink_forwards_the_last_step():
+    from types import SimpleNamespace as NS
+
+    seen = []
+    inner = NS(record_step=lambda ws, *a: seen.append(ws.step), finish=lambda s: None)
+    sink = EveryNth(inner, 5, last_step=12)
+    for k in range(13):
+        sink.record_step(NS(step=k), {}, {}, [])
+    assert seen == [0, 5, 10, 12]
+
+
+def _main(argv, capsys):
+    code = cli.main(argv)
+    return code, capsys.readouterr().err
+
+
+def test_missing_dataset_is_exit_2_naming_the_folder(tmp_path, capsys):
+    code, err = _main(["replay", "mrclam", str(tmp_path / "nope"), "--out",
+                       str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert str(tmp_path / "nope") in err and len(err.strip().splitlines()) == 1
+
+
+def test_malformed_dataset_file_is_exit_2_naming_it(tmp_path, capsys):
+    if not HAVE_DATA:
+        pytest.skip(f"MRCLAM run 6 not found at {DATA}")
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(DATA, d, ignore=shutil.ignore_patterns("README*"))
+    (d / "Robot3_Odometry.dat").write_text("# header\n1.0 oops 0.1\n")
+    code, err = _main(["replay", "mrclam", str(d), "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "Robot3_Odometry.dat" in err and len(err.strip().splitlines()) == 1
+
+
+def test_process_modes_are_refused_for_now(tmp_path, capsys):
+    code, err = _main(["replay", "mrclam", str(tmp_path), "--mode", "pool"], capsys)
+    assert code == 2 and "replay supports --mode memory only for now" in err
+
+
+def test_bad_steps_is_exit_2(tmp_path, capsys):
+    code, err = _main(["replay", "mrclam", str(tmp_path), "--steps", "many"], capsys)
+    assert code == 2 and "--steps" in err
+
+
+@needs_data
+def test_short_replay_from_the_command_line(tmp_path, capsys):
+    """A few seconds of run 6 through ``ddfsim replay``: every output, both association
+    modes accepted, the replay's summary entries present."""
+    out = tmp_path / "run"
+    code = cli.main(["replay", "mrclam", str(DATA), "--steps", "60", "--out", str(out),
+                     "--quiet", "--set", "association.mode=known", "--rerun-every", "10"])
+    text = capsys.readouterr().out
+    assert code == 0
+    assert "trajectory RMSE (online)" in text and "landmark RMSE centralized" in text
+    for name in ("config.yaml", "summary.json", "metrics.csv", "final_estimates.json",
+                 "recording.rrd"):
+        assert (out / name).is_file(), name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 60 and s["association"] == "known"
+    assert s["dataset"]["steps_available"] == cfgmod.load("mrclam.yaml").run.steps
+    assert s["trajectory_rmse_m"] is not None and s["cpu_s"] > 0
+    assert cfgmod.load(out / "config.yaml").association.mode == "known"
+
+
+def test_steps_all_resolves_against_the_dataset(monkeypatch):
+    """``--steps all`` sets run.steps to every step the dataset has at replay.dt."""
+    if not HAVE_DATA:
+        pytest.skip(f"MRCLAM run 6 not found at {DATA}")
+    from ddfsim.cmd_replay import load_replay_config
+
+    args = argparse.Namespace(set=["replay.dt=0.2", "motion.dt=0.2"], seed=None,
+                              steps="all", config=None)
+    cfg, world = build_world("mrclam", load_replay_config(args), DATA, all_steps=True)
+    assert cfg.run.steps == world.steps_available == 3780
+    assert isinstance(world.step().odometry[0], type(None))
+    assert isinstance(world.step().odometry[0], Odometry)
