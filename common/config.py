@@ -135,6 +135,11 @@ class AgentConfig:
     robust_kernel: float | None = _k(
         None, "whitened units or null; Huber threshold k on bearing-range factors (real data)"
     )
+    gossip_max_maps: int | None = _k(
+        None,
+        "maps or null; at most this many cached maps per message to a contact and step, own "
+        "first, then the newest (null = every map the contact lacks)",
+    )
 
 
 @dataclass(frozen=True)
@@ -155,6 +160,12 @@ class AssociationConfig:
     retry_growth: int = _k(
         2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
         "this many"
+    )
+    search_budget: int | None = _k(
+        None,
+        "searches or null; at most this many full map-matching searches per refresh, "
+        "contacts first, then the pairs searched longest ago (null = unlimited); bounds the "
+        "work per step whatever the team's size",
     )
     retry_every: int = _k(
         10, "steps; any unmatched pair is searched again after this, doubled per failure "
@@ -185,6 +196,12 @@ class ReplayConfig:
         0.0,
         "s; commanded velocities take effect this long after their time stamp (actuation "
         "lag of the robots; fit against Vicon: bench/measure_mrclam_noise.py)",
+    )
+    repeats: str = _k(
+        "nearest",
+        "nearest | all; a landmark detected more than once in one step's window: keep only "
+        "the detection nearest the step's time (the others dropped and counted as repeats), "
+        "or keep them all",
     )
     until: str = _k(
         "truth",
@@ -491,6 +508,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     )
     _check(a.republish_shift >= 0, source, "agent.republish_shift", "must be >= 0 m")
     _check(
+        a.gossip_max_maps is None or a.gossip_max_maps >= 1,
+        source,
+        "agent.gossip_max_maps",
+        f"must be null or >= 1, got {a.gossip_max_maps}",
+    )
+    _check(
         a.republish_information >= 0, source, "agent.republish_information", "must be >= 0"
     )
     _check(
@@ -511,6 +534,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
     _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
     _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")
+    _check(
+        asc.search_budget is None or asc.search_budget >= 1,
+        source,
+        "association.search_budget",
+        f"must be null or >= 1, got {asc.search_budget}",
+    )
     _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
     _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")
     rp = cfg.replay
@@ -520,6 +549,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         source,
         "replay.robots_as",
         f"must be 'drop' or 'contact', got {rp.robots_as!r}",
+    )
+    _check(
+        rp.repeats in ("nearest", "all"),
+        source,
+        "replay.repeats",
+        f"must be 'nearest' or 'all', got {rp.repeats!r}",
     )
     _check(rp.odometry_lag >= 0, source, "replay.odometry_lag", "must be >= 0 s")
     _check(

@@ -18,6 +18,7 @@ Pure module.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, TypeVar
 
@@ -27,6 +28,7 @@ import numpy as np
 SCHEMA_VERSION = 1
 
 _DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<i4": np.int32}
+_NP_DTYPES = {k: np.dtype(v) for k, v in _DTYPES.items()}
 
 
 class MessageError(ValueError):
@@ -51,20 +53,21 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         ``check=False`` skips the finiteness scan, for arrays :func:`decode` already
         validated (the layout checks always run: they guard ``np.frombuffer``).
         """
-        if self.dtype not in _DTYPES:
+        dt = _NP_DTYPES.get(self.dtype)
+        if dt is None:
             raise MessageError(f"{field}: unsupported dtype {self.dtype!r}")
         if len(self.shape) > 4 or any(not 0 <= s < 2**31 for s in self.shape):
             raise MessageError(f"{field}: bad shape {self.shape}")
-        itemsize = np.dtype(self.dtype).itemsize
+        itemsize = dt.itemsize
         if math.prod(self.shape) * itemsize != len(self.data):
             raise MessageError(
                 f"{field}: shape {self.shape} x {itemsize} B != {len(self.data)} B of data"
             )
         try:
-            arr = np.frombuffer(self.data, dtype=np.dtype(self.dtype)).reshape(self.shape)
+            arr = np.frombuffer(self.data, dtype=dt).reshape(self.shape)
         except (ValueError, OverflowError) as exc:  # e.g. a zero dimension beside a huge one
             raise MessageError(f"{field}: shape {self.shape}: {exc}") from None
-        if check and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        if check and dt.kind == "f" and not np.isfinite(arr).all():
             raise MessageError(f"{field}: non-finite values")
         return arr
 
@@ -316,16 +319,24 @@ def decode(
 # --- condensed-map helpers (pure numpy) ------------------------------------------------
 
 
+@functools.lru_cache(maxsize=256)
+def _triu(m: int) -> tuple[np.ndarray, np.ndarray]:
+    # np.triu_indices builds two m x m masks per call: it was 7 % of a 50-robot run.
+    iu = np.triu_indices(m)
+    for a in iu:
+        a.setflags(write=False)
+    return iu
+
+
 def pack_upper(h: np.ndarray) -> np.ndarray:
     """Upper triangle (row major, diagonal included) of a symmetric matrix."""
-    iu = np.triu_indices(h.shape[0])
-    return h[iu]
+    return h[_triu(h.shape[0])]
 
 
 def unpack_upper(u: np.ndarray, m: int) -> np.ndarray:
     """The symmetric m x m matrix from :func:`pack_upper`'s output."""
     h = np.zeros((m, m))
-    iu = np.triu_indices(m)
+    iu = _triu(m)
     h[iu] = u
     h.T[iu] = u
     return h

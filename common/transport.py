@@ -297,6 +297,10 @@ class _Hub:
         self.subs: list[_MemSubscription] = []
         self.watches: list[_MemWatch] = []
         self.tokens: dict[str, int] = {}
+        # concrete key -> the subscriptions it matches, in subscription order; cleared on
+        # every (un)subscribe. Matching every publication against every subscription was
+        # 5 % of a 50-robot run.
+        self.routes: dict[str, list[_MemSubscription]] = {}
 
 
 class MemoryBus(Bus):
@@ -330,9 +334,11 @@ class MemoryBus(Bus):
         self._check_open()
         hub = self._hub
         with hub.lock:
-            for sub in hub.subs:
-                if _match(sub.chunks, chunks):
-                    sub._push((key, data))
+            route = hub.routes.get(key)
+            if route is None:
+                route = hub.routes[key] = [s for s in hub.subs if _match(s.chunks, chunks)]
+            for sub in route:
+                sub._push((key, data))
 
     def subscribe(self, key_expr: str) -> Subscription:
         chunks = check_key_expr(key_expr)
@@ -343,10 +349,12 @@ class MemoryBus(Bus):
             with self._hub.lock:
                 if sub in self._hub.subs:
                     self._hub.subs.remove(sub)
+                    self._hub.routes.clear()
 
         sub = _MemSubscription(key_expr, chunks, unlink)
         with self._hub.lock:
             self._hub.subs.append(sub)
+            self._hub.routes.clear()
         with self._lock:
             self._queues.append(sub)
         return sub

@@ -21,3 +21,10 @@ neighborhood:
   k: 4
 run:
   steps: 400
+# Work bounds: the agents' work per step must not grow with the team. At 50 robots, 98 %
+# of the full map searches failed (robots in range whose maps do not overlap) and every new
+# version of every map reached every robot; these bound both (measured: README, "Speed").
+agent:
+  gossip_max_maps: 4          # maps per message to a contact and step: own, then newest
+association:
+  search_budget: 2            # full map-matching searches per refresh: contacts first

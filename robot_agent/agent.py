@@ -108,6 +108,9 @@ class Agent:
         self.neighborhood: NeighborhoodResult | None = None
         self._matches: dict[tuple[int, int], _MatchEntry] = {}
         self._contacts: set[int] = set()  # robots linked to us this step
+        self._nb_signature: tuple | None = None  # the maps (versions) of the last solve
+        self._nb_reused = False  # the last refresh kept the previous solution
+        self._searches_left: int | None = None  # full map searches left this refresh
         self.rejected = 0  # delivered maps dropped as implausible (see _screen)
         self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
@@ -126,20 +129,33 @@ class Agent:
         if entry is not None and entry.match is None and prior is None:
             # A full search that failed is only worth repeating when an overlap became
             # likely: the other robot is in contact now (robots in comms range see the
-            # same landmarks) and the maps gained landmarks; otherwise after a wait that
-            # doubles with every failure. At paper scale these searches, mostly between
-            # robots far apart, were most of the agents' time.
+            # same landmarks) and the maps gained landmarks; otherwise after a wait. Both
+            # the growth and the wait double with every failure: at paper scale 98 % of
+            # the full searches failed (pairs in range whose maps do not overlap, re-tried
+            # at every new landmark) and they were most of the agents' time.
             failures = entry.failures
             grown = (sizes[0] - entry.sizes[0]) + (sizes[1] - entry.sizes[1])
             asc = self.cfg.association
-            wait = asc.retry_every * 2 ** min(failures - 1, 4)
+            backoff = 2 ** min(failures - 1, 4)
+            wait = asc.retry_every * backoff
             near = (
                 int(b.robot) in self._contacts
                 if int(a.robot) == self.robot
                 else bool({int(a.robot), int(b.robot)} & self._contacts)
             )
-            if not (near and grown >= asc.retry_growth) and self.last_step - entry.step < wait:
+            if (
+                not (near and grown >= asc.retry_growth * backoff)
+                and self.last_step - entry.step < wait
+            ):
                 return None
+        if prior is None and (entry is None or entry.match is None) and not (
+            self.known_association or self.known_frames
+        ):
+            # A full search: within this step's budget (association.search_budget).
+            if self._searches_left is not None:
+                if self._searches_left <= 0:
+                    return None
+                self._searches_left -= 1
         if self.known_association:
             m = match_known(
                 a.ids, a.mean, a.covariance_blocks, b.ids, b.mean, b.covariance_blocks,
@@ -169,7 +185,16 @@ class Agent:
         assert own is not None
         cache = self.cache
         matches: dict[int, Match] = {}
-        for r in cache.others():
+        budget = self.cfg.association.search_budget
+        self._searches_left = None if budget is None else int(budget)
+
+        def waited(r: int) -> tuple[bool, int, int]:
+            # Contacts first (an overlap is likeliest), then the pairs searched longest ago
+            # (never: first), so a budget reaches every cached map in turn.
+            e = self._matches.get((self.robot, r))
+            return (r not in self._contacts, -1 if e is None else e.step, r)
+
+        for r in sorted(cache.others(), key=waited):
             cm = cache.decoded(r)
             if cm is None or cm.size == 0:
                 continue
@@ -184,6 +209,15 @@ class Agent:
             known_frames=self.known_frames,
         )
         others = [cache.decoded(r) for r in chosen]
+        # The same maps (by version) as the last solve give the same links and the same
+        # optimum: keep that solution instead of re-solving it.
+        signature = (int(own.version), tuple((r, int(cm.version)) for r, cm in zip(
+            chosen, others, strict=True)))
+        if self.neighborhood is not None and signature == self._nb_signature:
+            self._nb_reused = True
+            return self.neighborhood
+        self._nb_signature = signature
+        self._nb_reused = False
         links: list[FrameLink] = [
             matches[r].link(self.robot, own.ids, r, cm.ids)
             for r, cm in zip(chosen, others, strict=True)
@@ -261,16 +295,18 @@ class Agent:
             t2 = time.perf_counter()
             try:
                 self.neighborhood = self._refresh_neighborhood()
-                iterations = self.neighborhood.iterations
+                iterations = 0 if self._nb_reused else self.neighborhood.iterations
             except (np.linalg.LinAlgError, RuntimeError, ValueError):
                 # An ill-posed neighborhood (gtsam's IndeterminateSystem is a RuntimeError)
                 # keeps the previous solution; the robot goes on mapping.
                 self.neighborhood_failures += 1
-            nb_time = time.perf_counter() - t2
+            # A kept solution (nothing changed) reports no solve time, as a step without
+            # refresh: the neighborhood time statistics are of solves.
+            nb_time = 0.0 if self._nb_reused else time.perf_counter() - t2
 
         messages = []
         for contact in si.contacts:
-            maps = self.cache.outgoing_for(contact)
+            maps = self.cache.outgoing_for(contact, limit=cfg.agent.gossip_max_maps)
             if maps:
                 messages.append(
                     MapMessage(sender=self.robot, to=int(contact), step=si.step, maps=maps)

@@ -140,12 +140,18 @@ class MapCache:
         """Entries (own included) newer than what ``contact`` has, by origin; marks them sent.
 
         The contact's own map is never sent back to it. ``limit``: at most this many maps
-        (the rest go on a later call; a byte budget is the caller's business).
+        (``agent.gossip_max_maps``), the owner's first, then the newest versions (ties by
+        origin): the freshest information travels first and the rest on a later call. With
+        a limit the work of receiving is bounded by the number of contacts, not the team
+        (unlimited, every new version of every robot's map reaches every robot).
         """
         c = int(contact)
         known = self._known.setdefault(c, {})
         out: list[CondensedMap] = []
-        for origin in sorted(self._maps):
+        order = sorted(self._maps)
+        if limit is not None:
+            order.sort(key=lambda r: (r != self.owner, -self._maps[r].version, r))
+        for origin in order:
             if origin == c:
                 continue
             cm = self._maps[origin]

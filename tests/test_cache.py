@@ -63,6 +63,24 @@ def test_outgoing_bookkeeping():
     assert [(m.robot, m.version) for m in c.outgoing_for(1)] == [(4, 1)]
 
 
+def test_limited_gossip_sends_own_then_newest_and_everything_eventually():
+    c = MapCache(owner=5)
+    for robot, version in [(1, 7), (2, 9), (3, 2), (4, 9)]:
+        c.offer(_cm(robot, version), from_contact=robot)
+    c.set_own(_cm(5, 1))
+    sent = [[(m.robot, m.version) for m in c.outgoing_for(8, limit=2)] for _ in range(4)]
+    # Own first (even though older), then newest versions, ties by origin.
+    assert sent == [[(5, 1), (2, 9)], [(4, 9), (1, 7)], [(3, 2)], []]
+    # A limit never changes what arrives in the end, only when: same set as unlimited.
+    d = MapCache(owner=5)
+    for robot, version in [(1, 7), (2, 9), (3, 2), (4, 9)]:
+        d.offer(_cm(robot, version), from_contact=robot)
+    d.set_own(_cm(5, 1))
+    assert sorted(x for batch in sent for x in batch) == sorted(
+        (m.robot, m.version) for m in d.outgoing_for(8)
+    )
+
+
 def _gossip_step(caches, links, step):
     """One lockstep round: every robot makes a new own version, sends to its contacts,
     then every robot applies what it received (delivered next step in a real run)."""

@@ -113,6 +113,31 @@ def test_unknown_barcodes_counted(run, world):
     assert kept + sum(world.dropped.values()) == total
 
 
+@needs_data
+def test_repeats_keep_the_detection_nearest_the_step(run, world):
+    """replay.repeats: nearest leaves one detection per (robot, step, landmark), the one
+    nearest the step's time; every other is counted; ``all`` keeps them."""
+    every = ReplayWorld(_cfg(**{"replay.repeats": "all"}), run)
+    assert every.dropped["repeat"] == 0
+    kept = sum(d.step.size for d in world.detections)
+    assert kept + world.dropped["repeat"] == sum(d.step.size for d in every.detections)
+    assert world.dropped["repeat"] > 0
+    for near, full in zip(world.detections, every.detections, strict=True):
+        pairs = np.column_stack([near.step, near.truth])
+        assert np.unique(pairs, axis=0).shape[0] == pairs.shape[0]
+        # Brute force over the full list: the kept time is the nearest of its group.
+        late = np.abs(full.time - every.times[full.step])
+        best: dict[tuple[int, int], float] = {}
+        for k, t, lat in zip(full.step.tolist(), full.truth.tolist(), late.tolist(),
+                             strict=True):
+            best[(k, t)] = min(best.get((k, t), np.inf), lat)
+        got = np.abs(near.time - world.times[near.step])
+        want = np.array([best[(k, t)] for k, t in zip(near.step.tolist(),
+                                                       near.truth.tolist(), strict=True)])
+        np.testing.assert_array_equal(got, want)
+        assert len(best) == near.step.size
+
+
 def _copy_run(tmp_path: Path) -> Path:
     """A tiny valid run folder: the real small files, robots cut to their first rows."""
     out = tmp_path / "run"

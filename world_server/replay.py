@@ -37,7 +37,12 @@ and the unchanged agents run on real data. What it does with the dataset:
   ``Barcodes.dat`` (``unknown_barcode``), detections of robots (``robot``: the agents map
   point landmarks only; with ``replay.robots_as: contact`` such a detection also links the
   two robots for that step), detections farther than ``sensing.range`` (``out_of_range``)
-  and detections outside every step's window (``outside_span``). Each step's detections are
+  detections outside every step's window (``outside_span``) and, with ``replay.repeats:
+  nearest`` (default), every detection of a landmark but the one nearest the step's time
+  when the camera saw it more than once in the window (``repeat``: 22 % of run 6's
+  detections at 0.4 s steps). A simulated step has at most one measurement per landmark and
+  the unlabeled association relies on it (two measurements of one step are two landmarks);
+  ``replay.repeats: all`` keeps them. Each step's detections are
   shuffled with ``rng.generator(seed, "sensing_order", i)`` as the simulated sensor does, so
   the order carries no identity. ``sensing.fov`` and ``sensing.line_of_sight`` are not
   applied: the real camera had its own.
@@ -74,7 +79,7 @@ HOLD_TOLERANCE = (0.05, 0.05)
 """(m, rad); with ``replay.until: odometry`` a robot whose truth ended may move at most this
 much by its own odometry until the replay's end, else its held last pose would be wrong."""
 
-DROP_REASONS = ("unknown_barcode", "robot", "out_of_range", "outside_span")
+DROP_REASONS = ("unknown_barcode", "robot", "out_of_range", "outside_span", "repeat")
 
 
 # --- trajectory math (pure numpy) --------------------------------------------------------
@@ -309,6 +314,11 @@ class ReplayWorld(World):
         self.dropped["out_of_range"] += int((rest & far).sum())
         self.dropped["outside_span"] += int((rest & ~far & ~inside).sum())
         keep = rest & ~far & inside
+        if self.cfg.replay.repeats == "nearest":
+            repeat = keep & ~_nearest_per_step(step, subject, np.abs(t - self.times[
+                np.clip(step, 0, self.steps_available - 1)]), keep)
+            self.dropped["repeat"] += int(repeat.sum())
+            keep &= ~repeat
         seen = inside & ~unknown & is_robot & (subject <= n) & (subject != i + 1)
         robot_seen = np.column_stack([step[seen], subject[seen] - 1]).astype(np.int64)
         bearing = m[keep, 3]
@@ -399,6 +409,25 @@ def _with_sightings(lk: np.ndarray, detections: list[ReplayDetections], k: int) 
         for j in det.robot_seen[det.robot_seen[:, 0] == k, 1].tolist():
             pairs.add((min(i, j), max(i, j)))
     return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+
+
+def _nearest_per_step(
+    step: np.ndarray, subject: np.ndarray, lateness: np.ndarray, keep: np.ndarray
+) -> np.ndarray:
+    """Mask of the detections that are, among the kept ones of the same (step, subject),
+    the one with the smallest ``lateness`` (|t - t_k|; the first of equals). False where
+    ``keep`` is."""
+    idx = np.flatnonzero(keep)
+    out = np.zeros(keep.shape, dtype=bool)
+    if idx.size == 0:
+        return out
+    # Sort by (step, subject, lateness, index): the first of each (step, subject) run wins.
+    order = np.lexsort((idx, lateness[idx], subject[idx], step[idx]))
+    s, b = step[idx][order], subject[idx][order]
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = (s[1:] != s[:-1]) | (b[1:] != b[:-1])
+    out[idx[order[first]]] = True
+    return out
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
