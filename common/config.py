@@ -118,6 +118,11 @@ class AgentConfig:
         False, "bool; prior of the first pose at the true start (all frames = world frame)"
     )
     condense_every: int = _k(1, "steps; rebuild the condensed map every this many steps")
+    condense_lag: int | None = _k(
+        None,
+        "steps or null; relinearize only the last this many poses when condensing, older "
+        "ones folded once into a linear marginal (null = the whole local graph, exact)",
+    )
     prior_sigma_xy: float = _k(1e-3, "m; std of the prior on the first pose")
     prior_sigma_theta: float = _k(1e-3, "rad; std of the prior on the first pose")
     association_gate: float = _k(
@@ -507,6 +512,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         "must be >= agent.association_gate",
     )
     _check(a.republish_shift >= 0, source, "agent.republish_shift", "must be >= 0 m")
+    _check(
+        a.condense_lag is None or a.condense_lag >= 1,
+        source,
+        "agent.condense_lag",
+        f"must be null or >= 1 step, got {a.condense_lag}",
+    )
     _check(
         a.gossip_max_maps is None or a.gossip_max_maps >= 1,
         source,

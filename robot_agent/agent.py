@@ -56,8 +56,8 @@ from robot_agent.association import (
     match_maps,
 )
 from robot_agent.cache import MapCache
-from robot_agent.condense import Condensed, condense, to_message
-from robot_agent.local_sam import LocalSAM
+from robot_agent.condense import Condensed, LaggedCondenser, condense, to_message
+from robot_agent.local_sam import LocalSAM, pose_key
 from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve_neighborhood
 
 
@@ -105,12 +105,15 @@ class Agent:
         self.params = MatchParams.from_config(cfg.association)
         self.rng = generator(cfg.run.seed, "agent_match", self.robot)
         self.own: Condensed | None = None
+        lag = cfg.agent.condense_lag
+        self.condenser = LaggedCondenser(lag) if lag is not None else None
         self.neighborhood: NeighborhoodResult | None = None
         self._matches: dict[tuple[int, int], _MatchEntry] = {}
         self._contacts: set[int] = set()  # robots linked to us this step
         self._nb_signature: tuple | None = None  # the maps (versions) of the last solve
         self._nb_reused = False  # the last refresh kept the previous solution
         self._searches_left: int | None = None  # full map searches left this refresh
+        self._chosen: set[int] = set()  # the robots of the last neighborhood
         self.rejected = 0  # delivered maps dropped as implausible (see _screen)
         self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
@@ -194,20 +197,54 @@ class Agent:
             e = self._matches.get((self.robot, r))
             return (r not in self._contacts, -1 if e is None else e.step, r)
 
+        stale: set[int] = set()
+        every = self.cfg.association.retry_every
         for r in sorted(cache.others(), key=waited):
             cm = cache.decoded(r)
             if cm is None or cm.size == 0:
                 continue
+            e = self._matches.get((self.robot, r))
+            if (
+                e is not None
+                and e.match is not None
+                and e.key != (int(own.version), int(cm.version))
+                and r not in self._chosen
+                and self.last_step - e.step < every
+            ):
+                # A match of older versions, to robots outside the neighborhood: good
+                # enough to rank them (re-tracking every matched robot at every new
+                # version was a third of the matching time); re-tracked once chosen.
+                matches[r] = e.match
+                stale.add(r)
+                continue
             m = self._match(own, cm, None)
             if m is not None:
                 matches[r] = m
+        versions = {r: v for r, v in cache.versions().items() if r != self.robot}
+        inliers = {r: m.inliers for r, m in matches.items()}
         chosen = select_neighbors(
-            self.robot,
-            {r: v for r, v in cache.versions().items() if r != self.robot},
-            {r: m.inliers for r, m in matches.items()},
-            self.cfg.neighborhood.k,
+            self.robot, versions, inliers, self.cfg.neighborhood.k,
             known_frames=self.known_frames,
         )
+        for r in [r for r in chosen if r in stale]:
+            m = self._match(own, cache.decoded(r), None)
+            if m is None:
+                matches.pop(r)
+                inliers.pop(r)
+            else:
+                matches[r] = m
+                inliers[r] = m.inliers
+        if stale & set(chosen):
+            chosen = select_neighbors(
+                self.robot, versions, inliers, self.cfg.neighborhood.k,
+                known_frames=self.known_frames,
+            )
+            # Only robots whose match is of the maps at hand enter (a stale one that the
+            # re-selection brought in waits for the next refresh).
+            now = int(own.version)
+            chosen = [r for r in chosen if r not in stale or (
+                r in matches and self._matches[(self.robot, r)].key == (now, versions[r]))]
+        self._chosen = set(chosen)
         others = [cache.decoded(r) for r in chosen]
         # The same maps (by version) as the last solve give the same links and the same
         # optimum: keep that solution instead of re-solving it.
@@ -275,15 +312,23 @@ class Agent:
                 cfg.agent.association_gate, cfg.agent.new_landmark_gate,
             ).ids
         sam.update(si.step, si.odometry, z, ids, si.sigma_bearing, si.sigma_range)
+        if self.condenser is not None:
+            self.condenser.observe(sam.graph, si.step)
         local_time = time.perf_counter() - t0
 
         condense_time = 0.0
         if si.step % cfg.agent.condense_every == 0 or self.own is None:
             t1 = time.perf_counter()
-            fresh = condense(
-                sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
-                ids=sam.landmark_ids, robot=self.robot, version=si.step,
-            )
+            if self.condenser is not None:
+                fresh = self.condenser.condense(
+                    sam.graph, sam.estimate, sam.landmark_keys, pose_key,
+                    ids=sam.landmark_ids, robot=self.robot, version=si.step,
+                )
+            else:
+                fresh = condense(
+                    sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
+                    ids=sam.landmark_ids, robot=self.robot, version=si.step,
+                )
             if self.own is None or self._changed(self.own, fresh):
                 self.own = fresh
                 self.cache.set_own(to_message(self.robot, si.step, fresh))

@@ -172,3 +172,90 @@ def from_message(cm: CondensedMap) -> Condensed:
     eta = cm.information_vector.numpy("information_vector", check=False).astype(float)
     eta = eta.reshape(2 * n)
     return Condensed(ids, lp, h, eta, int(cm.robot), int(cm.version))
+
+
+class LaggedCondenser:
+    """Condensed maps at a cost that does not grow with the run: poses older than ``lag``
+    steps are folded, once, into a linear marginal factor on (boundary pose, landmarks).
+
+    ``condense`` eliminates every pose like :func:`condense`, but only the last ``lag``
+    steps (and the boundary pose) are relinearized at the current estimate; the older
+    steps keep the linearization they had when they left the window (the fixed-lag
+    smoother's marginalization, here only for the condensed map: the local estimate stays
+    the full ISAM2 smoothing). The landmarks in the marginal are Point2, so moving them
+    later is exact for the linear factor; only the old poses' linearization is frozen.
+    With ``lag`` >= the steps so far it *is* :func:`condense` (the tests hold both equal).
+
+    Feed it the local graph as it grows: ``observe(graph, step)`` after each
+    ``LocalSAM.update`` (the factors appended since the last call belong to ``step``: its
+    odometry factor, measurements and, for the first step, the prior). Pose keys come
+    from ``pose_key``; the caller gives them through ``condense``. Costs: each step that
+    leaves the window eliminates one pose from the dense marginal (O(n^3) in the landmarks
+    n); each condense eliminates ``lag`` poses.
+    """
+
+    def __init__(self, lag: int) -> None:
+        if lag < 1:
+            raise ValueError(f"lag must be >= 1 step, got {lag}")
+        self.lag = int(lag)
+        self._ranges: list[tuple[int, int, int]] = []  # (step, first, end) factor indices
+        self._folded = 0  # steps folded into the marginal (self._ranges[:folded])
+        self._marginal = gtsam.NonlinearFactorGraph()  # LinearContainerFactors
+        self._boundary: int | None = None  # pose key kept by the marginal
+
+    def observe(self, graph: gtsam.NonlinearFactorGraph, step: int) -> None:
+        first = self._ranges[-1][2] if self._ranges else 0
+        self._ranges.append((int(step), first, int(graph.size())))
+
+    def _window(self, graph: gtsam.NonlinearFactorGraph, upto: int | None = None):
+        g = gtsam.NonlinearFactorGraph()
+        g.push_back(self._marginal)
+        for _, a, b in self._ranges[self._folded : upto]:
+            for i in range(a, b):
+                g.add(graph.at(i))
+        return g
+
+    def _fold(self, graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values, pose_key) -> None:
+        """Fold the oldest step of the window into the marginal."""
+        step = self._ranges[self._folded][0]
+        g = self._window(graph, self._folded + 1)
+        lin = g.linearize(estimate)
+        if self._boundary is not None:
+            _, lin = lin.eliminatePartialSequential(gtsam.KeyVector([self._boundary]))
+        marginal = gtsam.NonlinearFactorGraph()
+        for i in range(lin.size()):
+            f = lin.at(i)
+            if f is None:
+                continue
+            point = gtsam.Values()
+            for k in f.keys():
+                point.insert(k, estimate.atPose2(k) if k == pose_key(step) else
+                             estimate.atPoint2(k))
+            marginal.add(gtsam.LinearContainerFactor(f, point))
+        self._marginal = marginal
+        self._boundary = pose_key(step)
+        self._folded += 1
+
+    def condense(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        estimate: gtsam.Values,
+        landmark_keys: Sequence[int],
+        pose_key,
+        *,
+        ids: np.ndarray | Sequence[int] | None = None,
+        robot: int = -1,
+        version: int = -1,
+    ) -> Condensed:
+        """As :func:`condense` of the whole local graph, with the older steps folded.
+
+        ``pose_key``: step -> the pose's key (``local_sam.pose_key``)."""
+        while len(self._ranges) - self._folded > self.lag:
+            self._fold(graph, estimate, pose_key)
+        poses = ([] if self._boundary is None else [self._boundary]) + [
+            pose_key(s) for s, _, _ in self._ranges[self._folded :]
+        ]
+        return condense(
+            self._window(graph), estimate, landmark_keys, poses, ids=ids, robot=robot,
+            version=version,
+        )

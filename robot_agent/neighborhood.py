@@ -224,12 +224,23 @@ def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.Cu
     x0 = cm.lin_point.reshape(-1)
     r3 = r.reshape(2 * n, n, 2)
     lkeys = [int(k) for k in keys]
+    lkeys_arr = np.array(lkeys, dtype=np.uint64)
     tk = int(tkey)
+
+    rows: list[np.ndarray] = []  # where lkeys sit among the Point2 keys of the Values
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
         t = v.atPose2(tk)
         c, s = np.cos(t.theta()), np.sin(t.theta())
-        pts = np.array([v.atPoint2(k) for k in lkeys]).reshape(n, 2)
+        # One C++ call for every point (extractPoint2 walks the Values in key order)
+        # instead of n atPoint2 calls: the key set is the same at every evaluation of one
+        # solve, so the rows are found once.
+        allpts = np.asarray(gtsam.utilities.extractPoint2(v)).reshape(-1, 2)
+        if not rows or rows[1] != allpts.shape[0]:
+            keys = np.array(v.keys(), dtype=np.uint64)
+            pkeys = np.sort(keys[(keys >> np.uint64(56)) == np.uint64(ord("m"))])
+            rows[:] = [np.searchsorted(pkeys, lkeys_arr), allpts.shape[0]]
+        pts = allpts[rows[0]]
         dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
         q = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
         e = r @ (q.reshape(-1) - x0) - b
@@ -283,19 +294,23 @@ def _optimize(
     values: gtsam.Values,
     params: gtsam.LevenbergMarquardtParams | None,
     max_iterations: int,
-) -> tuple[gtsam.Values, int]:
-    """gtsam Levenberg-Marquardt; on an indeterminant system retry with QR (DESIGN.md)."""
+) -> tuple[gtsam.Values, int, float, float]:
+    """gtsam Levenberg-Marquardt; on an indeterminant system retry with QR (DESIGN.md).
+
+    Returns (solution, iterations, initial error, final error)."""
     lm = params if params is not None else gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(max_iterations)
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
-        return opt.optimize(), int(opt.iterations())
+        initial = opt.error()  # the optimizer's own evaluations: none repeated for reports
+        return opt.optimize(), int(opt.iterations()), float(initial), float(opt.error())
     except RuntimeError:
         qr = gtsam.LevenbergMarquardtParams()
         qr.setMaxIterations(max_iterations)
         qr.setLinearSolverType("MULTIFRONTAL_QR")
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, qr)
-        return opt.optimize(), int(opt.iterations())
+        initial = opt.error()
+        return opt.optimize(), int(opt.iterations()), float(initial), float(opt.error())
 
 
 def select_neighbors(
@@ -495,10 +510,10 @@ def solve_neighborhood(
 
     # --- optimize ---------------------------------------------------------------------------
     t_opt = time.perf_counter()
-    init_err = graph.error(values)
-    result, iterations = _optimize(graph, values, params, int(max_iterations))
+    result, iterations, init_err, final_err = _optimize(
+        graph, values, params, int(max_iterations)
+    )
     optimize_time = time.perf_counter() - t_opt
-    final_err = graph.error(result)
 
     xy = np.array(
         [result.atPoint2(nb_landmark_key(*ms[0])) for ms in member_lists], dtype=float

@@ -139,3 +139,99 @@ def test_empty_and_single_pose():
     )
     assert _rel(cm2.information, ref) < 1e-9
     assert pose_key(0) != landmark_key(0)
+
+
+# --- the lagged condenser ------------------------------------------------------------------
+
+
+def _lagged_run(seed: int, lag: int, steps: int = 30, condense_every: int = 1):
+    """Replay _random_local_graph's updates, feeding a LaggedCondenser at every step and
+    condensing every ``condense_every`` steps; returns (sam, last lagged condensed map)."""
+    from robot_agent.condense import LaggedCondenser
+
+    ref = _random_local_graph(seed, steps=steps)
+    # Regrow the same graph step by step, every fold and condense at the final estimate.
+    graph = gtsam.NonlinearFactorGraph()
+    lc = LaggedCondenser(lag)
+    out = None
+    per_step = _factors_per_step(ref)
+    for step, factors in enumerate(per_step):
+        graph.push_back(factors)
+        lc.observe(graph, step)
+        if step % condense_every == 0 or step == len(per_step) - 1:
+            out = lc.condense(graph, ref.estimate, ref.landmark_keys, pose_key)
+    return ref, out
+
+
+def _factors_per_step(sam: LocalSAM) -> list[gtsam.NonlinearFactorGraph]:
+    """The local graph cut into the factors of each step (each ends on that step's pose)."""
+    steps: list[gtsam.NonlinearFactorGraph] = []
+    for i in range(sam.graph.size()):
+        f = sam.graph.at(i)
+        newest = max(gtsam.Symbol(k).index() for k in f.keys()
+                     if gtsam.Symbol(k).chr() == gtsam.Symbol(pose_key(0)).chr())
+        while len(steps) <= newest:
+            steps.append(gtsam.NonlinearFactorGraph())
+        steps[newest].add(f)
+    return steps
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("lag", [1, 3, 10])
+def test_lagged_condense_is_exact_at_one_linearization_point(seed, lag):
+    """Folded and condensed at the same estimate, the lagged map is the exact Schur
+    complement: the joint marginal information of the whole graph (Marginals)."""
+    ref, cm = _lagged_run(seed, lag)
+    want = gtsam.Marginals(ref.graph, ref.estimate).jointMarginalInformation(
+        ref.landmark_keys).fullMatrix()
+    assert _rel(cm.information, np.asarray(want)) < 1e-8
+    np.testing.assert_allclose(cm.lin_point, ref.landmark_xy(), atol=0)
+
+
+def test_lagged_condense_with_lag_beyond_the_run_is_condense():
+    ref, cm = _lagged_run(4, lag=1000)
+    exact = ref.condense()
+    np.testing.assert_array_equal(cm.information, exact.information)
+    np.testing.assert_array_equal(cm.vector, exact.vector)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_lagged_condense_in_a_live_run_stays_close_to_exact(seed):
+    """In an agent's life the old steps were folded at older estimates: the map differs
+    from the exact one only through those frozen linearizations: the means within 1 mm,
+    the marginal standard deviations within 5 %."""
+    from robot_agent.condense import LaggedCondenser
+
+    rng_ref = _random_local_graph(seed, steps=60)
+    per_step = _factors_per_step(rng_ref)
+    # Re-run ISAM2 step by step so each fold sees that step's estimate.
+    isam = gtsam.ISAM2()
+    graph = gtsam.NonlinearFactorGraph()
+    lc = LaggedCondenser(8)
+    rng = np.random.default_rng(seed)
+    pose_chr = gtsam.Symbol(pose_key(0)).chr()
+    for step, factors in enumerate(per_step):
+        new = gtsam.Values()
+        for k in factors.keyVector():
+            if not isam.valueExists(k) and not new.exists(k):
+                # Initialized 5 cm / 0.02 rad off the final estimate: estimates move as
+                # the run goes on, so folds happen at estimates that later change.
+                if gtsam.Symbol(k).chr() == pose_chr:
+                    p = rng_ref.estimate.atPose2(k)
+                    new.insert(k, gtsam.Pose2(p.x() + rng.normal(0, 0.05),
+                                              p.y() + rng.normal(0, 0.05),
+                                              p.theta() + rng.normal(0, 0.02)))
+                else:
+                    new.insert(k, rng_ref.estimate.atPoint2(k) + rng.normal(0, 0.05, 2))
+        isam.update(factors, new)
+        graph.push_back(factors)
+        lc.observe(graph, step)
+        keys = [k for k in rng_ref.landmark_keys if isam.valueExists(k)]
+        lagged = lc.condense(graph, isam.calculateEstimate(), keys, pose_key)
+    est = isam.calculateEstimate()
+    exact = condense(graph, est, rng_ref.landmark_keys, [pose_key(s) for s in
+                     range(len(per_step))])
+    np.testing.assert_allclose(lagged.mean, exact.mean, atol=1e-3)
+    sd_l = np.sqrt(np.diagonal(lagged.covariance))
+    sd_e = np.sqrt(np.diagonal(exact.covariance))
+    assert np.max(np.abs(sd_l / sd_e - 1)) < 0.05
