@@ -162,6 +162,11 @@ class AssociationConfig:
     )
     match_tolerance: float = _k(0.3, "m; side-length tolerance of constellation triangles")
     match_chi2: float = _k(9.21, "chi2 (2 dof); per-landmark gate of a hypothesized transform")
+    match_runner_ratio: float = _k(
+        1.0,
+        "ratio >= 1; a match is accepted only if its quality (inliers - conflicts) is at "
+        "least this many times the best different hypothesis' (1 = the margin alone)",
+    )
     retry_growth: int = _k(
         2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
         "this many"
@@ -543,6 +548,9 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_min_landmarks >= 3, source, "association.match_min_landmarks", "must be >= 3")
     _check(asc.match_tolerance > 0, source, "association.match_tolerance", "must be > 0 m")
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
+    _check(
+        asc.match_runner_ratio >= 1, source, "association.match_runner_ratio", "must be >= 1"
+    )
     _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
     _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")
     _check(

@@ -26,5 +26,10 @@ run:
 # version of every map reached every robot; these bound both (measured: README, "Speed").
 agent:
   gossip_max_maps: 4          # maps per message to a contact and step: own, then newest
+  condense_lag: 10            # steps relinearized per condense; older poses folded once
 association:
   search_budget: 2            # full map-matching searches per refresh: contacts first
+  # A chance alignment (7 inliers, runner-up 5: all 7 wrong) passed the margin at step 172
+  # of this config and broke robot 42's neighborhood for the rest of the run; thousands of
+  # searches a run need the ratio test too.
+  match_runner_ratio: 2.0

@@ -213,6 +213,11 @@ class MatchParams:
     # with 5 0.6 %, with 6 none, while 98.5 % of the overlaps sharing >= 6 still matched.
     min_quality: int = 6
     margin: int = 2  # count; quality (inliers - conflicts) over the best different hypothesis
+    # ratio; ... and at least this many times its quality (cfg.association.
+    # match_runner_ratio). At paper scale (thousands of searches a run) a chance alignment
+    # of 7 with a runner-up of 5 passed the margin and corrupted a neighborhood for the
+    # rest of the run (paper_50.yaml, robot 42 at step 172: 7 inliers, all wrong).
+    runner_ratio: float = 1.0
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
     # (about the world's minimum landmark separation: two true landmarks are never closer)
     max_conflict_ratio: float = 0.2  # conflicts allowed per inlier
@@ -222,11 +227,13 @@ class MatchParams:
 
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
-        """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2)."""
+        """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
+        match_runner_ratio)."""
         return cls(
             min_landmarks=int(assoc_cfg.match_min_landmarks),  # type: ignore[attr-defined]
             tolerance=float(assoc_cfg.match_tolerance),  # type: ignore[attr-defined]
             chi2=float(assoc_cfg.match_chi2),  # type: ignore[attr-defined]
+            runner_ratio=float(assoc_cfg.match_runner_ratio),  # type: ignore[attr-defined]
             **overrides,  # type: ignore[arg-type]
         )
 
@@ -548,6 +555,7 @@ def _accept(best: _Hyp, runner: int, p: MatchParams) -> bool:
         best.n >= p.min_landmarks
         and best.quality >= p.min_quality
         and best.quality - max(runner, 0) >= p.margin
+        and best.quality >= p.runner_ratio * max(runner, 0)
         and best.conflicts <= p.max_conflict_ratio * best.n
     )
 

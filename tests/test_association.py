@@ -241,3 +241,18 @@ def test_false_match_rate_on_many_partial_overlaps():
             found += ok and shared >= 8
     assert wrong == 0
     assert found >= 0.95 * eligible
+
+
+def test_runner_ratio_rejects_a_close_runner_up():
+    """The case that corrupted a paper-scale neighborhood: quality 7 against a runner-up
+    of 5 passes the margin (2) but not a ratio of 2; a clear winner passes both."""
+    from common.config import load
+    from robot_agent.association import MatchParams, _accept, _Hyp
+
+    seven = _Hyp(0.0, np.zeros(2), pairs=np.zeros((7, 2), dtype=np.int64))
+    plain = MatchParams.from_config(load().association)
+    strict = MatchParams.from_config(load(None, {"association.match_runner_ratio": 2.0})
+                                     .association)
+    assert plain.runner_ratio == 1.0 and strict.runner_ratio == 2.0
+    assert _accept(seven, 5, plain) and not _accept(seven, 5, strict)
+    assert _accept(seven, 3, strict) and _accept(seven, 0, strict)
