@@ -31,9 +31,11 @@ summary.json also has, beyond ``ddfsim run``'s keys:
 - ``cpu_s``: CPU seconds of this process for the run (wall time depends on the machine's
   load; CPU time much less so).
 
-Only ``--mode memory`` runs for now (world and agents in this process over the in-memory
-bus, the same encode / decode and barrier as the process modes): the Zenoh process modes
-start the world as ``ddfsim world CONFIG`` and have no way yet to hand it a dataset.
+``--mode memory`` (default) runs world and agents in this process over the in-memory bus
+(the same encode / decode and barrier as the process modes); ``--mode pool`` /
+``processes`` start router, world and agents as ``ddfsim run`` does, the world as ``ddfsim
+world CONFIG --replay KIND PATH``; the estimates are the same in every mode. There
+``cpu_s`` is the world process's CPU time only.
 
 ``--rerun-every N`` draws every N-th step (and the last) in the recording; the default
 draws about one step per second of data (``round(1 / replay.dt)``: every 2nd step at
@@ -72,8 +74,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", default=None, metavar="N|all",
                    help="replay steps (overrides run.steps); all = every step of the dataset")
     p.add_argument("--mode", choices=MODES, default="memory",
-                   help="memory (default, the only one for now): world and agents in this "
-                   "process over an in-memory bus")
+                   help="memory (default): world and agents in this process over an "
+                   "in-memory bus; pool / processes: router, world and agent processes over "
+                   "Zenoh, as `ddfsim run`")
+    p.add_argument("--pools", type=int, default=2, metavar="P",
+                   help="pool mode: agent processes (default 2)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/replay_<kind>_<folder>_<association>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -248,9 +253,6 @@ def summary_rows(summary: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from world_server.mrclam import DatasetError
 
-    if args.mode != "memory":
-        print("ddfsim replay: replay supports --mode memory only for now", file=sys.stderr)
-        return 2
     if args.rerun_every is not None and args.rerun_every < 1:
         print("ddfsim replay: --rerun-every must be >= 1", file=sys.stderr)
         return 2
@@ -262,9 +264,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"ddfsim replay: dataset error: {exc}", file=sys.stderr)
         return 2
     out = args.out or default_out(args.kind, args.path, cfg)
-    from tqdm import tqdm
-
     from world_server.server import summary_table
+
+    if args.mode != "memory":
+        summary = _replay_processes(args, cfg, out)
+        if summary is None:
+            return 1
+        print(f"ddfsim replay: {out}")
+        print(summary_table(summary))
+        print(summary_rows(summary))
+        return 0
+    from tqdm import tqdm
 
     bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
     try:
@@ -277,3 +287,31 @@ def run(args: argparse.Namespace) -> int:
     print(summary_table(summary))
     print(summary_rows(summary))
     return 0
+
+
+def _replay_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
+    """The replay in pool / processes mode: the launcher's processes, the world started
+    with ``--replay KIND PATH`` (it builds the same replay world); every process loads the
+    same config (file, --set, --seed, and the resolved step count)."""
+    from ddfsim.launcher import Launcher, LaunchError
+    from ddfsim.runner import new_run_id
+
+    if args.rerun_every is not None:
+        print("ddfsim replay: --rerun-every is for --mode memory (the world process draws "
+              "its default)", file=sys.stderr)
+        sys.exit(2)
+    try:
+        launcher = Launcher(
+            cfg=cfg, mode=args.mode, out=out, run_id=new_run_id(),
+            config=args.config or DEFAULT_CONFIG, overrides=args.set, seed=args.seed,
+            steps=cfg.run.steps, pools=args.pools, rerun=args.rerun, rerun_url=args.rerun_url,
+            quiet=args.quiet, world_extra=["--replay", args.kind, str(Path(args.path).resolve())],
+        )
+    except ValueError as exc:
+        print(f"ddfsim replay: {exc}", file=sys.stderr)
+        sys.exit(2)
+    try:
+        return launcher.run()
+    except LaunchError as exc:
+        print(f"ddfsim replay: {exc}; the run is stopped", file=sys.stderr)
+        return None

@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default 60)")
     p.add_argument("--mode", choices=MODES, default="processes",
                    help="the layout recorded as summary.json 'mode' (the launcher sets it)")
+    p.add_argument("--replay", nargs=2, default=None, metavar=("KIND", "PATH"),
+                   help="serve a dataset instead of a simulated world (e.g. mrclam "
+                   "../shared/data/mrclam6); what `ddfsim replay --mode pool` starts")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--no-table", action="store_true",
                    help="do not print the summary table (the launcher prints its own)")
@@ -96,7 +99,20 @@ def run(args: argparse.Namespace) -> int:
     keys.check_run(args.run_id)
     out = args.out or default_out(args, cfg)
     signal.signal(signal.SIGTERM, _on_sigterm)
-    world = World(cfg, source=args.config)
+    replay = None
+    if args.replay:
+        from ddfsim.cmd_replay import build_world
+        from world_server.mrclam import DatasetError
+
+        kind, path = args.replay[0], Path(args.replay[1])
+        try:
+            cfg, world = build_world(kind, cfg, path)
+        except (DatasetError, ValueError) as exc:
+            print(f"ddfsim world: dataset error: {exc}", file=sys.stderr)
+            return 2
+        replay = (kind, path)
+    else:
+        world = World(cfg, source=args.config)
     try:
         bus = ZenohBus.connect(args.connect)
     except (zenoh.ZError, ValueError) as exc:
@@ -108,7 +124,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
                          viewer=args.rerun, url=args.rerun_url, recording_id=args.run_id)
-        recorder = Recorder(cfg, out, world, mode=args.mode, sinks=[sink])
+        sinks: list = [sink]
+        if replay is not None:
+            # As `ddfsim replay --mode memory`: trajectory error first (it adds its summary
+            # entries before the Rerun sink logs the summary), drawing every n-th step.
+            from ddfsim.cmd_replay import EveryNth, default_rerun_every
+            from world_server.trajectory import TrajectoryLog
+
+            every = default_rerun_every(cfg)
+            sinks = [TrajectoryLog(),
+                     sink if every <= 1 else EveryNth(sink, every, cfg.run.steps - 1)]
+        cpu0 = time.process_time()
+        recorder = Recorder(cfg, out, world, mode=args.mode, sinks=sinks)
         recorder.extra["run_id"] = args.run_id
         server = WorldServer(
             cfg, bus, args.run_id, world, recorder,
@@ -140,6 +167,14 @@ def run(args: argparse.Namespace) -> int:
             except Exception as exc:  # the stop is best effort; the outcome is decided
                 print(f"world: could not publish stop: {exc}", file=sys.stderr)
         bus.close()
+    if replay is not None:
+        import json
+
+        from ddfsim.cmd_replay import dataset_summary
+
+        summary["cpu_s"] = time.process_time() - cpu0  # the world process's only
+        summary["dataset"] = dataset_summary(replay[0], replay[1], world)
+        (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"ddfsim world: {out}", flush=True)
     if not args.no_table:
         print(summary_table(summary), flush=True)

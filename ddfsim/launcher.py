@@ -191,6 +191,7 @@ class Launcher:
     stream: TextIO | None = None
     python: str = sys.executable
     endpoint: str | None = None
+    world_extra: Sequence[str] = ()  # more arguments of the world only (e.g. --replay)
     children: list[Child] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -246,7 +247,7 @@ class Launcher:
         join, report = self._timeouts()
         cmd = [self.python, "-m", "ddfsim", "world", *self._world_args(),
                "--connect", self._endpoint(), "--run-id", self.run_id, "--out", str(self.out),
-               "--mode", self.mode, "--no-table", "--rerun", self.rerun]
+               "--mode", self.mode, "--no-table", "--rerun", self.rerun, *self.world_extra]
         if join is not None:
             cmd += ["--join-timeout", str(join)]
         if report is not None:

@@ -121,7 +121,12 @@ class Agent:
     # --- map matching --------------------------------------------------------------
 
     def _match(self, a: Condensed, b: Condensed, prior: gtsam.Pose2 | None) -> Match | None:
-        """Match map b into map a (a's frame), cached by the two maps' versions."""
+        """Match map b into map a (a's frame), cached by the two maps' versions.
+
+        ``prior``: b's frame in a's composed through this robot's own matches (two
+        neighbours): only that transform is verified, never searched around (at paper
+        scale a search where the composed frame failed found chance alignments, e.g.
+        paper_50.yaml robot 2 at step 198: 6 inliers, all wrong)."""
         key = (int(a.robot), int(b.robot))
         entry = self._matches.get(key)
         versions = (int(a.version), int(b.version))
@@ -170,11 +175,12 @@ class Agent:
                 self.rng, known_transform=gtsam.Pose2(),
             )
         else:
+            composed = prior is not None
             if prior is None and entry is not None and entry.match is not None:
                 prior = entry.match.transform
             m = match_maps(
                 a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, self.params,
-                self.rng, prior=prior,
+                self.rng, prior=prior, search=not composed,
             )
         if m is not None and m.inliers < self.params.min_landmarks:
             m = None

@@ -582,6 +582,7 @@ def match_maps(
     *,
     prior: gtsam.Pose2 | None = None,
     known_transform: gtsam.Pose2 | None = None,
+    search: bool = True,
 ) -> Match | None:
     """Match constellation B (its own frame) into constellation A (its own frame).
 
@@ -592,7 +593,10 @@ def match_maps(
 
     ``prior``: a transform believed from an earlier match; it is verified and refined
     first and, if it passes (inliers, conflicts), returned without a search (runner_up
-    -1): cheap tracking of a known match. ``known_transform``: frames are known (e.g.
+    -1): cheap tracking of a known match. ``search=False``: with a prior, no search when
+    the prior fails (None): for a transform known otherwise (composed through a third
+    map), where a search could only find a chance alignment that contradicts it.
+    ``known_transform``: frames are known (e.g.
     ``known_start``): only gate under it; always returns a Match (possibly with no
     pairs), transform unchanged.
 
@@ -615,6 +619,8 @@ def match_maps(
         )
         if _accept(h, 0, p):
             return _to_match(h, -1, 1)
+        if not search:
+            return None
 
     va, sa = _triangles(maps.a, p)
     vb, sb = _triangles(maps.b, p)

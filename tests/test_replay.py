@@ -260,9 +260,30 @@ def test_malformed_dataset_file_is_exit_2_naming_it(tmp_path, capsys):
     assert "Robot3_Odometry.dat" in err and len(err.strip().splitlines()) == 1
 
 
-def test_process_modes_are_refused_for_now(tmp_path, capsys):
-    code, err = _main(["replay", "mrclam", str(tmp_path), "--mode", "pool"], capsys)
-    assert code == 2 and "replay supports --mode memory only for now" in err
+@needs_data
+@pytest.mark.parametrize("association", ["known", "unlabeled"])
+def test_pool_mode_replay_equals_memory_mode(tmp_path, association):
+    """``ddfsim replay --mode pool``: router, world (``--replay mrclam PATH``) and two agent
+    processes over Zenoh give byte-identical estimates to memory mode, and the replay's
+    summary entries (trajectory error, dataset) are there."""
+    import subprocess
+    import sys
+
+    common = ["replay", "mrclam", str(DATA), "--steps", "40", "--quiet",
+              "--set", f"association.mode={association}"]
+    mem, pool = tmp_path / "memory", tmp_path / "pool"
+    assert cli.main([*common, "--out", str(mem), "--rerun-every", "2"]) == 0
+    res = subprocess.run([sys.executable, "-m", "ddfsim", *common, "--mode", "pool",
+                          "--out", str(pool)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert (pool / "final_estimates.json").read_bytes() == (
+        mem / "final_estimates.json").read_bytes()
+    sm, sp = (json.loads((d / "summary.json").read_text()) for d in (mem, pool))
+    assert sp["mode"] == "pool" and sp["landmark_rmse_m"] == sm["landmark_rmse_m"]
+    assert sp["trajectory_rmse_m"] == sm["trajectory_rmse_m"]
+    assert sp["dataset"]["dropped_detections"] == sm["dataset"]["dropped_detections"]
+    assert [p["role"] for p in sp["processes"]] == ["router", "world", "pool 0-2", "pool 3-4"]
+    assert "trajectory RMSE (online)" in res.stdout
 
 
 def test_bad_steps_is_exit_2(tmp_path, capsys):
