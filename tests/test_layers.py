@@ -7,7 +7,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PURE = [
     "world_server/world.py", "world_server/scenario.py", "world_server/motion.py",
     "world_server/sensing.py", "world_server/comms.py", "world_server/scoring.py",
-    "world_server/replay.py",
+    "world_server/replay.py", "world_server/mrclam.py", "world_server/trajectory.py",
     "robot_agent/agent.py", "robot_agent/local_sam.py", "robot_agent/association.py",
     "robot_agent/condense.py", "robot_agent/cache.py", "robot_agent/neighborhood.py",
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
