@@ -162,6 +162,11 @@ class AssociationConfig:
     )
     match_tolerance: float = _k(0.3, "m; side-length tolerance of constellation triangles")
     match_chi2: float = _k(9.21, "chi2 (2 dof); per-landmark gate of a hypothesized transform")
+    match_max_rms: float | None = _k(
+        None,
+        "m or null; a match whose inliers fit worse than this (root mean square after the "
+        "rigid fit) is refused (null = no limit)",
+    )
     match_runner_ratio: float = _k(
         1.0,
         "ratio >= 1; a match is accepted only if its quality (inliers - conflicts) is at "
@@ -550,6 +555,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
     _check(
         asc.match_runner_ratio >= 1, source, "association.match_runner_ratio", "must be >= 1"
+    )
+    _check(
+        asc.match_max_rms is None or asc.match_max_rms > 0,
+        source,
+        "association.match_max_rms",
+        f"must be null or > 0 m, got {asc.match_max_rms}",
     )
     _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
     _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")

@@ -33,3 +33,6 @@ association:
   # of this config and broke robot 42's neighborhood for the rest of the run; thousands of
   # searches a run need the ratio test too.
   match_runner_ratio: 2.0
+  # Three more (robot 23 from step 317: 7-8 inliers, runner-up 2-3, all wrong) fitted at
+  # 0.25-0.30 m RMS where every true match fitted at 0.02-0.074 m (bench/trace_matches.py).
+  match_max_rms: 0.15          # m

@@ -218,6 +218,10 @@ class MatchParams:
     # of 7 with a runner-up of 5 passed the margin and corrupted a neighborhood for the
     # rest of the run (paper_50.yaml, robot 42 at step 172: 7 inliers, all wrong).
     runner_ratio: float = 1.0
+    # m; inlier fit RMS above this is refused (cfg.association.match_max_rms; inf = none).
+    # Traced on paper_50.yaml (bench/trace_matches.py): true matches 0.02-0.074 m, the
+    # chance alignments that still passed 0.187-0.303 m (7-8 inliers, runner-up 2-3).
+    max_rms: float = float("inf")
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
     # (about the world's minimum landmark separation: two true landmarks are never closer)
     max_conflict_ratio: float = 0.2  # conflicts allowed per inlier
@@ -228,12 +232,14 @@ class MatchParams:
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
-        match_runner_ratio)."""
+        match_runner_ratio, match_max_rms)."""
         return cls(
             min_landmarks=int(assoc_cfg.match_min_landmarks),  # type: ignore[attr-defined]
             tolerance=float(assoc_cfg.match_tolerance),  # type: ignore[attr-defined]
             chi2=float(assoc_cfg.match_chi2),  # type: ignore[attr-defined]
             runner_ratio=float(assoc_cfg.match_runner_ratio),  # type: ignore[attr-defined]
+            max_rms=float("inf") if assoc_cfg.match_max_rms is None  # type: ignore[attr-defined]
+            else float(assoc_cfg.match_max_rms),  # type: ignore[attr-defined]
             **overrides,  # type: ignore[arg-type]
         )
 
@@ -556,6 +562,7 @@ def _accept(best: _Hyp, runner: int, p: MatchParams) -> bool:
         and best.quality >= p.min_quality
         and best.quality - max(runner, 0) >= p.margin
         and best.quality >= p.runner_ratio * max(runner, 0)
+        and best.rms <= p.max_rms
         and best.conflicts <= p.max_conflict_ratio * best.n
     )
 

@@ -256,3 +256,14 @@ def test_runner_ratio_rejects_a_close_runner_up():
     assert plain.runner_ratio == 1.0 and strict.runner_ratio == 2.0
     assert _accept(seven, 5, plain) and not _accept(seven, 5, strict)
     assert _accept(seven, 3, strict) and _accept(seven, 0, strict)
+
+
+def test_max_rms_refuses_a_loose_fit():
+    from common.config import load
+    from robot_agent.association import MatchParams, _accept, _Hyp
+
+    loose = _Hyp(0.0, np.zeros(2), pairs=np.zeros((8, 2), dtype=np.int64), rms=0.30)
+    tight = _Hyp(0.0, np.zeros(2), pairs=np.zeros((8, 2), dtype=np.int64), rms=0.05)
+    p = MatchParams.from_config(load(None, {"association.match_max_rms": 0.15}).association)
+    assert not _accept(loose, 2, p) and _accept(tight, 2, p)
+    assert _accept(loose, 2, MatchParams.from_config(load().association))  # default: no limit
