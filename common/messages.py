@@ -27,8 +27,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 
-_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<i4": np.int32}
-_NP_DTYPES = {k: np.dtype(v) for k, v in _DTYPES.items()}
+_DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
 
 
 class MessageError(ValueError):
@@ -53,7 +52,7 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         ``check=False`` skips the finiteness scan, for arrays :func:`decode` already
         validated (the layout checks always run: they guard ``np.frombuffer``).
         """
-        dt = _NP_DTYPES.get(self.dtype)
+        dt = _DTYPES.get(self.dtype)
         if dt is None:
             raise MessageError(f"{field}: unsupported dtype {self.dtype!r}")
         if len(self.shape) > 4 or any(not 0 <= s < 2**31 for s in self.shape):

@@ -46,6 +46,15 @@ def add_world_arguments(p: argparse.ArgumentParser, config_optional: bool = Fals
     p.add_argument("--steps", type=int, default=None, help="steps (overrides run.steps)")
 
 
+def add_rerun_arguments(p: argparse.ArgumentParser) -> None:
+    """--rerun and --rerun-url, as every command that writes a recording takes them."""
+    p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
+                   help="the Rerun recording is always written to DIR/recording.rrd; also "
+                   "stream it to a viewer: spawn one, or connect to --rerun-url")
+    p.add_argument("--rerun-url", default=None, metavar="URL",
+                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+
+
 def load_config(args: argparse.Namespace):
     """The resolved config of a command: file, then --set, then --seed / --steps."""
     from common import config as cfgmod

@@ -56,6 +56,8 @@ import sys
 import time
 from pathlib import Path
 
+from ddfsim.cli import add_rerun_arguments
+
 KINDS = ("mrclam",)
 MODES = ("memory", "pool", "processes")
 DEFAULT_CONFIG = "mrclam.yaml"
@@ -82,11 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/replay_<kind>_<folder>_<association>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
-                   help="the Rerun recording is always written to DIR/recording.rrd; also "
-                   "stream it to a viewer: spawn one, or connect to --rerun-url")
-    p.add_argument("--rerun-url", default=None, metavar="URL",
-                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+    add_rerun_arguments(p)
     p.add_argument("--rerun-every", type=int, default=None, metavar="N",
                    help="draw every N-th step in the recording (default: one step per "
                    "second of data, round(1 / replay.dt); scores and metrics.csv keep "
@@ -211,25 +209,37 @@ def replay_world(
     from common.viz import RerunSink
     from ddfsim.runner import new_run_id, run_memory
     from world_server.recorder import METRIC_COLUMNS
-    from world_server.trajectory import TrajectoryLog
 
     run_id = new_run_id()
-    traj = TrajectoryLog()
     sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
                      viewer=rerun, url=rerun_url, recording_id=run_id)
-    every = rerun_every or default_rerun_every(cfg)
-    drawn = sink if every <= 1 else EveryNth(sink, every, cfg.run.steps - 1)
     cpu0 = time.process_time()
     try:
-        # The trajectory log goes first: it adds its entries to the summary before the
-        # Rerun sink logs that summary into the recording.
-        summary = run_memory(cfg, out, sinks=[traj, drawn, *(sinks or [])], on_step=on_step,
-                             mode="memory", world=world, run_id=run_id)
+        summary = run_memory(cfg, out, sinks=[*replay_sinks(cfg, sink, rerun_every),
+                                              *(sinks or [])],
+                             on_step=on_step, mode="memory", world=world, run_id=run_id)
     finally:
         sink.close()
-    summary["cpu_s"] = time.process_time() - cpu0
+    return finish_summary(summary, kind, path, world, out, time.process_time() - cpu0)
+
+
+def replay_sinks(cfg, sink, rerun_every: int | None = None) -> list:
+    """The recorder sinks of a replay, in order: the trajectory error first (it adds its
+    entries to the summary before the Rerun sink logs that summary into the recording),
+    then ``sink`` drawing every ``rerun_every``-th step (default
+    :func:`default_rerun_every`)."""
+    from world_server.trajectory import TrajectoryLog
+
+    every = rerun_every or default_rerun_every(cfg)
+    return [TrajectoryLog(), sink if every <= 1 else EveryNth(sink, every, cfg.run.steps - 1)]
+
+
+def finish_summary(summary: dict, kind: str, path: Path, world, out: Path,
+                   cpu_s: float) -> dict:
+    """Add ``cpu_s`` and the ``dataset`` entry to a replay's summary and write summary.json
+    again (the recorder wrote it before its sinks added their entries)."""
+    summary["cpu_s"] = cpu_s
     summary["dataset"] = dataset_summary(kind, path, world)
-    # The recorder wrote summary.json before its sinks added their entries: write it again.
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -270,19 +280,16 @@ def run(args: argparse.Namespace) -> int:
         summary = _replay_processes(args, cfg, out)
         if summary is None:
             return 1
-        print(f"ddfsim replay: {out}")
-        print(summary_table(summary))
-        print(summary_rows(summary))
-        return 0
-    from tqdm import tqdm
+    else:
+        from tqdm import tqdm
 
-    bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
-    try:
-        summary = replay_world(args.kind, args.path, cfg, world, out, rerun=args.rerun,
-                               rerun_url=args.rerun_url, rerun_every=every,
-                               on_step=lambda k: bar.update(1))
-    finally:
-        bar.close()
+        bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
+        try:
+            summary = replay_world(args.kind, args.path, cfg, world, out, rerun=args.rerun,
+                                   rerun_url=args.rerun_url, rerun_every=every,
+                                   on_step=lambda k: bar.update(1))
+        finally:
+            bar.close()
     print(f"ddfsim replay: {out}")
     print(summary_table(summary))
     print(summary_rows(summary))
@@ -293,25 +300,15 @@ def _replay_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
     """The replay in pool / processes mode: the launcher's processes, the world started
     with ``--replay KIND PATH`` (it builds the same replay world); every process loads the
     same config (file, --set, --seed, and the resolved step count)."""
-    from ddfsim.launcher import Launcher, LaunchError
-    from ddfsim.runner import new_run_id
+    from ddfsim.cmd_run import launch
 
     if args.rerun_every is not None:
         print("ddfsim replay: --rerun-every is for --mode memory (the world process draws "
               "its default)", file=sys.stderr)
         sys.exit(2)
-    try:
-        launcher = Launcher(
-            cfg=cfg, mode=args.mode, out=out, run_id=new_run_id(),
-            config=args.config or DEFAULT_CONFIG, overrides=args.set, seed=args.seed,
-            steps=cfg.run.steps, pools=args.pools, rerun=args.rerun, rerun_url=args.rerun_url,
-            quiet=args.quiet, world_extra=["--replay", args.kind, str(Path(args.path).resolve())],
-        )
-    except ValueError as exc:
-        print(f"ddfsim replay: {exc}", file=sys.stderr)
-        sys.exit(2)
-    try:
-        return launcher.run()
-    except LaunchError as exc:
-        print(f"ddfsim replay: {exc}; the run is stopped", file=sys.stderr)
-        return None
+    return launch(
+        "ddfsim replay", cfg=cfg, mode=args.mode, out=out,
+        config=args.config or DEFAULT_CONFIG, overrides=args.set, seed=args.seed,
+        steps=cfg.run.steps, pools=args.pools, rerun=args.rerun, rerun_url=args.rerun_url,
+        quiet=args.quiet, world_extra=["--replay", args.kind, str(Path(args.path).resolve())],
+    )

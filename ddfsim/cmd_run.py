@@ -29,7 +29,7 @@ import signal
 import sys
 from pathlib import Path
 
-from ddfsim.cli import add_world_arguments, load_config
+from ddfsim.cli import add_rerun_arguments, add_world_arguments, load_config
 
 MODES = ("pool", "processes", "memory")
 DEFAULT_MODE = "pool"
@@ -59,11 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/<config>_s<seed>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
-                   help="the Rerun recording is always written to DIR/recording.rrd; also "
-                   "stream it to a viewer: spawn one, or connect to --rerun-url")
-    p.add_argument("--rerun-url", default=None, metavar="URL",
-                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+    add_rerun_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,24 +111,32 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 
 def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
+    return launch(
+        "ddfsim run", cfg=cfg, mode=args.mode, out=out, config=args.config,
+        overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
+        detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
+        rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet,
+    )
+
+
+def launch(command: str, **launcher_args) -> dict | None:
+    """Run a :class:`~ddfsim.launcher.Launcher` (a fresh run id, ``launcher_args`` as
+    given) and return the world's summary; None when the launch failed (said on stderr).
+    A launcher argument that does not fit the config exits 2; SIGTERM stops every child
+    like Ctrl-C. ``command``: the name the messages start with."""
     from ddfsim.launcher import Launcher, LaunchError
     from ddfsim.runner import new_run_id
 
     try:
-        launcher = Launcher(
-            cfg=cfg, mode=args.mode, out=out, run_id=new_run_id(), config=args.config,
-            overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
-            detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
-            rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet,
-        )
+        launcher = Launcher(run_id=new_run_id(), **launcher_args)
     except ValueError as exc:
-        print(f"ddfsim run: {exc}", file=sys.stderr)
+        print(f"{command}: {exc}", file=sys.stderr)
         sys.exit(2)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return launcher.run()
     except LaunchError as exc:
-        print(f"ddfsim run: {exc}; the run is stopped", file=sys.stderr)
+        print(f"{command}: {exc}; the run is stopped", file=sys.stderr)
         return None
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from ddfsim.cli import add_world_arguments, load_config
+from ddfsim.cli import add_rerun_arguments, add_world_arguments, load_config
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONNECT = 1
@@ -56,11 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--no-table", action="store_true",
                    help="do not print the summary table (the launcher prints its own)")
-    p.add_argument("--rerun", choices=("none", "spawn", "connect"), default="none",
-                   help="the Rerun recording is always written to DIR/recording.rrd; also "
-                   "stream it to a viewer: spawn one, or connect to --rerun-url")
-    p.add_argument("--rerun-url", default=None, metavar="URL",
-                   help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
+    add_rerun_arguments(p)
 
 
 def _on_sigterm(signum: int, frame: object) -> None:
@@ -126,14 +122,9 @@ def run(args: argparse.Namespace) -> int:
                          viewer=args.rerun, url=args.rerun_url, recording_id=args.run_id)
         sinks: list = [sink]
         if replay is not None:
-            # As `ddfsim replay --mode memory`: trajectory error first (it adds its summary
-            # entries before the Rerun sink logs the summary), drawing every n-th step.
-            from ddfsim.cmd_replay import EveryNth, default_rerun_every
-            from world_server.trajectory import TrajectoryLog
+            from ddfsim.cmd_replay import replay_sinks
 
-            every = default_rerun_every(cfg)
-            sinks = [TrajectoryLog(),
-                     sink if every <= 1 else EveryNth(sink, every, cfg.run.steps - 1)]
+            sinks = replay_sinks(cfg, sink)  # as `ddfsim replay --mode memory`
         cpu0 = time.process_time()
         recorder = Recorder(cfg, out, world, mode=args.mode, sinks=sinks)
         recorder.extra["run_id"] = args.run_id
@@ -168,13 +159,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"world: could not publish stop: {exc}", file=sys.stderr)
         bus.close()
     if replay is not None:
-        import json
+        from ddfsim.cmd_replay import finish_summary
 
-        from ddfsim.cmd_replay import dataset_summary
-
-        summary["cpu_s"] = time.process_time() - cpu0  # the world process's only
-        summary["dataset"] = dataset_summary(replay[0], replay[1], world)
-        (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2))
+        # cpu_s: the world process's only.
+        finish_summary(summary, *replay, world, out, time.process_time() - cpu0)
     print(f"ddfsim world: {out}", flush=True)
     if not args.no_table:
         print(summary_table(summary), flush=True)
