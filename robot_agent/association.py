@@ -24,7 +24,7 @@ margin over the best *different* hypothesis, and few conflicts (see :class:`Matc
 for the measured false-match rates behind the defaults). :func:`match_known` is the
 oracle (shared truth ids).
 
-Pure module (numpy and gtsam only; scipy is not a dependency of the project).
+Pure module (numpy and gtsam only).
 """
 
 from __future__ import annotations
