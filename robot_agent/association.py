@@ -465,6 +465,10 @@ class _Maps:
         self.cov_a = np.asarray(cov_a, dtype=float).reshape(-1, 2, 2)
         self.cov_b = np.asarray(cov_b, dtype=float).reshape(-1, 2, 2)
         self.p = p
+        self._a2 = (self.a**2).sum(-1)
+        # cov_b = [[p, q], [q, r]] in double-angle form: R C R' = hs + hd (c2, -c2) ...
+        cbp, self._cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
+        self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
 
     def score(self, th: np.ndarray, t: np.ndarray, inflate: float) -> np.ndarray:
         """Inlier counts (one-to-one) of many hypotheses at once (h,), chunked in memory.
@@ -510,14 +514,22 @@ class _Maps:
         """
         rot = _rot(theta)
         bt = self.b @ rot.T + t
-        dd = ((bt[:, None, :] - self.a[None, :, :]) ** 2).sum(-1)  # (m, n)
+        # Squared distances of every pair as |b|^2 + |a|^2 - 2 b.a (one matrix product, no
+        # (m, n, 2) temporary: this is the hot loop of tracking a match every step).
+        dd = (bt * bt).sum(1)[:, None] + self._a2[None, :] - 2.0 * (bt @ self.a.T)  # (m, n)
         nn = np.argmin(dd, axis=1)
-        dist2 = dd[np.arange(bt.shape[0]), nn]
-        s = self.cov_a[nn] + rot @ self.cov_b @ rot.T
-        if inflate > 0:
-            s = s + (inflate**2) * np.eye(2)
         nu = bt - self.a[nn]
-        d2 = np.einsum("mi,mij,mj->m", nu, _inv2(s), nu)
+        dist2 = (nu * nu).sum(1)  # exact, not from the expansion above
+        # S = cov_a[nn] + R cov_b R' + inflate^2 I, with R C R' of the symmetric 2x2 C in
+        # closed form (as in score); then nu' S^-1 nu from the closed-form 2x2 inverse.
+        c2, s2 = rot[0, 0] ** 2 - rot[1, 0] ** 2, 2.0 * rot[1, 0] * rot[0, 0]
+        ca = self.cov_a[nn]
+        infl = inflate**2 if inflate > 0 else 0.0
+        sxx = self._hs + self._hd * c2 - self._cbq * s2 + ca[:, 0, 0] + infl
+        syy = self._hs - self._hd * c2 + self._cbq * s2 + ca[:, 1, 1] + infl
+        sxy = self._hd * s2 + self._cbq * c2 + ca[:, 0, 1]
+        ux, uy = nu[:, 0], nu[:, 1]
+        d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
         ok = d2 < self.p.chi2
         # One-to-one: among B landmarks gated to the same A landmark keep the smallest d2.
         cand = np.nonzero(ok)[0]
@@ -544,9 +556,9 @@ class _Maps:
             if h.n < 2:
                 break
             ia, ib = h.pairs[:, 0], h.pairs[:, 1]
-            rot = _rot(h.theta)
-            s = self.cov_a[ia] + rot @ self.cov_b[ib] @ rot.T
-            w = 2.0 / np.maximum(np.trace(s, axis1=1, axis2=2), 1e-12)
+            # Weights 2 / trace(cov_a + R cov_b R'); a rotation keeps the trace.
+            tr = self.cov_a[ia, 0, 0] + self.cov_a[ia, 1, 1] + self.cov_b[ib, 0, 0]
+            w = 2.0 / np.maximum(tr + self.cov_b[ib, 1, 1], 1e-12)
             th, t = rigid_fit(self.a[ia], self.b[ib], w)
             nh = self.verify(th, t)
             stable = np.array_equal(nh.pairs, h.pairs)
