@@ -192,6 +192,11 @@ class AssociationConfig:
 class RunConfig:
     steps: int = _k(100, "steps; length of the run")
     seed: int = _k(0, "integer; the scenario seed, fixes every estimate")
+    centralized_every: int = _k(
+        10,
+        "steps; the world's centralized reference (scoring only, never seen by the agents) "
+        "is updated and scored every this many steps (0 = only the final batch solve)",
+    )
 
 
 @dataclass(frozen=True)
@@ -572,6 +577,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     )
     _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
     _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")
+    _check(
+        run.centralized_every >= 0, source, "run.centralized_every",
+        f"must be >= 0 steps, got {run.centralized_every}",
+    )
     rp = cfg.replay
     _check(rp.dt > 0, source, "replay.dt", f"must be > 0 s, got {rp.dt}")
     _check(

@@ -44,6 +44,9 @@ BAD = {
                     "load"),
     "unknown_section": ("sensign: {range: 5}\n", "sensign", "did you mean 'sensing'", "load"),
     "wrong_type": ("sensing: {range: far}\n", "sensing.range", "expected a number", "load"),
+    "negative_centralized_every": (
+        "run: {centralized_every: -1}\n", "run.centralized_every", ">= 0", "load",
+    ),
 }
 
 

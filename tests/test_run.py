@@ -110,6 +110,26 @@ def test_seeded_runs_identical(tmp_path):
     assert (tmp_path / "c" / "final_estimates.json").read_bytes() != a
 
 
+def test_centralized_every_only_thins_the_reference_rows(tmp_path):
+    """run.centralized_every is scoring only: the agents' estimates are byte-identical,
+    the per-step centralized rows appear at its multiples (and the last step), and the
+    final batch solve reaches the same optimum from either ISAM2 start."""
+    cfg = cfgmod.load(None, {"run.steps": 25})
+    a = run_memory(cfg, tmp_path / "a")
+    b = run_memory(cfg.with_overrides({"run.centralized_every": 0}), tmp_path / "b")
+    c = run_memory(cfg.with_overrides({"run.centralized_every": 7}), tmp_path / "c")
+    fa = (tmp_path / "a" / "final_estimates.json").read_bytes()
+    for d in ("b", "c"):
+        assert (tmp_path / d / "final_estimates.json").read_bytes() == fa
+    for s in (b, c):
+        assert s["landmark_rmse_m"]["centralized"] == pytest.approx(
+            a["landmark_rmse_m"]["centralized"], abs=1e-6)
+    for d, steps in (("a", {0, 10, 20, 24}), ("b", set()), ("c", {0, 7, 14, 21, 24})):
+        with open(tmp_path / d / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert {int(r["step"]) for r in rows if r["rmse_centralized_m"]} == steps, d
+
+
 def test_known_start_and_oracle_association(tmp_path):
     """The oracle ablation: truth ids and known starts; frames need no fit."""
     cfg = cfgmod.load(None, {"run.steps": 40, "association.mode": "known",

@@ -67,7 +67,7 @@ class Recorder:
     """Scores each step and writes the run folder.
 
     ``centralized_every``: steps between per-step centralized RMSE rows (the final batch
-    solve always runs); 0 = only at the end.
+    solve always runs); 0 = only at the end; None (default) = ``cfg.run.centralized_every``.
     """
 
     def __init__(
@@ -76,7 +76,7 @@ class Recorder:
         out_dir: Path,
         world,
         mode: str,
-        centralized_every: int = 10,
+        centralized_every: int | None = None,
         sinks: list[Sink] | None = None,
     ) -> None:
         self.cfg = cfg
@@ -93,7 +93,9 @@ class Recorder:
         )
         # Centralized RMSE is scored like the agents': rigid fit unless frames are known.
         self._fit = not cfg.agent.known_start
-        self.centralized_every = centralized_every
+        self.centralized_every = (
+            cfg.run.centralized_every if centralized_every is None else int(centralized_every)
+        )
         self.sinks = list(sinks or [])
         self.extra: dict[str, Any] = {}
         cfgmod.dump(cfg, self.out / "config.yaml")
