@@ -1,0 +1,70 @@
+"""Cost of the world's centralized reference against how often it is brought up to date.
+
+    python bench/bench_centralized.py [--config launch_configs/paper_50.yaml] [--steps 400]
+                                      [--every 10 50]
+
+The reference (world_server/scoring.py, CentralizedReference: every robot's raw
+measurements with true ids in one ISAM2 graph, then one batch Levenberg-Marquardt solve)
+is scoring only; the agents never see it. For each ``run.centralized_every`` value it
+steps the world alone (no agents), folds each step in as the Recorder does, and prints the
+time of the ISAM2 updates, of the final batch solve, and the final landmark RMSE (rigid
+fit), so the cheaper schedule can be checked to reach the same optimum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.config import load  # noqa: E402
+from world_server.scoring import CentralizedReference, landmark_rmse  # noqa: E402
+from world_server.world import World  # noqa: E402
+
+
+def measure(config: str, steps: int, every: int) -> tuple[float, float, float]:
+    """(ISAM2 update seconds, final solve seconds, final RMSE m) for one schedule."""
+    cfg = load(config, {"run.steps": steps})
+    world = World(cfg)
+    truth = np.asarray(world.scenario.landmarks, float)
+    central = CentralizedReference(
+        world.scenario.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta,
+        robust_kernel=cfg.agent.robust_kernel, known_start=cfg.agent.known_start,
+    )
+    updates = 0.0
+    for i in range(steps):
+        ws = world.step()
+        for r in range(cfg.robots.count):
+            central.add(r, ws.step, ws.odometry[r], ws.measurements[r], ws.truth_ids[r],
+                        cfg.sensing.sigma_bearing, cfg.sensing.sigma_range)
+        if every and (ws.step % every == 0 or i == steps - 1):
+            t = time.perf_counter()
+            central.update(extra_iterations=2)  # as the Recorder does
+            updates += time.perf_counter() - t
+    t = time.perf_counter()
+    est = central.solve()
+    solve = time.perf_counter() - t
+    return updates, solve, landmark_rmse(central.landmarks(est), truth, fit=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--every", type=int, nargs="+", default=[10, 50])
+    args = ap.parse_args()
+    print(f"{args.config}, {args.steps} steps")
+    for every in args.every:
+        updates, solve, rmse = measure(args.config, args.steps, every)
+        print(f"  centralized_every {every:4d}: ISAM2 updates {updates:7.1f} s, "
+              f"final solve {solve:6.1f} s, final RMSE {rmse:.4f} m", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
