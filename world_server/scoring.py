@@ -70,6 +70,25 @@ def _pairs(counts: np.ndarray) -> float:
     return float((counts * (counts - 1) / 2).sum())
 
 
+def _pair_count(*cols: np.ndarray) -> int:
+    """Pairs of rows equal in every column (the sum of C(count, 2) over groups)."""
+    if cols[0].size == 0:
+        return 0
+    _, counts = np.unique(np.stack(cols, axis=1), axis=0, return_counts=True)
+    return int((counts * (counts - 1) // 2).sum())
+
+
+@dataclass(frozen=True)
+class _Members:
+    """The members of a report's neighborhood landmarks, flat and in report order:
+    ``landmark`` (row of the landmark), ``robot``, ``truth`` (the member's majority truth
+    label, -1 when it has none), each (M,) int64."""
+
+    landmark: np.ndarray
+    robot: np.ndarray
+    truth: np.ndarray
+
+
 @dataclass
 class RobotScore:
     """One robot's scores at one step."""
@@ -130,18 +149,17 @@ class Scorer:
         labels = self._labels.get(robot, {})
         ids = report.local_ids.numpy()
         xy = report.local_xy.numpy()
+        members = self._members(report)
         # Neighborhood landmarks with a truth: the truth of the first labelled member.
-        n_xy, n_cov, n_truth = [], [], []
-        for nl in report.neighborhood:
-            t = None
-            for r, lid in nl.members:
-                t = self._labels.get(r, {}).get(lid)
-                if t is not None:
-                    break
-            if t is not None:
-                n_xy.append(nl.xy)
-                n_cov.append(nl.cov)
-                n_truth.append(t)
+        lm, truth = members.landmark, members.truth
+        lab = np.nonzero(truth >= 0)[0]  # in report order, so grouped by landmark
+        if lab.size:
+            lab = lab[np.concatenate(([True], lm[lab][1:] != lm[lab][:-1]))]
+        rows = lm[lab]
+        n_truth = truth[lab].tolist()
+        nbl = report.neighborhood
+        n_xy = [nbl[k].xy for k in rows.tolist()]
+        n_cov = [nbl[k].cov for k in rows.tolist()]
         out = RobotScore()
         if self.known_start:
             rot, trans, out.alignment = np.eye(2), np.zeros(2), "known_start"
@@ -177,29 +195,40 @@ class Scorer:
                 sol = np.linalg.solve(cov[pd], err_r[pd][:, :, None])[:, :, 0]
                 out.nees_neighborhood = float(np.mean(np.sum(err_r[pd] * sol, axis=1)))
         self.last[robot] = out
-        self.last_corr[robot] = self.correspondence_counts(report)
+        self.last_corr[robot] = self.correspondence_counts(report, members)
         return out
 
-    def correspondence_counts(self, report: StepReport) -> tuple[int, int, int]:
-        """(asserted pairs, right asserted pairs, true pairs) of this neighborhood."""
-        asserted = right = 0
-        by_truth: dict[int, dict[int, int]] = defaultdict(lambda: defaultdict(int))
-        for nl in report.neighborhood:
-            truths = [(r, self._labels.get(r, {}).get(lid)) for r, lid in nl.members]
-            for a in range(len(truths)):
-                for b in range(a + 1, len(truths)):
-                    if truths[a][0] != truths[b][0]:
-                        asserted += 1
-                        right += truths[a][1] is not None and truths[a][1] == truths[b][1]
-            for r, t in truths:
-                if t is not None:
-                    by_truth[t][r] += 1
-        true_pairs = 0
-        for per_robot in by_truth.values():
-            c = np.asarray(list(per_robot.values()), float)
-            # Pairs across different robots only.
-            true_pairs += int((c.sum() ** 2 - (c**2).sum()) / 2)
-        return asserted, int(right), true_pairs
+    def _members(self, report: StepReport) -> _Members:
+        """Every member of the report's neighborhood landmarks, flat, with its label."""
+        nls = report.neighborhood
+        flat = [m for nl in nls for m in nl.members]
+        n = len(flat)
+        get = self._labels.get
+        empty: dict[int, int] = {}
+        return _Members(
+            np.repeat(np.arange(len(nls)), [len(nl.members) for nl in nls]).astype(np.int64),
+            np.fromiter((r for r, _ in flat), np.int64, n),
+            np.fromiter((get(r, empty).get(lid, -1) for r, lid in flat), np.int64, n),
+        )
+
+    def correspondence_counts(
+        self, report: StepReport, members: _Members | None = None
+    ) -> tuple[int, int, int]:
+        """(asserted pairs, right asserted pairs, true pairs) of this neighborhood.
+
+        Asserted: pairs of members of one neighborhood landmark from different robots;
+        right: those whose two members carry the same truth label; true: pairs of labelled
+        members anywhere in the neighborhood from different robots with the same label.
+        Each is a count of pairs agreeing on some columns minus those agreeing on the
+        robot too (pair counting over ``np.unique`` groups, no loop over pairs).
+        """
+        m = self._members(report) if members is None else members
+        lab = m.truth >= 0
+        lm, rb, tr = m.landmark[lab], m.robot[lab], m.truth[lab]
+        asserted = _pair_count(m.landmark) - _pair_count(m.landmark, m.robot)
+        right = _pair_count(lm, tr) - _pair_count(lm, tr, rb)
+        true_pairs = _pair_count(tr) - _pair_count(tr, rb)
+        return asserted, right, true_pairs
 
     def association_scores(self) -> tuple[float, float]:
         """Local association (precision, recall) by pair counting, pooled over robots."""

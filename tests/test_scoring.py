@@ -1,0 +1,90 @@
+"""The scorer's correspondence and neighborhood scores against brute-force oracles.
+
+The scorer counts pairs over flat member arrays (np.unique groups); the oracles below are
+the literal definitions, loops over every pair, on random reports: members labelled or
+not, several members of one robot in one landmark (a report the agents never send, but
+the scorer must still count it by the definition), empty landmarks and reports.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.messages import SCHEMA_VERSION, Array, Metrics, NeighborhoodLandmark, StepReport
+from world_server.scoring import Scorer
+
+
+def _oracle_counts(scorer: Scorer, report: StepReport) -> tuple[int, int, int]:
+    label = scorer.truth_of
+    asserted = right = 0
+    for nl in report.neighborhood:
+        ms = nl.members
+        for a in range(len(ms)):
+            for b in range(a + 1, len(ms)):
+                if ms[a][0] != ms[b][0]:
+                    asserted += 1
+                    ta, tb = label(*ms[a]), label(*ms[b])
+                    right += ta is not None and ta == tb
+    flat = [m for nl in report.neighborhood for m in nl.members]
+    true_pairs = 0
+    for a in range(len(flat)):
+        for b in range(a + 1, len(flat)):
+            ta, tb = label(*flat[a]), label(*flat[b])
+            true_pairs += flat[a][0] != flat[b][0] and ta is not None and ta == tb
+    return asserted, right, true_pairs
+
+
+def _oracle_first_labels(scorer: Scorer, report: StepReport) -> list[int]:
+    out = []
+    for nl in report.neighborhood:
+        t = next((label for label in (scorer.truth_of(*m) for m in nl.members)
+                  if label is not None), None)
+        if t is not None:
+            out.append(t)
+    return out
+
+
+def _random_case(rng: np.random.Generator) -> tuple[Scorer, StepReport]:
+    robots, local_ids, truths = int(rng.integers(1, 6)), 12, 8
+    landmarks = rng.uniform(0, 10, (truths, 2))
+    scorer = Scorer(landmarks, known_start=True)
+    for r in range(robots):  # labels: some local ids observed, some never
+        for lid in range(local_ids):
+            if rng.random() < 0.7:
+                scorer._labels.setdefault(r, {})[lid] = int(rng.integers(0, truths))
+    nls = []
+    for _ in range(int(rng.integers(0, 15))):
+        k = int(rng.integers(0, 5))
+        members = [(int(rng.integers(0, robots)), int(rng.integers(0, local_ids)))
+                   for _ in range(k)]
+        cov = (float(rng.uniform(0.01, 0.1)), 0.0, 0.0, float(rng.uniform(0.01, 0.1)))
+        nls.append(NeighborhoodLandmark(members=members, xy=tuple(rng.uniform(0, 10, 2)),
+                                        cov=cov))
+    report = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(), associations=Array.of([], "<i8"),
+        local_ids=Array.of([], "<i8"), local_xy=Array.of(np.zeros((0, 2))),
+        neighborhood=nls, transforms=[], pose=(0.0, 0.0, 0.0),
+    )
+    return scorer, report
+
+
+@pytest.mark.parametrize("seed", range(300))
+def test_correspondence_counts_equal_pair_by_pair_definition(seed):
+    scorer, report = _random_case(np.random.default_rng(seed))
+    assert scorer.correspondence_counts(report) == _oracle_counts(scorer, report)
+
+
+@pytest.mark.parametrize("seed", range(100))
+def test_neighborhood_rmse_uses_first_labelled_member(seed):
+    scorer, report = _random_case(np.random.default_rng(1000 + seed))
+    sc = scorer.score(0, report)
+    truths = _oracle_first_labels(scorer, report)
+    rows = [nl for nl in report.neighborhood
+            if any(scorer.truth_of(*m) is not None for m in nl.members)]
+    if not truths:
+        assert np.isnan(sc.rmse_neighborhood_m)
+        return
+    xy = np.array([nl.xy for nl in rows])
+    err = xy - scorer.landmarks[truths]  # known_start: no fit
+    assert sc.rmse_neighborhood_m == pytest.approx(np.sqrt((err**2).sum(1).mean()), rel=1e-12)
