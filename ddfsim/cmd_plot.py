@@ -1,9 +1,10 @@
-"""``ddfsim plot DIR [--out FIGDIR] [--where KEY=VALUE ...]``: redraw the figures.
+"""``ddfsim plot DIR [DIR ...] [--out FIGDIR] [--where KEY=VALUE ...]``: redraw the figures.
 
 Reads ``DIR/metrics.csv`` (a sweep's tidy table, or a single run's metrics) and writes the
-PNGs of :mod:`ddfsim.figures` to ``FIGDIR`` (default ``DIR``). ``--where`` keeps only rows
-whose key column has that value, e.g. ``--where exploration.radius=none`` for the paper's
-unbounded Fig. 3.
+PNGs of :mod:`ddfsim.figures` to ``FIGDIR`` (default: the first ``DIR``). Several DIRs are
+drawn together, e.g. the exploration-bound sweep and its unbiased control run. ``--where``
+keeps only rows whose key column has that value, e.g. ``--where exploration.radius=none``
+for the paper's unbounded Fig. 3.
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dir", type=Path, help="a sweep or run folder (or a metrics.csv)")
+    p.add_argument("dir", type=Path, nargs="+",
+                   help="sweep or run folders (or metrics.csv files), drawn together")
     p.add_argument("--out", type=Path, default=None, metavar="FIGDIR",
-                   help="where the PNGs go (default: DIR)")
+                   help="where the PNGs go (default: the first DIR)")
     p.add_argument("--where", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="keep rows with this key value (repeatable)")
 

@@ -134,6 +134,35 @@ def read_table(path: str | Path) -> Table:
     return table
 
 
+def concat_tables(sources: Sequence[str | Path]) -> Table:
+    """Read several tables (sweep folders, run folders or metrics.csv files) as one.
+
+    Columns are the union in first-seen order (a cell a source lacks is empty); rows of a
+    source without a ``run`` column get its folder's name there, so runs stay apart (e.g.
+    the exploration-bound sweep plus its unbiased control, a separate ``ddfsim run``).
+    """
+    tables = []
+    for src in sources:
+        t = read_table(src)
+        if "run" not in t.cells:
+            src = Path(src)
+            name = (src if src.is_dir() else src.parent).name
+            t.columns.insert(0, "run")
+            t.cells["run"] = np.full(len(t), name, dtype=object)
+        tables.append(t)
+    if len(tables) == 1:
+        return tables[0]
+    columns: list[str] = []
+    for t in tables:
+        columns += [c for c in t.columns if c not in columns]
+    cells = {
+        c: np.concatenate([t.cells[c] if c in t.cells else np.full(len(t), "", dtype=object)
+                           for t in tables])
+        for c in columns
+    }
+    return Table(columns, cells)
+
+
 def format_value(value) -> str:
     """A config value as a table cell: ``none`` for null, YAML-like otherwise."""
     if value is None:
@@ -521,12 +550,16 @@ def make_figures(table: Table) -> dict[str, Figure]:
 
 
 def write_figures(
-    source: str | Path, out_dir: str | Path | None = None, where: Mapping[str, str] | None = None
+    source: str | Path | Sequence[str | Path],
+    out_dir: str | Path | None = None,
+    where: Mapping[str, str] | None = None,
 ) -> list[Path]:
-    """Read ``source`` (a metrics.csv or a folder holding one), write the PNGs to
-    ``out_dir`` (default: the folder of the table) and return their paths."""
-    source = Path(source)
-    table = read_table(source)
+    """Read ``source`` (a metrics.csv or a folder holding one; or several, drawn together
+    by :func:`concat_tables`), write the PNGs to ``out_dir`` (default: the folder of the
+    first table) and return their paths."""
+    sources = [source] if isinstance(source, (str, Path)) else list(source)
+    table = concat_tables(sources)
+    source = Path(sources[0])
     if where:
         table = filter_table(table, where)
     out = Path(out_dir) if out_dir else (source if source.is_dir() else source.parent)

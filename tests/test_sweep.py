@@ -261,6 +261,33 @@ def test_figures_say_when_the_grouping_key_was_not_varied(tmp_path):
     assert len(paths) == 6
 
 
+def test_plot_draws_a_sweep_and_a_separate_run_together(tmp_path):
+    """The exploration-bound study: a sweep over radii plus the unbiased control, a run of
+    its own (other keys), drawn by one ``ddfsim plot A B``: one line per bound, each the
+    mean of exactly its rows."""
+    from ddfsim.cli import main
+
+    base = cfgmod.load(None, {"robots.count": 3, "run.steps": 8})
+    sweep = tmp_path / "bound"
+    run_sweep(base, parse_vary(["exploration.radius=5,10"]), sweep, jobs=1, progress=False,
+              figures=False, run_fn=fake_run)
+    control = tmp_path / "unbiased"
+    fake_run(base, control)
+    (control / "config.yaml").write_text("neighborhood:\n  k: 5\nexploration:\n  radius: null\n")
+    figdir = tmp_path / "figs"
+    assert main(["plot", str(sweep), str(control), "--out", str(figdir)]) == 0
+    assert all((figdir / name).exists() for name in F.FIGURE_FILES)
+
+    rows = {b: [r for r in read_rows(sweep / "metrics.csv") if r["exploration.radius"] == b]
+            for b in ("5", "10")}
+    rows["none"] = read_rows(control / "metrics.csv")
+    figs = F.make_figures(F.concat_tables([sweep, control]))
+    lines = lines_of(figs["fig4_neighborhood_size.png"].axes[0])
+    assert set(lines) == {bound_label(b) for b in rows}
+    for b, sub in rows.items():
+        assert_series(lines[bound_label(b)], mean_by_step(sub, "neighborhood_landmarks"))
+
+
 def test_reduced_real_sweep(tmp_path):
     """2 x 2 grid, 1 seed, 3 robots, a few steps, through run_memory in worker processes."""
     pytest.importorskip("robot_agent.agent", reason="robot agents not implemented yet")
