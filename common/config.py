@@ -131,6 +131,34 @@ class AgentConfig:
     new_landmark_gate: float = _k(
         25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
     )
+    association_max_range: float | None = _k(
+        None,
+        "m or null; unlabeled detections farther than this are not used (null = all): far, "
+        "the range noise can exceed the spacing of landmarks",
+    )
+    split_same_step: bool = _k(
+        False,
+        "bool; a detection whose every plausible landmark (inside new_landmark_gate) went to "
+        "another detection of the same step is a new landmark (not discarded)",
+    )
+    relocalize_after: int | None = _k(
+        None,
+        "steps or null; a robot that committed no detection for this many steps is lost: "
+        "its detections are matched as a constellation with the pose free before nearest "
+        "neighbour is trusted again (null = never lost, plain nearest neighbour)",
+    )
+    relocalize_window: int = _k(
+        10, "steps; while lost, the detections of this many last steps are matched together"
+    )
+    relocalize_margin: float = _k(
+        10.0, "chi2; the best pose correction must cost this much less than any different one"
+    )
+    relocalize_min_landmarks: int = _k(
+        3, "count; distinct landmarks the accepted pose correction must match"
+    )
+    relocalize_new_distance: float = _k(
+        3.0, "m; while lost, a detection this far from every landmark is a new landmark"
+    )
     republish_shift: float = _k(
         0.01, "m; a condensed map is a new version once a landmark moved this far ..."
     )
@@ -515,6 +543,22 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(a.prior_sigma_xy > 0, source, "agent.prior_sigma_xy", "must be > 0 m")
     _check(a.prior_sigma_theta > 0, source, "agent.prior_sigma_theta", "must be > 0 rad")
     _check(a.association_gate > 0, source, "agent.association_gate", "must be > 0")
+    _check(
+        a.relocalize_after is None or a.relocalize_after >= 1,
+        source, "agent.relocalize_after", "must be null or >= 1",
+    )
+    _check(
+        a.association_max_range is None or a.association_max_range > 0,
+        source, "agent.association_max_range", "must be null or > 0 m",
+    )
+    _check(a.relocalize_window >= 1, source, "agent.relocalize_window", "must be >= 1")
+    _check(a.relocalize_margin >= 0, source, "agent.relocalize_margin", "must be >= 0")
+    _check(
+        a.relocalize_min_landmarks >= 1, source, "agent.relocalize_min_landmarks", "must be >= 1"
+    )
+    _check(
+        a.relocalize_new_distance > 0, source, "agent.relocalize_new_distance", "must be > 0"
+    )
     _check(
         a.new_landmark_gate >= a.association_gate,
         source,

@@ -62,6 +62,23 @@ agent:
   # so its cost grows with the run; the maps change little in 4 s (the robots drive at
   # about 0.1-0.2 m/s) and the last condense is at most 9 steps before the end.
   condense_every: 10
+  # Unlabeled association (issue 6), NOT enabled: measured, it does not help the full run
+  # yet. Run 6's 15 landmarks stand in 6 tight clusters (members 0.18-0.36 m apart,
+  # clusters 1.7-3 m apart; members closer than the range noise), and the robots go up to
+  # 78 s without a detection, after which odometry alone is off by up to 0.5 rad / 0.8 m.
+  # bench/mrclam_local_association.py (local maps only, no comms, rigid fit to truth),
+  # mean over the 5 robots of the local-map RMSE: plain nearest neighbour 0.864 m; with
+  #   split_same_step: true alone 1.40 m;
+  #   + relocalize_after: 10, relocalize_margin: 10: 1.09 m;
+  #   + relocalize_after: 10, relocalize_margin: 30: 0.392 m (0.18-0.32 m for 4 robots);
+  #   + relocalize_after: 5, relocalize_margin: 30: 1.15 m (robot 3 at 4.2 m).
+  # The full replay with the 0.392 m setting: local 1.518 m, neighborhood 1.666 m
+  # (robot 4's trajectory diverged there, 4.2 m), against 0.918 m without: the result
+  # flips with small changes, and inside the clusters nearest neighbour still mixes the
+  # members (pair precision 0.6 even where every cluster is right).
+  # split_same_step: true
+  # relocalize_after: 10
+  # relocalize_margin: 30.0
 neighborhood:
   k: 5                        # the whole team: 5 robots
   # Re-solve with the condense schedule: a refresh between two condenses would only see

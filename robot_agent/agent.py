@@ -49,9 +49,9 @@ from common.rng import generator
 from robot_agent.association import (
     FrameLink,
     KnownAssociator,
+    LocalAssociator,
     Match,
     MatchParams,
-    associate_local,
     match_known,
     match_maps,
 )
@@ -102,6 +102,7 @@ class Agent:
         self.sam: LocalSAM | None = None
         self.cache = MapCache(self.robot)
         self.known = KnownAssociator() if self.known_association else None
+        self.local_association = LocalAssociator.from_config(cfg)
         self.params = MatchParams.from_config(cfg.association)
         self.rng = generator(cfg.run.seed, "agent_match", self.robot)
         self.own: Condensed | None = None
@@ -312,12 +313,12 @@ class Agent:
             if si.landmark_ids is None:
                 raise ValueError("association.mode known: the input carries no landmark ids")
             ids = self.known(si.landmark_ids.numpy("landmark_ids")).ids
+            sam.update(si.step, si.odometry, z, ids, si.sigma_bearing, si.sigma_range)
         else:
-            ids = associate_local(
-                sam, si.odometry, z, si.sigma_bearing, si.sigma_range,
-                cfg.agent.association_gate, cfg.agent.new_landmark_gate,
+            # associate_local then sam.update (plus re-localization when configured).
+            ids = self.local_association.step(
+                sam, si.step, si.odometry, z, si.sigma_bearing, si.sigma_range
             ).ids
-        sam.update(si.step, si.odometry, z, ids, si.sigma_bearing, si.sigma_range)
         if self.condenser is not None:
             self.condenser.observe(sam.graph, si.step)
         local_time = time.perf_counter() - t0

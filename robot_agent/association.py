@@ -73,6 +73,7 @@ def associate_local(
     gate: float,
     new_gate: float,
     max_candidates: int = 6,
+    split: bool = False,
 ) -> LocalAssociation:
     """Nearest-neighbour association of unlabeled measurements before ``sam.update``.
 
@@ -81,7 +82,10 @@ def associate_local(
     association_gate``, ``cfg.agent.new_landmark_gate``). ``max_candidates``: per
     measurement, the landmarks nearest (Euclidean, own frame) to its implied position
     whose joint covariance is fetched; the union is one ISAM2 joint-marginal query.
-    New landmarks get ids counting up from ``sam.next_landmark_id()``.
+    New landmarks get ids counting up from ``sam.next_landmark_id()``. ``split``: a
+    measurement left unassigned whose every candidate inside ``new_gate`` went to another
+    measurement of the same step is a new landmark too (one step sees a landmark at most
+    once, so it can only be another one: how a tight cluster's members get separated).
     """
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
     m = z.shape[0]
@@ -147,6 +151,402 @@ def associate_local(
     used_c = np.zeros(c, dtype=bool)
     for f in flat.tolist():
         i, j = divmod(f, c)
+        if d2[i, j] >= gate:
+            break
+        if used_m[i] or used_c[j]:
+            continue
+        used_m[i] = used_c[j] = True
+        ids[i] = lids[cand[j]]
+    nxt = sam.next_landmark_id()
+    for i in range(m):
+        if used_m[i]:
+            continue
+        if best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c)):
+            ids[i] = nxt
+            is_new[i] = True
+            nxt += 1
+    return LocalAssociation(ids, is_new, best)
+
+
+@dataclass(frozen=True)
+class RelocalizeParams:
+    """Re-localization of a robot that went without detections (:class:`LocalAssociator`).
+
+    The first five are ``cfg.agent.relocalize_*`` (see common/config.py for each).
+    """
+
+    after: int  # steps without a committed measurement that make the robot lost
+    window: int  # steps of measurements buffered while lost
+    margin: float  # chi2; cost of the best different pose hypothesis above the best
+    min_landmarks: int  # distinct landmarks the accepted hypothesis matches
+    new_distance: float  # m; while lost, a detection this far from every landmark is new
+    sigma_theta: float = 0.3  # rad; prior std of the heading correction (drift)
+    sigma_xy: float = 1.0  # m; prior std of the position correction (drift)
+    max_prior: float = 11.3  # chi2 (3 dof, 99 %); larger corrections are not considered
+    outlier: float = 9.0  # chi2; cost of a buffered measurement matching no landmark
+    point_sigma: float = 0.05  # m; isotropic std added to a buffered point (odometry, map)
+    pair_min: float = 0.5  # m; pairs of points shorter than this give no rotation
+    tolerance: float = 0.3  # m; pair lengths agreeing within this give a hypothesis
+    distinct: float = 0.6  # m; hypotheses moving the buffer's centroid this far differ
+    refine_iterations: int = 3  # count; fit-then-reassign rounds per hypothesis
+    iterations: int = 3  # count; extra ISAM2 updates after a correction
+
+
+@dataclass(frozen=True)
+class Relocalization:
+    """A pose correction: ``p' = R(theta) (p - center) + center + t`` (own frame)."""
+
+    theta: float
+    t: np.ndarray
+    center: np.ndarray
+    cost: float
+    runner_up: float
+    landmarks: int
+
+    def apply(self, pose: gtsam.Pose2) -> gtsam.Pose2:
+        xy = _rot(self.theta) @ (np.array([pose.x(), pose.y()]) - self.center)
+        xy = xy + self.center + self.t
+        return gtsam.Pose2(float(xy[0]), float(xy[1]), pose.theta() + self.theta)
+
+
+def _point_covariances(
+    headings: np.ndarray, z: np.ndarray, sigma_bearing: float, sigma_range: float, extra: float
+) -> np.ndarray:
+    """(m, 2, 2) covariances [m^2] of bearing-range points (own frame)."""
+    phi = headings + z[:, 0]
+    c, s = np.cos(phi), np.sin(phi)
+    rr = sigma_range**2
+    bb = (z[:, 1] * sigma_bearing) ** 2
+    cov = np.empty((z.shape[0], 2, 2))
+    cov[:, 0, 0] = c * c * rr + s * s * bb + extra**2
+    cov[:, 1, 1] = s * s * rr + c * c * bb + extra**2
+    cov[:, 0, 1] = cov[:, 1, 0] = c * s * (rr - bb)
+    return cov
+
+
+def relocalize(
+    lxy: np.ndarray,
+    pts: np.ndarray,
+    cov: np.ndarray,
+    groups: np.ndarray,
+    center: np.ndarray,
+    p: RelocalizeParams,
+) -> Relocalization | None:
+    """The pose correction that best aligns buffered detections with the map, or None.
+
+    ``lxy`` (n, 2) map landmarks; ``pts`` (m, 2) buffered detections placed with the
+    uncorrected poses, ``cov`` (m, 2, 2) their covariances, ``groups`` (m,) their step
+    (two detections of one step are two landmarks); ``center`` (2,) the current position,
+    about which the correction rotates. Hypotheses: every detection on every landmark
+    (translation only) and every pair of detections at least ``pair_min`` apart on every
+    pair of landmarks as far apart (within ``tolerance``); each is refined (assign each
+    detection its nearest landmark by chi2, weighted rigid fit on the inliers) and costed:
+    sum over detections of min(chi2, ``outlier``) plus the drift prior on the correction.
+    Accepted when the best different hypothesis costs ``margin`` more and the best
+    matches ``min_landmarks`` distinct landmarks.
+    """
+    n, m = lxy.shape[0], pts.shape[0]
+    if n == 0 or m == 0:
+        return None
+    q = pts - center
+    lq = lxy - center
+    # Hypotheses (theta, t): translations, then pair rotations.
+    th = [np.zeros(m * n)]
+    tt = [(lq[None, :, :] - q[:, None, :]).reshape(-1, 2)]
+    if m >= 2 and n >= 2:
+        ia, ib = np.triu_indices(m, 1)
+        dq = q[ib] - q[ia]
+        lp = np.linalg.norm(dq, axis=1)
+        keep = lp >= p.pair_min
+        ia, ib, dq, lp = ia[keep], ib[keep], dq[keep], lp[keep]
+        ja, jb = np.nonzero(~np.eye(n, dtype=bool))
+        dl = lq[jb] - lq[ja]
+        ll = np.linalg.norm(dl, axis=1)
+        pi, pj = np.nonzero(np.abs(lp[:, None] - ll[None, :]) <= p.tolerance)
+        if pi.size:
+            ang = np.arctan2(dl[pj, 1], dl[pj, 0]) - np.arctan2(dq[pi, 1], dq[pi, 0])
+            ang = _wrap(ang)
+            ok = np.abs(ang) <= 4.0 * p.sigma_theta
+            pi, pj, ang = pi[ok], pj[ok], ang[ok]
+            mid_q = 0.5 * (q[ia[pi]] + q[ib[pi]])
+            mid_l = 0.5 * (lq[ja[pj]] + lq[jb[pj]])
+            c, s = np.cos(ang), np.sin(ang)
+            rq = np.column_stack((c * mid_q[:, 0] - s * mid_q[:, 1], s * mid_q[:, 0] + c * mid_q[:, 1]))
+            th.append(ang)
+            tt.append(mid_l - rq)
+    theta = np.concatenate(th)
+    t = np.concatenate(tt)
+    # The drift prior bounds the correction (a robot is never this far off).
+    prior = (theta / p.sigma_theta) ** 2 + (t**2).sum(1) / p.sigma_xy**2
+    keep = prior <= p.max_prior
+    theta, t = theta[keep], t[keep]
+    if theta.shape[0] == 0:
+        return None
+    info = np.linalg.inv(cov)  # (m, 2, 2)
+
+    def score(theta: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c, s = np.cos(theta), np.sin(theta)
+        x = c[:, None] * q[None, :, 0] - s[:, None] * q[None, :, 1] + t[:, None, 0]
+        y = s[:, None] * q[None, :, 0] + c[:, None] * q[None, :, 1] + t[:, None, 1]
+        ex = lq[None, None, :, 0] - x[:, :, None]  # (h, m, n)
+        ey = lq[None, None, :, 1] - y[:, :, None]
+        # Covariances rotate with the correction; for |theta| << 1 the unrotated
+        # information is close enough for ranking (refinement re-scores).
+        d2 = (info[None, :, None, 0, 0] * ex * ex + 2 * info[None, :, None, 0, 1] * ex * ey
+              + info[None, :, None, 1, 1] * ey * ey)
+        best = d2.argmin(axis=2)
+        bd = np.take_along_axis(d2, best[:, :, None], axis=2)[:, :, 0]
+        cost = np.minimum(bd, p.outlier).sum(1)
+        cost += (theta / p.sigma_theta) ** 2 + (t**2).sum(1) / p.sigma_xy**2
+        return cost, best, bd
+
+    # Coarse scoring in chunks (memory), then refine the best few distinct ones.
+    costs = np.empty(theta.shape[0])
+    for a in range(0, theta.shape[0], 512):
+        costs[a : a + 512] = score(theta[a : a + 512], t[a : a + 512])[0]
+    order = np.argsort(costs, kind="stable")
+    cq = q.mean(0)
+    refined: list[tuple[float, float, np.ndarray, int]] = []
+    seen: list[np.ndarray] = []
+    for h in order[:200].tolist():
+        cen = _rot(theta[h]) @ cq + t[h]
+        if any(np.linalg.norm(cen - c0) < 0.5 * p.distinct for c0 in seen):
+            continue
+        seen.append(cen)
+        th_h, t_h = float(theta[h]), t[h].copy()
+        for _ in range(p.refine_iterations):
+            _, best, bd = score(np.array([th_h]), t_h[None, :])
+            inl = bd[0] < p.outlier
+            if not inl.any():
+                break
+            src, dst = q[inl], lq[best[0][inl]]
+            w = 1.0 / np.trace(cov[inl], axis1=1, axis2=2)
+            if np.ptp(src, axis=0).max() >= p.pair_min:
+                th_h, t_h = rigid_fit(dst, src, w)
+            else:
+                r = _rot(th_h)
+                t_h = ((w[:, None] * (dst - src @ r.T)).sum(0)) / w.sum()
+        if (th_h / p.sigma_theta) ** 2 + (t_h**2).sum() / p.sigma_xy**2 > p.max_prior:
+            continue
+        cost, best, bd = score(np.array([th_h]), t_h[None, :])
+        inl = bd[0] < p.outlier
+        refined.append((float(cost[0]), th_h, t_h, len(set(best[0][inl].tolist()))))
+        if len(refined) >= 12:
+            break
+    if not refined:
+        return None
+    refined.sort(key=lambda r: r[0])
+    c0, th0, t0, nl = refined[0]
+    cen0 = _rot(th0) @ cq + t0
+    runner = min(
+        (r[0] for r in refined[1:] if np.linalg.norm(_rot(r[1]) @ cq + r[2] - cen0) >= p.distinct
+         or abs(_wrap(np.array(r[1] - th0))) >= 0.15),
+        default=float("inf"),
+    )
+    if nl < p.min_landmarks or runner - c0 < p.margin:
+        return None
+    return Relocalization(th0, t0, np.asarray(center, float), c0, runner, nl)
+
+
+class LocalAssociator:
+    """The agent's unlabeled local association and local SAM update, one per robot.
+
+    :meth:`step` associates a step's measurements and updates ``sam``. Without
+    ``relocalize`` (the default) that is exactly :func:`associate_local` then
+    ``sam.update`` every step. With it: a robot that committed no measurement for
+    ``after`` steps (a detection gap: odometry alone drifts, measured on MRCLAM run 6 up
+    to 0.5 rad and 0.8 m in 26 s, and nearest neighbour then matches the *next* cluster
+    of landmarks at small chi2) is *lost*. While lost its detections are not used for
+    nearest neighbour; they are buffered (``window`` steps) and matched as a
+    constellation against the whole map with the pose correction free
+    (:func:`relocalize`). An accepted correction re-localizes the robot: the step's
+    detections are associated from the corrected pose and the pose starts there. A
+    detection farther than ``new_distance`` from every landmark (a part of the world not
+    yet mapped) is a new landmark and ends the lost state.
+    """
+
+    def __init__(
+        self,
+        gate: float,
+        new_gate: float,
+        relocalize: RelocalizeParams | None = None,
+        split: bool = False,
+        max_range: float | None = None,
+    ) -> None:
+        self.gate = float(gate)
+        self.new_gate = float(new_gate)
+        self.split = bool(split)
+        self.max_range = None if max_range is None else float(max_range)
+        self.params = relocalize
+        self.last_commit: int | None = None
+        self.buffer: list[tuple[int, np.ndarray]] = []
+        self.relocalizations: list[tuple[int, Relocalization]] = []
+
+    @classmethod
+    def from_config(cls, cfg: object) -> LocalAssociator:
+        a = cfg.agent  # type: ignore[attr-defined]
+        params = None
+        if a.relocalize_after is not None:
+            params = RelocalizeParams(
+                after=int(a.relocalize_after),
+                window=int(a.relocalize_window),
+                margin=float(a.relocalize_margin),
+                min_landmarks=int(a.relocalize_min_landmarks),
+                new_distance=float(a.relocalize_new_distance),
+            )
+        return cls(
+            a.association_gate, a.new_landmark_gate, params, a.split_same_step,
+            a.association_max_range,
+        )
+
+    def lost(self, sam: LocalSAM, step: int) -> bool:
+        p = self.params
+        if p is None or sam.landmark_ids.shape[0] == 0 or self.last_commit is None:
+            return False
+        return step - self.last_commit > p.after
+
+    def step(
+        self,
+        sam: LocalSAM,
+        step: int,
+        odometry: Odometry | None,
+        measurements: np.ndarray,
+        sigma_bearing: float,
+        sigma_range: float,
+    ) -> LocalAssociation:
+        """Associate ``measurements`` (m, 2) of ``step`` and update ``sam`` with them."""
+        z_all = np.asarray(measurements, dtype=float).reshape(-1, 2)
+        use = np.ones(z_all.shape[0], dtype=bool)
+        if self.max_range is not None:
+            use = z_all[:, 1] <= self.max_range
+        z = z_all[use]
+        initial = None
+        if self.lost(sam, step) and z.shape[0]:
+            la, initial = self._lost_step(sam, step, odometry, z, sigma_bearing, sigma_range)
+        else:
+            la = associate_local(
+                sam, odometry, z, sigma_bearing, sigma_range, self.gate, self.new_gate,
+                split=self.split,
+            )
+        if not use.all():
+            ids = np.full(z_all.shape[0], -1, dtype=np.int64)
+            is_new = np.zeros(z_all.shape[0], dtype=bool)
+            d2 = np.full(z_all.shape[0], np.inf)
+            ids[use], is_new[use], d2[use] = la.ids, la.is_new, la.d2
+            la = LocalAssociation(ids, is_new, d2)
+        sam.update(
+            step, odometry, z_all, la.ids, sigma_bearing, sigma_range, initial_pose=initial
+        )
+        if initial is not None and self.params is not None:
+            sam.iterate(self.params.iterations)
+        if np.any(la.ids >= 0):
+            self.last_commit = step
+            self.buffer = []
+        return la
+
+    def _lost_step(
+        self,
+        sam: LocalSAM,
+        step: int,
+        odometry: Odometry | None,
+        z: np.ndarray,
+        sigma_bearing: float,
+        sigma_range: float,
+    ) -> tuple[LocalAssociation, gtsam.Pose2 | None]:
+        p = self.params
+        assert p is not None
+        m = z.shape[0]
+        ids = np.full(m, -1, dtype=np.int64)
+        is_new = np.zeros(m, dtype=bool)
+        pred = sam.predict(odometry)
+        self.buffer = [(s, zz) for s, zz in self.buffer if s > step - p.window]
+        self.buffer.append((step, z))
+        pts, heads, zs, groups = [], [], [], []
+        for s, zz in self.buffer:
+            pose = pred if s == step else sam.pose_at(s)
+            pts.append(measurement_points(pose, zz))
+            heads.append(np.full(zz.shape[0], pose.theta()))
+            zs.append(zz)
+            groups.append(np.full(zz.shape[0], s))
+        pts_a = np.concatenate(pts)
+        cov = _point_covariances(
+            np.concatenate(heads), np.concatenate(zs), sigma_bearing, sigma_range, p.point_sigma
+        )
+        lxy = sam.landmark_xy()
+        center = np.array([pred.x(), pred.y()])
+        rel = relocalize(lxy, pts_a, cov, np.concatenate(groups), center, p)
+        if rel is not None:
+            self.relocalizations.append((step, rel))
+            pose = rel.apply(pred)
+            la = associate_at(
+                sam, pose, z, sigma_bearing, sigma_range, self.gate, self.new_gate
+            )
+            return la, pose
+        # Not re-localized: only detections far from every landmark are used (new ones).
+        cur = measurement_points(pred, z)
+        dmin = np.sqrt(((cur[:, None, :] - lxy[None, :, :]) ** 2).sum(-1)).min(axis=1)
+        nxt = sam.next_landmark_id()
+        for i in np.nonzero(dmin > p.new_distance)[0].tolist():
+            ids[i] = nxt
+            is_new[i] = True
+            nxt += 1
+        return LocalAssociation(ids, is_new, np.full(m, np.inf)), None
+
+
+def associate_at(
+    sam: LocalSAM,
+    pose: gtsam.Pose2,
+    measurements: np.ndarray,
+    sigma_bearing: float,
+    sigma_range: float,
+    gate: float,
+    new_gate: float,
+    pose_sigma: tuple[float, float] = (0.05, 0.02),
+) -> LocalAssociation:
+    """Nearest-neighbour association from a given ``pose`` (e.g. re-localized), not the
+    ISAM2 prediction: innovation covariance from each landmark's marginal, the
+    measurement noise and ``pose_sigma`` (m, rad) for the pose; greedy one-to-one as
+    :func:`associate_local`."""
+    z = np.asarray(measurements, dtype=float).reshape(-1, 2)
+    m = z.shape[0]
+    ids = np.full(m, -1, dtype=np.int64)
+    is_new = np.zeros(m, dtype=bool)
+    lids = sam.landmark_ids
+    lxy = sam.landmark_xy()
+    pts = measurement_points(pose, z)
+    dist2 = ((pts[:, None, :] - lxy[None, :, :]) ** 2).sum(-1)
+    k = min(6, lids.shape[0])
+    cand = np.unique(np.argsort(dist2, axis=1, kind="stable")[:, :k])
+    th = pose.theta()
+    ct, st = np.cos(th), np.sin(th)
+    d = lxy[cand] - np.array([pose.x(), pose.y()])
+    qx = ct * d[:, 0] + st * d[:, 1]
+    qy = -st * d[:, 0] + ct * d[:, 1]
+    r2 = np.maximum(qx * qx + qy * qy, 1e-12)
+    r = np.sqrt(r2)
+    hz = np.empty((cand.shape[0], 2, 2))
+    hz[:, 0, 0], hz[:, 0, 1] = -qy / r2, qx / r2
+    hz[:, 1, 0], hz[:, 1, 1] = qx / r, qy / r
+    rt = np.array([[ct, st], [-st, ct]])
+    hl = hz @ rt
+    pll = np.stack([sam.landmark_covariance(int(lids[j])) for j in cand.tolist()])
+    s = hl @ pll @ hl.transpose(0, 2, 1)
+    sxy, sth = pose_sigma
+    # Pose: position like a landmark shift (isotropic), heading straight into the bearing.
+    s += sxy**2 * hl @ hl.transpose(0, 2, 1)
+    s[:, 0, 0] += sigma_bearing**2 + sth**2
+    s[:, 1, 1] += sigma_range**2
+    sinv = np.linalg.inv(s)
+    nu = np.empty((m, cand.shape[0], 2))
+    nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
+    nu[:, :, 1] = z[:, None, 1] - r[None, :]
+    d2 = np.einsum("mci,cij,mcj->mc", nu, sinv, nu)
+    best = d2.min(axis=1)
+    flat = np.argsort(d2, axis=None, kind="stable")
+    used_m = np.zeros(m, dtype=bool)
+    used_c = np.zeros(cand.shape[0], dtype=bool)
+    for f in flat.tolist():
+        i, j = divmod(f, cand.shape[0])
         if d2[i, j] >= gate:
             break
         if used_m[i] or used_c[j]:

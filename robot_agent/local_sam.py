@@ -232,6 +232,7 @@ class LocalSAM:
         landmark_ids: np.ndarray | Sequence[int],
         sigma_bearing: float,
         sigma_range: float,
+        initial_pose: gtsam.Pose2 | None = None,
     ) -> None:
         """Add the pose of ``step`` and its measurements, then one ISAM2 update.
 
@@ -239,7 +240,9 @@ class LocalSAM:
         gets the prior). ``measurements``: (m, 2) ``[bearing rad, range m]``;
         ``landmark_ids``: (m,) local ids from association (-1 = discarded, not added). An
         id not yet in the map creates that landmark, initialized from the predicted pose and
-        the measurement. Sigmas: rad and m, the measurement noise std.
+        the measurement. Sigmas: rad and m, the measurement noise std. ``initial_pose``:
+        the initial estimate of the new pose (and of the landmarks it creates) instead of
+        the prediction, e.g. a re-localized pose (the odometry factor is unchanged).
         """
         step = int(step)
         if self._steps and step <= self._steps[-1]:
@@ -258,7 +261,7 @@ class LocalSAM:
             if odometry is None:
                 raise ValueError(f"step {step}: odometry is required after the first pose")
             u = odometry_pose(odometry)
-            pose = self.pose().compose(u)
+            pose = self.pose().compose(u) if initial_pose is None else initial_pose
             noise = self._noise(
                 (float(odometry.sigma_xy), float(odometry.sigma_xy), float(odometry.sigma_theta))
             )
@@ -283,6 +286,17 @@ class LocalSAM:
         self._isam.update(factors, values)
         self.graph.push_back(factors)
         self._steps.append(step)
+        self._refresh()
+
+    def iterate(self, iterations: int) -> None:
+        """``iterations`` more ISAM2 updates without new factors (each relinearizes and
+        takes one more Gauss-Newton step), e.g. after a large correction."""
+        for _ in range(int(iterations)):
+            self._isam.update()
+        if iterations > 0:
+            self._refresh()
+
+    def _refresh(self) -> None:
         self._estimate = self._isam.calculateEstimate()
         # Values iterate in key order and 'l' keys sort by local id: rows match _lm_ids.
         self._lm_xy = (

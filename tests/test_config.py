@@ -44,6 +44,16 @@ BAD = {
                     "load"),
     "unknown_section": ("sensign: {range: 5}\n", "sensign", "did you mean 'sensing'", "load"),
     "wrong_type": ("sensing: {range: far}\n", "sensing.range", "expected a number", "load"),
+    "relocalize_after_zero": (
+        "agent: {relocalize_after: 0}\n", "agent.relocalize_after", ">= 1", "load"
+    ),
+    "relocalize_window_zero": (
+        "agent: {relocalize_window: 0}\n", "agent.relocalize_window", ">= 1", "load"
+    ),
+    "negative_association_max_range": (
+        "agent: {association_max_range: -1.0}\n", "agent.association_max_range", "> 0",
+        "load",
+    ),
 }
 
 

@@ -1,0 +1,167 @@
+"""Re-localization of a lost robot (agent.relocalize_*) and same-step splitting
+(agent.split_same_step): synthetic clustered maps built with numpy, and defaults that keep
+plain nearest neighbour."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from common import config as cfgmod
+from common.messages import Odometry
+from robot_agent.association import (
+    LocalAssociator,
+    RelocalizeParams,
+    _point_covariances,
+    associate_local,
+    relocalize,
+)
+from robot_agent.local_sam import LocalSAM, measurement_points
+
+SB, SR = 0.0136, 0.05  # rad, m
+PARAMS = RelocalizeParams(after=10, window=10, margin=30.0, min_landmarks=3, new_distance=3.0)
+
+# MRCLAM-like: tight clusters (members 0.2-0.3 m apart) about 2 m apart.
+CLUSTERS = np.array([[1.0, 0.6], [3.2, 0.6], [3.35, 2.55], [1.2, 2.8]])
+OFFSETS = [np.array([[0.0, 0.0], [0.1, -0.17], [0.27, -0.19]]),
+           np.array([[0.0, 0.0], [0.14, 0.12]]),
+           np.array([[0.0, 0.0], [-0.19, 0.15], [0.07, 0.24]]),
+           np.array([[0.0, 0.0], [0.2, 0.0]])]
+MAP = np.concatenate([c + o for c, o in zip(CLUSTERS, OFFSETS, strict=True)])
+CLUSTER_OF = np.concatenate([np.full(len(o), i) for i, o in enumerate(OFFSETS)])
+
+
+def _measure(pose: gtsam.Pose2, pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    q = pose.transformTo(pts.T).T
+    z = np.column_stack((np.arctan2(q[:, 1], q[:, 0]), np.hypot(q[:, 0], q[:, 1])))
+    return z + rng.normal(0.0, [SB, SR], z.shape)
+
+
+def _drifted(true: gtsam.Pose2, dtheta: float, dxy: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(true.x() + dxy[0], true.y() + dxy[1], true.theta() + dtheta)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_relocalize_recovers_the_cluster_nearest_neighbour_gets_wrong(seed):
+    rng = np.random.default_rng(seed)
+    true = gtsam.Pose2(2.2, -2.0, 1.25)  # south of the map, looking north
+    # A drift as after MRCLAM's detection gaps: 0.4 rad, 0.5 m.
+    est = _drifted(true, 0.4, np.array([0.3, -0.4]))
+    z = np.concatenate([_measure(true, MAP, rng) for _ in range(3)])
+    pts = measurement_points(est, z)
+    # Nearest neighbour from the drifted pose puts detections in the wrong cluster.
+    nn = np.argmin(((pts[:, None] - MAP[None]) ** 2).sum(-1), axis=1)
+    truth = np.tile(np.arange(MAP.shape[0]), 3)
+    assert np.mean(CLUSTER_OF[nn] != CLUSTER_OF[truth]) > 0.3
+    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    rel = relocalize(MAP, pts, cov, np.repeat(np.arange(3), MAP.shape[0]),
+                     np.array([est.x(), est.y()]), PARAMS)
+    assert rel is not None
+    fixed = rel.apply(est)
+    assert abs(fixed.theta() - true.theta()) < 0.02
+    assert np.hypot(fixed.x() - true.x(), fixed.y() - true.y()) < 0.05
+    # From the corrected pose every detection lands in its own cluster.
+    nn2 = np.argmin(((measurement_points(fixed, z)[:, None] - MAP[None]) ** 2).sum(-1), axis=1)
+    assert np.all(CLUSTER_OF[nn2] == CLUSTER_OF[truth])
+
+
+def test_relocalize_refuses_an_ambiguous_constellation():
+    # Identical two-member clusters on a 2 m grid and only one of them seen: every
+    # cluster fits equally well, so no correction may be accepted.
+    rng = np.random.default_rng(3)
+    grid = np.array([[x, y] for x in (0.0, 2.0, 4.0) for y in (0.0, 2.0, 4.0)])
+    lms = np.concatenate([grid, grid + [0.2, 0.0]])
+    true = gtsam.Pose2(2.1, -1.5, np.pi / 2)
+    est = _drifted(true, 0.05, np.array([0.6, 0.1]))
+    seen = np.array([1, 1 + 9])  # cluster at (0, 2)... and its twin member
+    z = np.concatenate([_measure(true, lms[seen], rng) for _ in range(4)])
+    pts = measurement_points(est, z)
+    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    p = RelocalizeParams(after=10, window=10, margin=30.0, min_landmarks=2, new_distance=3.0)
+    assert relocalize(lms, pts, cov, np.repeat(np.arange(4), 2),
+                      np.array([est.x(), est.y()]), p) is None
+
+
+def _odo(a: gtsam.Pose2, b: gtsam.Pose2, s_xy=0.005, s_th=0.017) -> Odometry:
+    rel = a.between(b)
+    return Odometry(dx=rel.x(), dy=rel.y(), dtheta=rel.theta(), sigma_xy=s_xy, sigma_theta=s_th)
+
+
+def test_lost_robot_relocalizes_instead_of_matching_the_next_cluster():
+    """A robot maps the clusters, drives blind while its odometry drifts by 0.35 rad, then
+    sees them again: the associator re-localizes and every re-sighting goes to its own
+    landmark, where plain nearest neighbour commits cross-cluster associations."""
+    rng = np.random.default_rng(5)
+
+    def drive(assoc: LocalAssociator) -> tuple[int, int]:
+        sam = LocalSAM(1e-3, 1e-3)
+        true = gtsam.Pose2(2.2, -2.0, 1.25)
+        creator: dict[int, int] = {}
+        wrong = right = 0
+        r = np.random.default_rng(11)
+        for k in range(40):
+            nxt = true.compose(gtsam.Pose2(0.02, 0.0, 0.0))
+            odo = None if k == 0 else _odo(true, nxt)
+            if k > 0 and 12 <= k < 30:
+                # Blind stretch: odometry under-reports the turn by 0.35 rad in total.
+                odo = Odometry(dx=odo.dx, dy=odo.dy, dtheta=odo.dtheta + 0.35 / 18,
+                               sigma_xy=odo.sigma_xy, sigma_theta=odo.sigma_theta)
+            if k > 0:
+                true = nxt
+            vis = np.arange(MAP.shape[0]) if (k < 12 or k >= 30) else np.zeros(0, int)
+            z = _measure(true, MAP[vis], r) if vis.size else np.zeros((0, 2))
+            la = assoc.step(sam, k, odo, z, SB, SR)
+            for lid, new, t in zip(la.ids.tolist(), la.is_new.tolist(), vis.tolist()):
+                if lid < 0:
+                    continue
+                if new:
+                    creator[lid] = t
+                elif k >= 30:
+                    same = CLUSTER_OF[creator[lid]] == CLUSTER_OF[t]
+                    right += int(same)
+                    wrong += int(not same)
+        return right, wrong
+
+    _, wrong_nn = drive(LocalAssociator(9.21, 25.0))
+    right, wrong = drive(LocalAssociator(9.21, 25.0, PARAMS))
+    assert wrong_nn > 0
+    assert wrong == 0 and right > 0
+
+
+def test_split_same_step_creates_the_second_member():
+    sam = LocalSAM(1e-3, 1e-3)
+    one = np.array([[0.0, 3.0]])
+    sam.update(0, None, one, np.array([0]), SB, 0.178)
+    odo = Odometry(dx=0.0, dy=0.0, dtheta=0.0, sigma_xy=0.005, sigma_theta=0.017)
+    # Two detections of one step 0.15 m apart in range: inside every gate of landmark 0.
+    z = np.array([[0.0, 3.0], [0.0, 3.15]])
+    plain = associate_local(sam, odo, z, SB, 0.178, 9.21, 25.0)
+    split = associate_local(sam, odo, z, SB, 0.178, 9.21, 25.0, split=True)
+    assert sorted(plain.ids.tolist()) == [-1, 0]
+    assert sorted(split.ids.tolist()) == [0, 1] and split.is_new.sum() == 1
+
+
+def test_defaults_are_plain_nearest_neighbour():
+    cfg = cfgmod.load("default.yaml")
+    a = cfg.agent
+    assert a.relocalize_after is None and not a.split_same_step
+    assert a.association_max_range is None
+    assoc = LocalAssociator.from_config(cfg)
+    assert assoc.params is None
+    # Bit-identical to associate_local + sam.update on a drive with a blind stretch.
+    rng = np.random.default_rng(7)
+    s1, s2 = LocalSAM(1e-3, 1e-3), LocalSAM(1e-3, 1e-3)
+    true = gtsam.Pose2(2.2, -2.0, 1.25)
+    for k in range(30):
+        nxt = true.compose(gtsam.Pose2(0.05, 0.0, 0.02))
+        odo = None if k == 0 else _odo(true, nxt)
+        if k > 0:
+            true = nxt
+        z = _measure(true, MAP, rng) if not 10 <= k < 25 else np.zeros((0, 2))
+        la = associate_local(s1, odo, z, SB, SR, a.association_gate, a.new_landmark_gate)
+        s1.update(k, odo, z, la.ids, SB, SR)
+        lb = assoc.step(s2, k, odo, z, SB, SR)
+        assert np.array_equal(la.ids, lb.ids)
+    assert np.array_equal(s1.landmark_xy(), s2.landmark_xy())
+    assert s1.pose().equals(s2.pose(), 0.0)
