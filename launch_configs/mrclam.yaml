@@ -72,10 +72,12 @@ agent:
   #   + relocalize_after: 10, relocalize_margin: 10: 1.09 m;
   #   + relocalize_after: 10, relocalize_margin: 30: 0.392 m (0.18-0.32 m for 4 robots);
   #   + relocalize_after: 5, relocalize_margin: 30: 1.15 m (robot 3 at 4.2 m).
-  # The full replay with the 0.392 m setting: local 1.518 m, neighborhood 1.666 m
-  # (robot 4's trajectory diverged there, 4.2 m), against 0.918 m without: the result
-  # flips with small changes, and inside the clusters nearest neighbour still mixes the
-  # members (pair precision 0.6 even where every cluster is right).
+  # The full replay with the 0.392 m setting: local 1.518 m, neighborhood 1.666 m, against
+  # 0.918 m without. Robots 0-3 end exactly as in the bench (0.18, 0.24, 0.95, 0.27 m);
+  # robot 4 accepted one wrong map match with another robot (correspondence precision 0),
+  # the scorer aligns its maps through that neighborhood: 5.9 m. And inside the clusters
+  # nearest neighbour still mixes the members (pair precision 0.6 where every cluster is
+  # right), which alone keeps the maps at 0.2-0.3 m.
   # split_same_step: true
   # relocalize_after: 10
   # relocalize_margin: 30.0
