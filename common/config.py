@@ -200,6 +200,19 @@ class AssociationConfig:
         "ratio >= 1; a match is accepted only if its quality (inliers - conflicts) is at "
         "least this many times the best different hypothesis' (1 = the margin alone)",
     )
+    match_min_quality: int = _k(
+        6,
+        "count; a match's quality (inliers - conflicts) must reach this (the false-match "
+        "guard; 6 measured on random constellations of 100-250 landmarks)",
+    )
+    match_conflict_radius: float = _k(
+        1.0,
+        "m; a landmark of the other map this close under a hypothesis but not gated in is "
+        "a conflict (about the world's smallest landmark separation; 0 = no conflicts)",
+    )
+    match_min_side: float = _k(
+        0.5, "m; constellation triangles with a shorter side are not used (no orientation)"
+    )
     retry_growth: int = _k(
         2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
         "this many"
@@ -597,6 +610,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_min_landmarks >= 3, source, "association.match_min_landmarks", "must be >= 3")
     _check(asc.match_tolerance > 0, source, "association.match_tolerance", "must be > 0 m")
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
+    _check(asc.match_min_quality >= 1, source, "association.match_min_quality", "must be >= 1")
+    _check(
+        asc.match_conflict_radius >= 0, source, "association.match_conflict_radius",
+        "must be >= 0 m",
+    )
+    _check(asc.match_min_side >= 0, source, "association.match_min_side", "must be >= 0 m")
     _check(
         asc.match_runner_ratio >= 1, source, "association.match_runner_ratio", "must be >= 1"
     )

@@ -596,13 +596,13 @@ class KnownAssociator:
 
 @dataclass(frozen=True)
 class MatchParams:
-    """Parameters of :func:`match_maps` (the first three are ``cfg.association``)."""
+    """Parameters of :func:`match_maps` (those marked cfg are ``cfg.association.match_*``)."""
 
     min_landmarks: int = 4  # count; inliers needed (cfg.association.match_min_landmarks)
     tolerance: float = 0.3  # m; side-length tolerance (cfg.association.match_tolerance)
     chi2: float = 9.21  # chi2 2 dof; per-landmark gate (cfg.association.match_chi2)
     neighbors: int = 6  # count; nearest neighbours of a landmark forming its triangles
-    min_side: float = 0.5  # m; shorter triangle sides carry no orientation information
+    min_side: float = 0.5  # m; shorter triangle sides carry no orientation information (cfg)
     max_side: float = 12.0  # m; longer sides mostly join landmarks seen far apart
     max_hypotheses: int = 4000  # count; triangle pairs kept (random subset beyond)
     max_verify: int = 400  # count; hypothesis clusters scored (batch, vectorized)
@@ -611,7 +611,7 @@ class MatchParams:
     # overlaps (tests' generator, 100-250 landmarks in 30 m x 30 m, 2-5 cm noise): with 4
     # (the config's match_min_landmarks) 4 % of the matches claimed were chance alignments,
     # with 5 0.6 %, with 6 none, while 98.5 % of the overlaps sharing >= 6 still matched.
-    min_quality: int = 6
+    min_quality: int = 6  # (cfg.association.match_min_quality)
     margin: int = 2  # count; quality (inliers - conflicts) over the best different hypothesis
     # ratio; ... and at least this many times its quality (cfg.association.
     # match_runner_ratio). At paper scale (thousands of searches a run) a chance alignment
@@ -623,7 +623,8 @@ class MatchParams:
     # chance alignments that still passed 0.187-0.303 m (7-8 inliers, runner-up 2-3).
     max_rms: float = float("inf")
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
-    # (about the world's minimum landmark separation: two true landmarks are never closer)
+    # (about the world's minimum landmark separation: two true landmarks are never closer;
+    # cfg.association.match_conflict_radius)
     max_conflict_ratio: float = 0.2  # conflicts allowed per inlier
     refine_iterations: int = 3  # count; fit-then-regate rounds per hypothesis
     distinct_angle: float = 0.05  # rad; hypotheses farther apart than this are different
@@ -632,8 +633,12 @@ class MatchParams:
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
-        match_runner_ratio, match_max_rms)."""
+        match_runner_ratio, match_max_rms, match_min_quality, match_conflict_radius,
+        match_min_side)."""
         return cls(
+            min_quality=int(assoc_cfg.match_min_quality),  # type: ignore[attr-defined]
+            conflict_radius=float(assoc_cfg.match_conflict_radius),  # type: ignore[attr-defined]
+            min_side=float(assoc_cfg.match_min_side),  # type: ignore[attr-defined]
             min_landmarks=int(assoc_cfg.match_min_landmarks),  # type: ignore[attr-defined]
             tolerance=float(assoc_cfg.match_tolerance),  # type: ignore[attr-defined]
             chi2=float(assoc_cfg.match_chi2),  # type: ignore[attr-defined]

@@ -267,3 +267,99 @@ def test_max_rms_refuses_a_loose_fit():
     p = MatchParams.from_config(load(None, {"association.match_max_rms": 0.15}).association)
     assert not _accept(loose, 2, p) and _accept(tight, 2, p)
     assert _accept(loose, 2, MatchParams.from_config(load().association))  # default: no limit
+
+
+def _clustered(rng: np.random.Generator, clusters: int, size: float) -> list[np.ndarray]:
+    """Landmarks in tight clusters as in MRCLAM run 6: 2-3 members 0.2-0.35 m apart,
+    cluster centres at least 1.7 m apart. One (k, 2) array per cluster."""
+    centres = _landmarks(rng, clusters, size, sep=1.7)
+    out = []
+    for c in centres:
+        k = int(rng.integers(2, 4))
+        ang = rng.uniform(0, 2 * np.pi) + np.arange(k) * 2 * np.pi / k
+        rad = rng.uniform(0.12, 0.2)  # members 0.2-0.35 m apart
+        out.append(c + rad * np.column_stack((np.cos(ang), np.sin(ang))))
+    return out
+
+
+def _clustered_maps(seed: int, dup_offset: float = 0.25):
+    """Map A: every member (2 cm noise). Map B: the same landmarks in another frame (2 cm
+    noise) plus, per cluster, one duplicate ``dup_offset`` m outside the cluster (a
+    landmark estimate that absorbed cluster-mates' measurements: beyond the gate of every
+    member, closer than a metre). Returns A, cov A, B, cov B, true transform (B in A),
+    and for each B row the A row it truly is (-1: duplicate)."""
+    rng = np.random.default_rng(seed)
+    cl = _clustered(rng, 8, 10.0)
+    world = np.concatenate(cl)
+    sig = 0.02
+    a = world + rng.normal(0, sig, world.shape)
+    tf = gtsam.Pose2(rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi))
+    b_rows, truth = [], []
+    start = 0
+    for members in cl:
+        for j in range(members.shape[0]):
+            b_rows.append(world[start + j])
+            truth.append(start + j)
+        c = members.mean(0)
+        away = (members[0] - c) / np.linalg.norm(members[0] - c)
+        b_rows.append(members[0] + dup_offset * away)
+        truth.append(-1)
+        start += members.shape[0]
+    bw = np.asarray(b_rows) + rng.normal(0, sig, (len(b_rows), 2))
+    b = tf.inverse().transformFrom(bw.T).T  # world (= A frame) -> B frame
+    cov_a = np.tile(np.eye(2) * sig**2, (a.shape[0], 1, 1))
+    cov_b = np.tile(np.eye(2) * sig**2, (b.shape[0], 1, 1))
+    return a, cov_a, b, cov_b, tf, np.asarray(truth)
+
+
+CLUSTER_KEYS = {
+    "association.match_conflict_radius": 0.15,
+    "association.match_min_side": 1.0,
+    "association.match_min_quality": 8,
+}
+
+
+def test_match_param_keys_default_to_the_simulation_values():
+    from common.config import load
+
+    assert MatchParams.from_config(load().association) == MatchParams()
+    p = MatchParams.from_config(load(None, CLUSTER_KEYS).association)
+    assert (p.conflict_radius, p.min_side, p.min_quality) == (0.15, 1.0, 8)
+
+
+def test_clustered_constellation_needs_the_cluster_keys():
+    """Tight clusters with one mixed duplicate per cluster (MRCLAM run 6): with the
+    default conflict radius (1 m) every duplicate is a conflict of the true overlap and
+    it is refused; with the cluster keys the true match is found, every pair right."""
+    from common.config import load
+
+    default = MatchParams.from_config(load().association)
+    clustered = MatchParams.from_config(load(None, CLUSTER_KEYS).association)
+    refused = found = 0
+    for seed in range(8):
+        a, ca, b, cb, tf, truth = _clustered_maps(seed)
+        refused += match_maps(a, ca, b, cb, default, np.random.default_rng(0)) is None
+        m = match_maps(a, ca, b, cb, clustered, np.random.default_rng(0))
+        if m is None:
+            continue  # measured: 1 of the 8 (too few triangles left among the duplicates)
+        assert np.all(truth[m.pairs[:, 1]] == m.pairs[:, 0]), seed
+        assert m.inliers >= 16 and m.conflicts <= 1, seed
+        assert abs(m.transform.theta() - tf.theta()) < 0.02, seed
+        assert np.hypot(m.transform.x() - tf.x(), m.transform.y() - tf.y()) < 0.05, seed
+        found += 1
+    assert refused == 8
+    assert found >= 7
+
+
+def test_cluster_keys_still_refuse_chance_alignments():
+    """Two unrelated clustered constellations: with the cluster keys (smaller conflict
+    radius, fewer triangles) no match is claimed."""
+    from common.config import load
+
+    p = MatchParams.from_config(load(None, CLUSTER_KEYS).association)
+    claimed = 0
+    for seed in range(12):
+        a, ca, _, _, _, _ = _clustered_maps(seed)
+        _, _, b, cb, _, _ = _clustered_maps(1000 + seed)
+        claimed += match_maps(a, ca, b, cb, p, np.random.default_rng(0)) is not None
+    assert claimed == 0

@@ -50,6 +50,17 @@ BAD = {
     "relocalize_window_zero": (
         "agent: {relocalize_window: 0}\n", "agent.relocalize_window", ">= 1", "load"
     ),
+    "match_min_quality_zero": (
+        "association: {match_min_quality: 0}\n", "association.match_min_quality", ">= 1",
+        "load",
+    ),
+    "negative_match_conflict_radius": (
+        "association: {match_conflict_radius: -0.1}\n", "association.match_conflict_radius",
+        ">= 0", "load",
+    ),
+    "negative_match_min_side": (
+        "association: {match_min_side: -1}\n", "association.match_min_side", ">= 0", "load"
+    ),
     "negative_association_max_range": (
         "agent: {association_max_range: -1.0}\n", "agent.association_max_range", "> 0",
         "load",
