@@ -62,25 +62,45 @@ agent:
   # so its cost grows with the run; the maps change little in 4 s (the robots drive at
   # about 0.1-0.2 m/s) and the last condense is at most 9 steps before the end.
   condense_every: 10
-  # Unlabeled association (issue 6), NOT enabled: measured, it does not help the full run
-  # yet. Run 6's 15 landmarks stand in 6 tight clusters (members 0.18-0.36 m apart,
-  # clusters 1.7-3 m apart; members closer than the range noise), and the robots go up to
-  # 78 s without a detection, after which odometry alone is off by up to 0.5 rad / 0.8 m.
+  # Unlabeled association (issue 6). Run 6's 15 landmarks stand in 6 tight clusters
+  # (members 0.18-0.36 m apart, clusters 1.7-3 m apart; members closer than the range
+  # noise), and the robots go up to 78 s without a detection, after which odometry alone
+  # is off by up to 0.5 rad / 0.8 m.
   # bench/mrclam_local_association.py (local maps only, no comms, rigid fit to truth),
   # mean over the 5 robots of the local-map RMSE: plain nearest neighbour 0.864 m; with
   #   split_same_step: true alone 1.40 m;
   #   + relocalize_after: 10, relocalize_margin: 10: 1.09 m;
   #   + relocalize_after: 10, relocalize_margin: 30: 0.392 m (0.18-0.32 m for 4 robots);
   #   + relocalize_after: 5, relocalize_margin: 30: 1.15 m (robot 3 at 4.2 m).
-  # The full replay with the 0.392 m setting: local 1.518 m, neighborhood 1.666 m, against
-  # 0.918 m without. Robots 0-3 end exactly as in the bench (0.18, 0.24, 0.95, 0.27 m);
-  # robot 4 accepted one wrong map match with another robot (correspondence precision 0),
-  # the scorer aligns its maps through that neighborhood: 5.9 m. And inside the clusters
-  # nearest neighbour still mixes the members (pair precision 0.6 where every cluster is
-  # right), which alone keeps the maps at 0.2-0.3 m.
-  # split_same_step: true
-  # relocalize_after: 10
-  # relocalize_margin: 30.0
+  # The full replay (landmark RMSE local / neighborhood; centralized 0.035 m):
+  #   plain nearest neighbour, default map matching: 0.918 / 0.918 m;
+  #   the 0.392 m setting, default map matching: 1.518 / 1.666 m (robot 4 accepted one
+  #     chance alignment with another robot, correspondence precision 0: 5.9 m);
+  #   the 0.392 m setting with the association section's matching keys (enabled here):
+  #     0.716 / 0.597 m, correspondences P / R 0.553 / 0.182, local association P / R
+  #     0.608 / 0.248, wall 158 s; at the end robots 0 and 3 at 0.23 m, 1, 2 and 4 at
+  #     0.80-0.88 m (robot 2's own map is 0.95 m off, and it is in their neighborhoods).
+  # Inside the clusters nearest neighbour still mixes the members (pair precision 0.6
+  # where every cluster is right), which alone keeps the maps at 0.2-0.3 m.
+  split_same_step: true
+  relocalize_after: 10
+  relocalize_margin: 30.0
+association:
+  # Map matching for run 6's clustered landmarks (unlabeled association only; known mode
+  # matches by truth id). bench/mrclam_match_maps.py --every 50 (local maps with the
+  # relocalization settings above, every pair of robots every 50 steps, 380 searches,
+  # judged against truth): the defaults (conflict radius 1 m, triangle sides >= 0.5 m,
+  # quality >= 6) accept 6 matches, 3 of them chance alignments 8-10 m off (every
+  # cluster-mate within 1 m counts as a conflict, so the true overlap scores below its
+  # chance alignments). Conflict radius 0.15 m (under the 0.18 m closest pair of
+  # landmarks), sides >= 1 m (only sides between clusters: a side inside a cluster is
+  # shorter than the range noise) and quality >= 8: 105 matches, none off by more than
+  # 3 m, 9 of the 10 robot pairs matched; matched pairs: 806 same landmark, 557 the same
+  # cluster's other member, 51 another cluster (those with robot 2's map, 0.95 m off).
+  # Quality >= 6 there: 125 matches, 7 of them chance alignments (6-8 inliers).
+  match_conflict_radius: 0.15  # m
+  match_min_side: 1.0          # m
+  match_min_quality: 8
 neighborhood:
   k: 5                        # the whole team: 5 robots
   # Re-solve with the condense schedule: a refresh between two condenses would only see
