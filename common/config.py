@@ -136,6 +136,12 @@ class AgentConfig:
         "m or null; unlabeled detections farther than this are not used (null = all): far, "
         "the range noise can exceed the spacing of landmarks",
     )
+    range_sigma_per_m: float | None = _k(
+        None,
+        "m per m or null; unlabeled association: the range std of a detection is this times "
+        "its range (at least this times 1 m), in gating and in its factor, instead of "
+        "sensing.sigma_range (null)",
+    )
     split_same_step: bool = _k(
         False,
         "bool; a detection whose every plausible landmark (inside new_landmark_gate) went to "
@@ -563,6 +569,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(
         a.association_max_range is None or a.association_max_range > 0,
         source, "agent.association_max_range", "must be null or > 0 m",
+    )
+    _check(
+        a.range_sigma_per_m is None or a.range_sigma_per_m > 0,
+        source, "agent.range_sigma_per_m", "must be null or > 0",
     )
     _check(a.relocalize_window >= 1, source, "agent.relocalize_window", "must be >= 1")
     _check(a.relocalize_margin >= 0, source, "agent.relocalize_margin", "must be >= 0")

@@ -81,7 +81,11 @@ agent:
   #     0.608 / 0.248, wall 158 s; at the end robots 0 and 3 at 0.23 m, 1, 2 and 4 at
   #     0.80-0.88 m (robot 2's own map is 0.95 m off, and it is in their neighborhoods).
   # Inside the clusters nearest neighbour still mixes the members (pair precision 0.6
-  # where every cluster is right), which alone keeps the maps at 0.2-0.3 m.
+  # where every cluster is right), which alone keeps the maps at 0.2-0.3 m. Tried against
+  # that, in the bench (mean local RMSE, 0.392 m with the settings here), and not enabled:
+  #   range_sigma_per_m: 0.03 (range std 0.03 m per m, in gating and factors): 0.663 m,
+  #     0.045: 0.556 m (robots 0, 1 a little better, 2 and 4 worse; pair precision the same);
+  #   association_max_range: 3.0: 2.44 m, 4.5: 2.35 m (the robots are lost far more often).
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0

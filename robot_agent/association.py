@@ -64,6 +64,19 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _innovation_d2(nu: np.ndarray, s: np.ndarray, sigma_range: float | np.ndarray) -> np.ndarray:
+    """(m, c) chi2 of innovations ``nu`` (m, c, 2) under ``s`` (c, 2, 2) plus the range
+    variance: ``sigma_range`` a scalar (m) or one per measurement (m,)."""
+    sr = np.asarray(sigma_range, dtype=float)
+    if sr.ndim == 0:
+        s = s.copy()
+        s[:, 1, 1] += float(sr) ** 2
+        return np.einsum("mci,cij,mcj->mc", nu, np.linalg.inv(s), nu)
+    sm = np.repeat(s[None], nu.shape[0], axis=0)
+    sm[:, :, 1, 1] += sr[:, None] ** 2
+    return np.einsum("mci,mcij,mcj->mc", nu, np.linalg.inv(sm), nu)
+
+
 def associate_local(
     sam: LocalSAM,
     odometry: Odometry | None,
@@ -135,13 +148,10 @@ def associate_local(
     s = hx @ pxx @ hx.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1)
     s += hl @ pll @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2
-    s[:, 1, 1] += sigma_range**2
-    sinv = np.linalg.inv(s)
-
     nu = np.empty((m, c, 2))
     nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
     nu[:, :, 1] = z[:, None, 1] - r[None, :]
-    d2 = np.einsum("mci,cij,mcj->mc", nu, sinv, nu)
+    d2 = _innovation_d2(nu, s, sigma_range)
     best[:] = d2.min(axis=1)
 
     # Greedy one-to-one assignment in increasing distance (deterministic tie-break by
@@ -372,8 +382,10 @@ class LocalAssociator:
         relocalize: RelocalizeParams | None = None,
         split: bool = False,
         max_range: float | None = None,
+        range_sigma_per_m: float | None = None,
     ) -> None:
         self.gate = float(gate)
+        self.range_sigma_per_m = None if range_sigma_per_m is None else float(range_sigma_per_m)
         self.new_gate = float(new_gate)
         self.split = bool(split)
         self.max_range = None if max_range is None else float(max_range)
@@ -396,8 +408,15 @@ class LocalAssociator:
             )
         return cls(
             a.association_gate, a.new_landmark_gate, params, a.split_same_step,
-            a.association_max_range,
+            a.association_max_range, a.range_sigma_per_m,
         )
+
+    def range_sigma(self, z: np.ndarray, sigma_range: float) -> float | np.ndarray:
+        """The range std of each detection (m,) with ``range_sigma_per_m`` (that times the
+        range, at least that times 1 m), else the scalar ``sigma_range``."""
+        if self.range_sigma_per_m is None:
+            return sigma_range
+        return self.range_sigma_per_m * np.maximum(np.asarray(z, float).reshape(-1, 2)[:, 1], 1.0)
 
     def lost(self, sam: LocalSAM, step: int) -> bool:
         p = self.params
@@ -425,8 +444,8 @@ class LocalAssociator:
             la, initial = self._lost_step(sam, step, odometry, z, sigma_bearing, sigma_range)
         else:
             la = associate_local(
-                sam, odometry, z, sigma_bearing, sigma_range, self.gate, self.new_gate,
-                split=self.split,
+                sam, odometry, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
+                self.new_gate, split=self.split,
             )
         if not use.all():
             ids = np.full(z_all.shape[0], -1, dtype=np.int64)
@@ -435,7 +454,8 @@ class LocalAssociator:
             ids[use], is_new[use], d2[use] = la.ids, la.is_new, la.d2
             la = LocalAssociation(ids, is_new, d2)
         sam.update(
-            step, odometry, z_all, la.ids, sigma_bearing, sigma_range, initial_pose=initial
+            step, odometry, z_all, la.ids, sigma_bearing, self.range_sigma(z_all, sigma_range),
+            initial_pose=initial,
         )
         if initial is not None and self.params is not None:
             sam.iterate(self.params.iterations)
@@ -469,8 +489,10 @@ class LocalAssociator:
             zs.append(zz)
             groups.append(np.full(zz.shape[0], s))
         pts_a = np.concatenate(pts)
+        zs_a = np.concatenate(zs)
         cov = _point_covariances(
-            np.concatenate(heads), np.concatenate(zs), sigma_bearing, sigma_range, p.point_sigma
+            np.concatenate(heads), zs_a, sigma_bearing, self.range_sigma(zs_a, sigma_range),
+            p.point_sigma,
         )
         lxy = sam.landmark_xy()
         center = np.array([pred.x(), pred.y()])
@@ -479,7 +501,8 @@ class LocalAssociator:
             self.relocalizations.append((step, rel))
             pose = rel.apply(pred)
             la = associate_at(
-                sam, pose, z, sigma_bearing, sigma_range, self.gate, self.new_gate
+                sam, pose, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
+                self.new_gate,
             )
             return la, pose
         # Not re-localized: only detections far from every landmark are used (new ones).
@@ -535,12 +558,10 @@ def associate_at(
     # Pose: position like a landmark shift (isotropic), heading straight into the bearing.
     s += sxy**2 * hl @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2 + sth**2
-    s[:, 1, 1] += sigma_range**2
-    sinv = np.linalg.inv(s)
     nu = np.empty((m, cand.shape[0], 2))
     nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
     nu[:, :, 1] = z[:, None, 1] - r[None, :]
-    d2 = np.einsum("mci,cij,mcj->mc", nu, sinv, nu)
+    d2 = _innovation_d2(nu, s, sigma_range)
     best = d2.min(axis=1)
     flat = np.argsort(d2, axis=None, kind="stable")
     used_m = np.zeros(m, dtype=bool)

@@ -216,12 +216,16 @@ class LocalSAM:
         key = (*sigmas, float(robust))
         model = self._noise_cache.get(key)
         if model is None:
-            model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
-            if robust and self._robust_kernel is not None:
-                model = gtsam.noiseModel.Robust.Create(
-                    gtsam.noiseModel.mEstimator.Huber.Create(self._robust_kernel), model
-                )
+            model = self._make_noise(sigmas, robust)
             self._noise_cache[key] = model
+        return model
+
+    def _make_noise(self, sigmas: tuple[float, ...], robust: bool = False) -> gtsam.noiseModel.Base:
+        model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
+        if robust and self._robust_kernel is not None:
+            model = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self._robust_kernel), model
+            )
         return model
 
     def update(
@@ -240,7 +244,8 @@ class LocalSAM:
         gets the prior). ``measurements``: (m, 2) ``[bearing rad, range m]``;
         ``landmark_ids``: (m,) local ids from association (-1 = discarded, not added). An
         id not yet in the map creates that landmark, initialized from the predicted pose and
-        the measurement. Sigmas: rad and m, the measurement noise std. ``initial_pose``:
+        the measurement. Sigmas: rad and m, the measurement noise std (``sigma_range`` may
+        be one per measurement, (m,)). ``initial_pose``:
         the initial estimate of the new pose (and of the landmarks it creates) instead of
         the prediction, e.g. a re-localized pose (the odometry factor is unchanged).
         """
@@ -270,10 +275,21 @@ class LocalSAM:
 
         keep = ids >= 0
         if np.any(keep):
-            meas_noise = self._noise((float(sigma_bearing), float(sigma_range)), robust=True)
+            sr = np.asarray(sigma_range, dtype=float)
+            if sr.ndim == 0:
+                noises = [self._noise((float(sigma_bearing), float(sr)), robust=True)] * int(
+                    keep.sum()
+                )
+            else:  # one range std per measurement (not cached: ranges are continuous)
+                noises = [
+                    self._make_noise((float(sigma_bearing), float(v)), robust=True)
+                    for v in sr.reshape(-1)[keep].tolist()
+                ]
             pts = measurement_points(pose, z[keep])
             new_ids: list[int] = []
-            for (b, r), lid, pt in zip(z[keep], ids[keep].tolist(), pts, strict=True):
+            for (b, r), lid, pt, meas_noise in zip(
+                z[keep], ids[keep].tolist(), pts, noises, strict=True
+            ):
                 lk = landmark_key(lid)
                 factors.add(gtsam.BearingRangeFactor2D(xk, lk, gtsam.Rot2(b), r, meas_noise))
                 if lid not in self._lm_set and lid not in new_ids:

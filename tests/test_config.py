@@ -61,6 +61,9 @@ BAD = {
     "negative_match_min_side": (
         "association: {match_min_side: -1}\n", "association.match_min_side", ">= 0", "load"
     ),
+    "zero_range_sigma_per_m": (
+        "agent: {range_sigma_per_m: 0}\n", "agent.range_sigma_per_m", "> 0", "load"
+    ),
     "negative_association_max_range": (
         "agent: {association_max_range: -1.0}\n", "agent.association_max_range", "> 0",
         "load",

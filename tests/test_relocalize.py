@@ -146,9 +146,9 @@ def test_defaults_are_plain_nearest_neighbour():
     cfg = cfgmod.load("default.yaml")
     a = cfg.agent
     assert a.relocalize_after is None and not a.split_same_step
-    assert a.association_max_range is None
+    assert a.association_max_range is None and a.range_sigma_per_m is None
     assoc = LocalAssociator.from_config(cfg)
-    assert assoc.params is None
+    assert assoc.params is None and assoc.range_sigma(np.ones((3, 2)), SR) == SR
     # Bit-identical to associate_local + sam.update on a drive with a blind stretch.
     rng = np.random.default_rng(7)
     s1, s2 = LocalSAM(1e-3, 1e-3), LocalSAM(1e-3, 1e-3)
@@ -165,3 +165,32 @@ def test_defaults_are_plain_nearest_neighbour():
         assert np.array_equal(la.ids, lb.ids)
     assert np.array_equal(s1.landmark_xy(), s2.landmark_xy())
     assert s1.pose().equals(s2.pose(), 0.0)
+
+
+def test_range_sigma_per_m_scales_gating_and_factor_with_range():
+    """agent.range_sigma_per_m: the same 0.3 m range error is outside the gate at 1.5 m
+    (std 0.045 m) and inside at 8 m (0.24 m); an array of equal stds is exactly the
+    scalar; the factor uses the per-detection std (a near detection pulls harder)."""
+    cfg = cfgmod.load("default.yaml", {"agent.range_sigma_per_m": 0.03})
+    assoc = LocalAssociator.from_config(cfg)
+    z_far = np.array([[0.0, 8.0], [0.1, 0.5]])
+    assert np.allclose(assoc.range_sigma(z_far, 0.178), [0.24, 0.03])
+    odo = Odometry(dx=0.0, dy=0.0, dtheta=0.0, sigma_xy=1e-4, sigma_theta=1e-4)
+    for rng_m, inside in ((1.5, False), (8.0, True)):
+        sam = LocalSAM(1e-4, 1e-4)
+        sam.update(0, None, np.array([[0.0, rng_m]]), np.array([0]), SB, 0.01)
+        z = np.array([[0.0, rng_m + 0.3]])
+        la = associate_local(sam, odo, z, SB, assoc.range_sigma(z, 0.178), 9.21, 25.0)
+        assert (la.ids[0] == 0) == inside, (rng_m, la.d2)
+        same = associate_local(sam, odo, z, SB, np.full(1, 0.07), 9.21, 25.0)
+        assert np.array_equal(
+            same.d2, associate_local(sam, odo, z, SB, 0.07, 9.21, 25.0).d2
+        )
+    # Factor: two detections of one landmark, 0.2 m apart in range, one near-weighted.
+    def fused(sig: np.ndarray) -> float:
+        sam = LocalSAM(1e-4, 1e-4)
+        sam.update(0, None, np.array([[0.0, 2.0], [0.0, 2.2]]), np.array([0, 0]), SB, sig)
+        return float(sam.landmark_xy()[0, 0])
+    assert fused(np.array([0.05, 0.05])) == pytest.approx(2.1, abs=1e-3)
+    assert fused(np.array([0.02, 0.2])) == pytest.approx(2.0 + 0.2 / 101, abs=2e-3)
+    assert fused(np.array([0.05, 0.05])) == fused(0.05)
