@@ -102,6 +102,10 @@ association:
   # 3 m, 9 of the 10 robot pairs matched; matched pairs: 806 same landmark, 557 the same
   # cluster's other member, 51 another cluster (those with robot 2's map, 0.95 m off).
   # Quality >= 6 there: 125 matches, 7 of them chance alignments (6-8 inliers).
+  # They need the relocalization settings: with plain nearest neighbour (split_same_step
+  # false, relocalize_after null) and these keys the full replay ends at local 2.495 m,
+  # neighborhood 2.405 m (correspondences P / R 0.407 / 0.077), worse than the 0.918 m of
+  # the default matching there: those local maps are too wrong to match safely.
   match_conflict_radius: 0.15  # m
   match_min_side: 1.0          # m
   match_min_quality: 8
