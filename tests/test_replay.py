@@ -150,12 +150,13 @@ def test_known_association_accuracy(known):
     assert summary["correspondences"]["precision"] == 1.0
 
 
-# Measured with the agents of this writing: neighborhood 1.04 m against a centralized
-# 0.037 m. Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart, and the
-# agents' greedy nearest-neighbour local association splits and merges them (each robot
-# ends with 15-39 local landmarks for 15, local maps off by 0.7-1.7 m, where the same
-# local SAM with the barcodes is within 0.04-0.12 m). The target stands; strict, so the
-# marker must go once the agents reach it.
+# Measured with the agents of this writing (mrclam.yaml: relocalization, cluster map
+# matching): neighborhood 0.597 m against a centralized 0.035 m (1.04 m, then 0.918 m with
+# plain nearest neighbour). Run 6's landmarks stand in clusters of two or three 0.18-0.36 m
+# apart, and the agents' greedy nearest-neighbour local association still mixes the
+# members of a cluster (each robot ends with 16-38 local landmarks for 15, local maps off
+# by 0.18-0.95 m, where the same local SAM with the barcodes is within 0.04-0.12 m). The
+# target stands; strict, so the marker must go once the agents reach it.
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
     reason="unlabeled local association fails on run 6's landmark clusters (robot_agent/"
