@@ -101,7 +101,9 @@ association:
   # shorter than the range noise) and quality >= 8: 105 matches, none off by more than
   # 3 m, 9 of the 10 robot pairs matched; matched pairs: 806 same landmark, 557 the same
   # cluster's other member, 51 another cluster (those with robot 2's map, 0.95 m off).
-  # Quality >= 6 there: 125 matches, 7 of them chance alignments (6-8 inliers).
+  # Quality >= 6 there: 125 matches, 7 of them chance alignments (6-8 inliers); in the
+  # full replay quality >= 6 ended at neighborhood 0.590 m against 0.597 m with 8 (the
+  # chance alignments were not accepted there), 8 kept for the bench's margin.
   # They need the relocalization settings: with plain nearest neighbour (split_same_step
   # false, relocalize_after null) and these keys the full replay ends at local 2.495 m,
   # neighborhood 2.405 m (correspondences P / R 0.407 / 0.077), worse than the 0.918 m of
