@@ -131,6 +131,40 @@ class AgentConfig:
     new_landmark_gate: float = _k(
         25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
     )
+    association_max_range: float | None = _k(
+        None,
+        "m or null; unlabeled detections farther than this are not used (null = all): far, "
+        "the range noise can exceed the spacing of landmarks",
+    )
+    range_sigma_per_m: float | None = _k(
+        None,
+        "m per m or null; unlabeled association: the range std of a detection is this times "
+        "its range (at least this times 1 m), in gating and in its factor, instead of "
+        "sensing.sigma_range (null)",
+    )
+    split_same_step: bool = _k(
+        False,
+        "bool; a detection whose every plausible landmark (inside new_landmark_gate) went to "
+        "another detection of the same step is a new landmark (not discarded)",
+    )
+    relocalize_after: int | None = _k(
+        None,
+        "steps or null; a robot that committed no detection for this many steps is lost: "
+        "its detections are matched as a constellation with the pose free before nearest "
+        "neighbour is trusted again (null = never lost, plain nearest neighbour)",
+    )
+    relocalize_window: int = _k(
+        10, "steps; while lost, the detections of this many last steps are matched together"
+    )
+    relocalize_margin: float = _k(
+        10.0, "chi2; the best pose correction must cost this much less than any different one"
+    )
+    relocalize_min_landmarks: int = _k(
+        3, "count; distinct landmarks the accepted pose correction must match"
+    )
+    relocalize_new_distance: float = _k(
+        3.0, "m; while lost, a detection this far from every landmark is a new landmark"
+    )
     republish_shift: float = _k(
         0.01, "m; a condensed map is a new version once a landmark moved this far ..."
     )
@@ -171,6 +205,19 @@ class AssociationConfig:
         1.0,
         "ratio >= 1; a match is accepted only if its quality (inliers - conflicts) is at "
         "least this many times the best different hypothesis' (1 = the margin alone)",
+    )
+    match_min_quality: int = _k(
+        6,
+        "count; a match's quality (inliers - conflicts) must reach this (the false-match "
+        "guard; 6 measured on random constellations of 100-250 landmarks)",
+    )
+    match_conflict_radius: float = _k(
+        1.0,
+        "m; a landmark of the other map this close under a hypothesis but not gated in is "
+        "a conflict (about the world's smallest landmark separation; 0 = no conflicts)",
+    )
+    match_min_side: float = _k(
+        0.5, "m; constellation triangles with a shorter side are not used (no orientation)"
     )
     retry_growth: int = _k(
         2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
@@ -521,6 +568,26 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(a.prior_sigma_theta > 0, source, "agent.prior_sigma_theta", "must be > 0 rad")
     _check(a.association_gate > 0, source, "agent.association_gate", "must be > 0")
     _check(
+        a.relocalize_after is None or a.relocalize_after >= 1,
+        source, "agent.relocalize_after", "must be null or >= 1",
+    )
+    _check(
+        a.association_max_range is None or a.association_max_range > 0,
+        source, "agent.association_max_range", "must be null or > 0 m",
+    )
+    _check(
+        a.range_sigma_per_m is None or a.range_sigma_per_m > 0,
+        source, "agent.range_sigma_per_m", "must be null or > 0",
+    )
+    _check(a.relocalize_window >= 1, source, "agent.relocalize_window", "must be >= 1")
+    _check(a.relocalize_margin >= 0, source, "agent.relocalize_margin", "must be >= 0")
+    _check(
+        a.relocalize_min_landmarks >= 1, source, "agent.relocalize_min_landmarks", "must be >= 1"
+    )
+    _check(
+        a.relocalize_new_distance > 0, source, "agent.relocalize_new_distance", "must be > 0"
+    )
+    _check(
         a.new_landmark_gate >= a.association_gate,
         source,
         "agent.new_landmark_gate",
@@ -558,6 +625,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(asc.match_min_landmarks >= 3, source, "association.match_min_landmarks", "must be >= 3")
     _check(asc.match_tolerance > 0, source, "association.match_tolerance", "must be > 0 m")
     _check(asc.match_chi2 > 0, source, "association.match_chi2", "must be > 0")
+    _check(asc.match_min_quality >= 1, source, "association.match_min_quality", "must be >= 1")
+    _check(
+        asc.match_conflict_radius >= 0, source, "association.match_conflict_radius",
+        "must be >= 0 m",
+    )
+    _check(asc.match_min_side >= 0, source, "association.match_min_side", "must be >= 0 m")
     _check(
         asc.match_runner_ratio >= 1, source, "association.match_runner_ratio", "must be >= 1"
     )

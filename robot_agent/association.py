@@ -64,6 +64,19 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _innovation_d2(nu: np.ndarray, s: np.ndarray, sigma_range: float | np.ndarray) -> np.ndarray:
+    """(m, c) chi2 of innovations ``nu`` (m, c, 2) under ``s`` (c, 2, 2) plus the range
+    variance: ``sigma_range`` a scalar (m) or one per measurement (m,)."""
+    sr = np.asarray(sigma_range, dtype=float)
+    if sr.ndim == 0:
+        s = s.copy()
+        s[:, 1, 1] += float(sr) ** 2
+        return np.einsum("mci,cij,mcj->mc", nu, np.linalg.inv(s), nu)
+    sm = np.repeat(s[None], nu.shape[0], axis=0)
+    sm[:, :, 1, 1] += sr[:, None] ** 2
+    return np.einsum("mci,mcij,mcj->mc", nu, np.linalg.inv(sm), nu)
+
+
 def associate_local(
     sam: LocalSAM,
     odometry: Odometry | None,
@@ -73,6 +86,7 @@ def associate_local(
     gate: float,
     new_gate: float,
     max_candidates: int = 6,
+    split: bool = False,
 ) -> LocalAssociation:
     """Nearest-neighbour association of unlabeled measurements before ``sam.update``.
 
@@ -81,7 +95,10 @@ def associate_local(
     association_gate``, ``cfg.agent.new_landmark_gate``). ``max_candidates``: per
     measurement, the landmarks nearest (Euclidean, own frame) to its implied position
     whose joint covariance is fetched; the union is one ISAM2 joint-marginal query.
-    New landmarks get ids counting up from ``sam.next_landmark_id()``.
+    New landmarks get ids counting up from ``sam.next_landmark_id()``. ``split``: a
+    measurement left unassigned whose every candidate inside ``new_gate`` went to another
+    measurement of the same step is a new landmark too (one step sees a landmark at most
+    once, so it can only be another one: how a tight cluster's members get separated).
     """
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
     m = z.shape[0]
@@ -131,13 +148,10 @@ def associate_local(
     s = hx @ pxx @ hx.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1)
     s += hl @ pll @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2
-    s[:, 1, 1] += sigma_range**2
-    sinv = np.linalg.inv(s)
-
     nu = np.empty((m, c, 2))
     nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
     nu[:, :, 1] = z[:, None, 1] - r[None, :]
-    d2 = np.einsum("mci,cij,mcj->mc", nu, sinv, nu)
+    d2 = _innovation_d2(nu, s, sigma_range)
     best[:] = d2.min(axis=1)
 
     # Greedy one-to-one assignment in increasing distance (deterministic tie-break by
@@ -155,7 +169,9 @@ def associate_local(
         ids[i] = lids[cand[j]]
     nxt = sam.next_landmark_id()
     for i in range(m):
-        if not used_m[i] and best[i] > new_gate:
+        if used_m[i]:
+            continue
+        if best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c)):
             ids[i] = nxt
             is_new[i] = True
             nxt += 1
@@ -196,13 +212,13 @@ class KnownAssociator:
 
 @dataclass(frozen=True)
 class MatchParams:
-    """Parameters of :func:`match_maps` (the first three are ``cfg.association``)."""
+    """Parameters of :func:`match_maps` (those marked cfg are ``cfg.association.match_*``)."""
 
     min_landmarks: int = 4  # count; inliers needed (cfg.association.match_min_landmarks)
     tolerance: float = 0.3  # m; side-length tolerance (cfg.association.match_tolerance)
     chi2: float = 9.21  # chi2 2 dof; per-landmark gate (cfg.association.match_chi2)
     neighbors: int = 6  # count; nearest neighbours of a landmark forming its triangles
-    min_side: float = 0.5  # m; shorter triangle sides carry no orientation information
+    min_side: float = 0.5  # m; shorter triangle sides carry no orientation information (cfg)
     max_side: float = 12.0  # m; longer sides mostly join landmarks seen far apart
     max_hypotheses: int = 4000  # count; triangle pairs kept (random subset beyond)
     max_verify: int = 400  # count; hypothesis clusters scored (batch, vectorized)
@@ -211,7 +227,7 @@ class MatchParams:
     # overlaps (tests' generator, 100-250 landmarks in 30 m x 30 m, 2-5 cm noise): with 4
     # (the config's match_min_landmarks) 4 % of the matches claimed were chance alignments,
     # with 5 0.6 %, with 6 none, while 98.5 % of the overlaps sharing >= 6 still matched.
-    min_quality: int = 6
+    min_quality: int = 6  # (cfg.association.match_min_quality)
     margin: int = 2  # count; quality (inliers - conflicts) over the best different hypothesis
     # ratio; ... and at least this many times its quality (cfg.association.
     # match_runner_ratio). At paper scale (thousands of searches a run) a chance alignment
@@ -223,7 +239,8 @@ class MatchParams:
     # chance alignments that still passed 0.187-0.303 m (7-8 inliers, runner-up 2-3).
     max_rms: float = float("inf")
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
-    # (about the world's minimum landmark separation: two true landmarks are never closer)
+    # (about the world's minimum landmark separation: two true landmarks are never closer;
+    # cfg.association.match_conflict_radius)
     max_conflict_ratio: float = 0.2  # conflicts allowed per inlier
     refine_iterations: int = 3  # count; fit-then-regate rounds per hypothesis
     distinct_angle: float = 0.05  # rad; hypotheses farther apart than this are different
@@ -232,8 +249,12 @@ class MatchParams:
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
-        match_runner_ratio, match_max_rms)."""
+        match_runner_ratio, match_max_rms, match_min_quality, match_conflict_radius,
+        match_min_side)."""
         return cls(
+            min_quality=int(assoc_cfg.match_min_quality),  # type: ignore[attr-defined]
+            conflict_radius=float(assoc_cfg.match_conflict_radius),  # type: ignore[attr-defined]
+            min_side=float(assoc_cfg.match_min_side),  # type: ignore[attr-defined]
             min_landmarks=int(assoc_cfg.match_min_landmarks),  # type: ignore[attr-defined]
             tolerance=float(assoc_cfg.match_tolerance),  # type: ignore[attr-defined]
             chi2=float(assoc_cfg.match_chi2),  # type: ignore[attr-defined]

@@ -47,6 +47,30 @@ BAD = {
     "negative_centralized_every": (
         "run: {centralized_every: -1}\n", "run.centralized_every", ">= 0", "load",
     ),
+    "relocalize_after_zero": (
+        "agent: {relocalize_after: 0}\n", "agent.relocalize_after", ">= 1", "load"
+    ),
+    "relocalize_window_zero": (
+        "agent: {relocalize_window: 0}\n", "agent.relocalize_window", ">= 1", "load"
+    ),
+    "match_min_quality_zero": (
+        "association: {match_min_quality: 0}\n", "association.match_min_quality", ">= 1",
+        "load",
+    ),
+    "negative_match_conflict_radius": (
+        "association: {match_conflict_radius: -0.1}\n", "association.match_conflict_radius",
+        ">= 0", "load",
+    ),
+    "negative_match_min_side": (
+        "association: {match_min_side: -1}\n", "association.match_min_side", ">= 0", "load"
+    ),
+    "zero_range_sigma_per_m": (
+        "agent: {range_sigma_per_m: 0}\n", "agent.range_sigma_per_m", "> 0", "load"
+    ),
+    "negative_association_max_range": (
+        "agent: {association_max_range: -1.0}\n", "agent.association_max_range", "> 0",
+        "load",
+    ),
 }
 
 
