@@ -144,11 +144,20 @@ def concat_tables(sources: Sequence[str | Path]) -> Table:
     tables = []
     for src in sources:
         t = read_table(src)
+        folder = Path(src) if Path(src).is_dir() else Path(src).parent
         if "run" not in t.cells:
-            src = Path(src)
-            name = (src if src.is_dir() else src.parent).name
             t.columns.insert(0, "run")
-            t.cells["run"] = np.full(len(t), name, dtype=object)
+            t.cells["run"] = np.full(len(t), folder.name, dtype=object)
+        if "seed" not in t.cells and len(sources) > 1:
+            # A run folder's seed from its config, so it is not counted as another seed.
+            seed = ""
+            if (folder / "config.yaml").exists():
+                import yaml
+
+                cfg = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+                seed = format_value((cfg.get("run") or {}).get("seed", ""))
+            t.columns.append("seed")
+            t.cells["seed"] = np.full(len(t), seed, dtype=object)
         tables.append(t)
     if len(tables) == 1:
         return tables[0]

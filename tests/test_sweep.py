@@ -273,7 +273,8 @@ def test_plot_draws_a_sweep_and_a_separate_run_together(tmp_path):
               figures=False, run_fn=fake_run)
     control = tmp_path / "unbiased"
     fake_run(base, control)
-    (control / "config.yaml").write_text("neighborhood:\n  k: 5\nexploration:\n  radius: null\n")
+    (control / "config.yaml").write_text(
+        "neighborhood:\n  k: 5\nexploration:\n  radius: null\nrun:\n  seed: 0\n")
     figdir = tmp_path / "figs"
     assert main(["plot", str(sweep), str(control), "--out", str(figdir)]) == 0
     assert all((figdir / name).exists() for name in F.FIGURE_FILES)
@@ -282,7 +283,9 @@ def test_plot_draws_a_sweep_and_a_separate_run_together(tmp_path):
             for b in ("5", "10")}
     rows["none"] = read_rows(control / "metrics.csv")
     figs = F.make_figures(F.concat_tables([sweep, control]))
-    lines = lines_of(figs["fig4_neighborhood_size.png"].axes[0])
+    ax = figs["fig4_neighborhood_size.png"].axes[0]
+    assert "1 seed" in ax.get_title()  # the control run's seed is the sweep's, not a new one
+    lines = lines_of(ax)
     assert set(lines) == {bound_label(b) for b in rows}
     for b, sub in rows.items():
         assert_series(lines[bound_label(b)], mean_by_step(sub, "neighborhood_landmarks"))
