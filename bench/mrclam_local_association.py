@@ -22,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from common import config as cfgmod
-from robot_agent.local_sam import LocalSAM
-from robot_agent.relocalize import LocalAssociator
-from world_server.replay import ReplayWorld
-from world_server.scoring import rigid_fit
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import config as cfgmod  # noqa: E402
+from robot_agent.local_sam import LocalSAM  # noqa: E402
+from robot_agent.relocalize import LocalAssociator  # noqa: E402
+from world_server.replay import ReplayWorld  # noqa: E402
+from world_server.scoring import rigid_fit  # noqa: E402
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared/data/mrclam6"
 

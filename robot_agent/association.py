@@ -77,6 +77,66 @@ def _innovation_d2(nu: np.ndarray, s: np.ndarray, sigma_range: float | np.ndarra
     return np.einsum("mci,mcij,mcj->mc", nu, np.linalg.inv(sm), nu)
 
 
+def _predict(pose: gtsam.Pose2, lxy: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Predicted measurement ``h(x, l) = (bearing, range)`` of landmarks ``lxy`` (c, 2)
+    from ``pose``, with ``q = x^-1 l``: returns ``(qx, qy, r, hz, rt)``, the body-frame
+    coordinates (c,), the ranges (c,), ``hz = dh/dq`` (c, 2, 2) and ``rt = Rot^T``."""
+    th = pose.theta()
+    ct, st = np.cos(th), np.sin(th)
+    d = lxy - np.array([pose.x(), pose.y()])
+    qx = ct * d[:, 0] + st * d[:, 1]
+    qy = -st * d[:, 0] + ct * d[:, 1]
+    r2 = np.maximum(qx * qx + qy * qy, 1e-12)
+    r = np.sqrt(r2)
+    hz = np.empty((lxy.shape[0], 2, 2))
+    hz[:, 0, 0], hz[:, 0, 1] = -qy / r2, qx / r2
+    hz[:, 1, 0], hz[:, 1, 1] = qx / r, qy / r
+    return qx, qy, r, hz, np.array([[ct, st], [-st, ct]])
+
+
+def _innovations(z: np.ndarray, qx: np.ndarray, qy: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(m, c, 2) innovations ``z - h`` of measurements ``z`` (m, 2) against the
+    predictions of :func:`_predict`, bearing wrapped."""
+    nu = np.empty((z.shape[0], qx.shape[0], 2))
+    nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
+    nu[:, :, 1] = z[:, None, 1] - r[None, :]
+    return nu
+
+
+def _assign(
+    d2: np.ndarray, cand_ids: np.ndarray, gate: float, new_gate: float, next_id: int,
+    split: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy one-to-one assignment of measurements to candidates in increasing ``d2``
+    (m, c) (deterministic tie-break by the stable sort over (measurement, candidate)
+    order), then new landmarks (ids from ``next_id``) for the measurements left beyond
+    ``new_gate`` of every candidate (``split``: see :func:`associate_local`). Returns
+    ``(ids, is_new)``; ``cand_ids`` (c,) are the candidates' landmark ids."""
+    m, c = d2.shape
+    ids = np.full(m, -1, dtype=np.int64)
+    is_new = np.zeros(m, dtype=bool)
+    best = d2.min(axis=1)
+    used_m = np.zeros(m, dtype=bool)
+    used_c = np.zeros(c, dtype=bool)
+    for f in np.argsort(d2, axis=None, kind="stable").tolist():
+        i, j = divmod(f, c)
+        if d2[i, j] >= gate:
+            break
+        if used_m[i] or used_c[j]:
+            continue
+        used_m[i] = used_c[j] = True
+        ids[i] = cand_ids[j]
+    nxt = next_id
+    for i in range(m):
+        if used_m[i]:
+            continue
+        if best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c)):
+            ids[i] = nxt
+            is_new[i] = True
+            nxt += 1
+    return ids, is_new
+
+
 def associate_local(
     sam: LocalSAM,
     odometry: Odometry | None,
@@ -124,20 +184,10 @@ def associate_local(
     pose, p = sam.predicted_joint_covariance(odometry, lids[cand])
 
     # Predicted measurement h(x, l) = (bearing, range) of q = x^-1 l and its Jacobians.
-    th = pose.theta()
-    ct, st = np.cos(th), np.sin(th)
-    d = lxy[cand] - np.array([pose.x(), pose.y()])
-    qx = ct * d[:, 0] + st * d[:, 1]
-    qy = -st * d[:, 0] + ct * d[:, 1]
-    r2 = np.maximum(qx * qx + qy * qy, 1e-12)
-    r = np.sqrt(r2)
-    hz = np.empty((c, 2, 2))
-    hz[:, 0, 0], hz[:, 0, 1] = -qy / r2, qx / r2
-    hz[:, 1, 0], hz[:, 1, 1] = qx / r, qy / r
+    qx, qy, r, hz, rt = _predict(pose, lxy[cand])
     dpose = np.zeros((c, 2, 3))
     dpose[:, 0, 0] = dpose[:, 1, 1] = -1.0
     dpose[:, 0, 2], dpose[:, 1, 2] = qy, -qx
-    rt = np.array([[ct, st], [-st, ct]])
     hx = hz @ dpose  # (c, 2, 3), pose tangent in the body frame (gtsam Pose2)
     hl = hz @ rt  # (c, 2, 2)
     pxx = p[:3, :3]
@@ -148,34 +198,9 @@ def associate_local(
     s = hx @ pxx @ hx.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1)
     s += hl @ pll @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2
-    nu = np.empty((m, c, 2))
-    nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
-    nu[:, :, 1] = z[:, None, 1] - r[None, :]
-    d2 = _innovation_d2(nu, s, sigma_range)
-    best[:] = d2.min(axis=1)
-
-    # Greedy one-to-one assignment in increasing distance (deterministic tie-break by
-    # the stable sort over (measurement, candidate) order).
-    flat = np.argsort(d2, axis=None, kind="stable")
-    used_m = np.zeros(m, dtype=bool)
-    used_c = np.zeros(c, dtype=bool)
-    for f in flat.tolist():
-        i, j = divmod(f, c)
-        if d2[i, j] >= gate:
-            break
-        if used_m[i] or used_c[j]:
-            continue
-        used_m[i] = used_c[j] = True
-        ids[i] = lids[cand[j]]
-    nxt = sam.next_landmark_id()
-    for i in range(m):
-        if used_m[i]:
-            continue
-        if best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c)):
-            ids[i] = nxt
-            is_new[i] = True
-            nxt += 1
-    return LocalAssociation(ids, is_new, best)
+    d2 = _innovation_d2(_innovations(z, qx, qy, r), s, sigma_range)
+    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(), split)
+    return LocalAssociation(ids, is_new, d2.min(axis=1))
 
 
 class KnownAssociator:

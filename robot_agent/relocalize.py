@@ -22,7 +22,10 @@ import numpy as np
 
 from .association import (
     LocalAssociation,
+    _assign,
     _innovation_d2,
+    _innovations,
+    _predict,
     _rot,
     _wrap,
     associate_local,
@@ -389,26 +392,13 @@ def associate_at(
     measurement noise and ``pose_sigma`` (m, rad) for the pose; greedy one-to-one as
     :func:`associate_local`."""
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
-    m = z.shape[0]
-    ids = np.full(m, -1, dtype=np.int64)
-    is_new = np.zeros(m, dtype=bool)
     lids = sam.landmark_ids
     lxy = sam.landmark_xy()
     pts = measurement_points(pose, z)
     dist2 = ((pts[:, None, :] - lxy[None, :, :]) ** 2).sum(-1)
     k = min(6, lids.shape[0])
     cand = np.unique(np.argsort(dist2, axis=1, kind="stable")[:, :k])
-    th = pose.theta()
-    ct, st = np.cos(th), np.sin(th)
-    d = lxy[cand] - np.array([pose.x(), pose.y()])
-    qx = ct * d[:, 0] + st * d[:, 1]
-    qy = -st * d[:, 0] + ct * d[:, 1]
-    r2 = np.maximum(qx * qx + qy * qy, 1e-12)
-    r = np.sqrt(r2)
-    hz = np.empty((cand.shape[0], 2, 2))
-    hz[:, 0, 0], hz[:, 0, 1] = -qy / r2, qx / r2
-    hz[:, 1, 0], hz[:, 1, 1] = qx / r, qy / r
-    rt = np.array([[ct, st], [-st, ct]])
+    qx, qy, r, hz, rt = _predict(pose, lxy[cand])
     hl = hz @ rt
     pll = np.stack([sam.landmark_covariance(int(lids[j])) for j in cand.tolist()])
     s = hl @ pll @ hl.transpose(0, 2, 1)
@@ -416,26 +406,6 @@ def associate_at(
     # Pose: position like a landmark shift (isotropic), heading straight into the bearing.
     s += sxy**2 * hl @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2 + sth**2
-    nu = np.empty((m, cand.shape[0], 2))
-    nu[:, :, 0] = _wrap(z[:, None, 0] - np.arctan2(qy, qx)[None, :])
-    nu[:, :, 1] = z[:, None, 1] - r[None, :]
-    d2 = _innovation_d2(nu, s, sigma_range)
-    best = d2.min(axis=1)
-    flat = np.argsort(d2, axis=None, kind="stable")
-    used_m = np.zeros(m, dtype=bool)
-    used_c = np.zeros(cand.shape[0], dtype=bool)
-    for f in flat.tolist():
-        i, j = divmod(f, cand.shape[0])
-        if d2[i, j] >= gate:
-            break
-        if used_m[i] or used_c[j]:
-            continue
-        used_m[i] = used_c[j] = True
-        ids[i] = lids[cand[j]]
-    nxt = sam.next_landmark_id()
-    for i in range(m):
-        if not used_m[i] and best[i] > new_gate:
-            ids[i] = nxt
-            is_new[i] = True
-            nxt += 1
-    return LocalAssociation(ids, is_new, best)
+    d2 = _innovation_d2(_innovations(z, qx, qy, r), s, sigma_range)
+    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id())
+    return LocalAssociation(ids, is_new, d2.min(axis=1))
