@@ -201,6 +201,11 @@ class AssociationConfig:
         "m or null; a match whose inliers fit worse than this (root mean square after the "
         "rigid fit) is refused (null = no limit)",
     )
+    match_max_chi2: float | None = _k(
+        None,
+        "chi2 per inlier or null; a match whose inliers' mean chi2 (2 dof, under the maps' "
+        "covariances) is above this is refused (null = no limit)",
+    )
     match_runner_ratio: float = _k(
         1.0,
         "ratio >= 1; a match is accepted only if its quality (inliers - conflicts) is at "
@@ -639,6 +644,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         source,
         "association.match_max_rms",
         f"must be null or > 0 m, got {asc.match_max_rms}",
+    )
+    _check(
+        asc.match_max_chi2 is None or asc.match_max_chi2 > 0,
+        source, "association.match_max_chi2", f"must be null or > 0, got {asc.match_max_chi2}",
     )
     _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
     _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")

@@ -43,3 +43,10 @@ association:
   # Three more (robot 23 from step 317: 7-8 inliers, runner-up 2-3, all wrong) fitted at
   # 0.25-0.30 m RMS where every true match fitted at 0.02-0.074 m (bench/trace_matches.py).
   match_max_rms: 0.15          # m
+  # The exploration-bound study (robots circling their starts, many more overlapping
+  # searches) found chance alignments that pass both at the edge: 6 inliers, all wrong,
+  # RMS 0.12-0.14 m, runner-up 0-3, and broke robots 10 and 40 of paper_bound_r10 (14 m,
+  # 29 m). Their inliers' mean chi2 was 3.07-5.76, that of the 198 true matches of the same
+  # 260 steps 0.06-2.76, median 0.50 (bench/judge_matches.py --config
+  # launch_configs/paper_bound_r10.yaml --steps 260).
+  match_max_chi2: 3.0

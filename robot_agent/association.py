@@ -263,6 +263,12 @@ class MatchParams:
     # Traced on paper_50.yaml (bench/trace_matches.py): true matches 0.02-0.074 m, the
     # chance alignments that still passed 0.187-0.303 m (7-8 inliers, runner-up 2-3).
     max_rms: float = float("inf")
+    # chi2 (2 dof) per inlier; a larger mean is refused (cfg.association.match_max_chi2).
+    # bench/judge_matches.py on paper_bound_r10.yaml, 260 steps: 198 true matches at mean
+    # chi2 0.06-2.76 (median 0.50), the 6 chance alignments (6 inliers each, all wrong,
+    # RMS 0.12-0.14 m: under max_rms) at 3.07-5.76. The covariances scale the test with the
+    # maps (an RMS limit cannot: far landmarks of a large map are honestly that uncertain).
+    max_chi2: float = float("inf")
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
     # (about the world's minimum landmark separation: two true landmarks are never closer;
     # cfg.association.match_conflict_radius)
@@ -274,7 +280,8 @@ class MatchParams:
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
-        match_runner_ratio, match_max_rms, match_min_quality, match_conflict_radius,
+        match_runner_ratio, match_max_rms, match_max_chi2, match_min_quality,
+        match_conflict_radius,
         match_min_side)."""
         return cls(
             min_quality=int(assoc_cfg.match_min_quality),  # type: ignore[attr-defined]
@@ -286,6 +293,8 @@ class MatchParams:
             runner_ratio=float(assoc_cfg.match_runner_ratio),  # type: ignore[attr-defined]
             max_rms=float("inf") if assoc_cfg.match_max_rms is None  # type: ignore[attr-defined]
             else float(assoc_cfg.match_max_rms),  # type: ignore[attr-defined]
+            max_chi2=float("inf") if assoc_cfg.match_max_chi2 is None  # type: ignore[attr-defined]
+            else float(assoc_cfg.match_max_chi2),  # type: ignore[attr-defined]
             **overrides,  # type: ignore[arg-type]
         )
 
@@ -318,7 +327,8 @@ class Match:
     at least 0) of the best hypothesis with a different transform (-1: no search was run,
     e.g. a confirmed prior);
     ``conflicts``: B landmarks within ``conflict_radius`` of an A landmark that failed the
-    gate; ``rms`` m: residual of the rigid fit; ``hypotheses``: hypotheses verified.
+    gate; ``rms`` m: residual of the rigid fit; ``hypotheses``: hypotheses verified;
+    ``chi2``: the mean chi2 (2 dof) of the inliers under the maps' covariances.
     """
 
     pairs: np.ndarray
@@ -328,6 +338,7 @@ class Match:
     conflicts: int = 0
     rms: float = 0.0
     hypotheses: int = 0
+    chi2: float = 0.0
 
     def link(self, robot_a: int, ids_a: np.ndarray, robot_b: int, ids_b: np.ndarray) -> FrameLink:
         """As local-id correspondences (``ids_*``: the maps' landmark ids by row)."""
@@ -621,6 +632,7 @@ def _accept(best: _Hyp, runner: int, p: MatchParams) -> bool:
         and best.quality - max(runner, 0) >= p.margin
         and best.quality >= p.runner_ratio * max(runner, 0)
         and best.rms <= p.max_rms
+        and best.d2sum <= p.max_chi2 * best.n
         and best.conflicts <= p.max_conflict_ratio * best.n
     )
 
@@ -634,6 +646,7 @@ def _to_match(h: _Hyp, runner: int, hyps: int) -> Match:
         conflicts=h.conflicts,
         rms=h.rms,
         hypotheses=hyps,
+        chi2=h.d2sum / h.n if h.n else 0.0,
     )
 
 
@@ -667,7 +680,8 @@ def match_maps(
 
     Returns None unless the best hypothesis has ``min_landmarks`` inliers, a quality
     (inliers - conflicts) of ``min_quality`` and ``margin`` over the best different
-    hypothesis, and at most ``max_conflict_ratio`` conflicts per inlier.
+    hypothesis, at most ``max_conflict_ratio`` conflicts per inlier, an inlier fit RMS of at
+    most ``max_rms`` and a mean inlier chi2 of at most ``max_chi2``.
     """
     p = params
     maps = _Maps(lm_a, cov_a, lm_b, cov_b, p)

@@ -269,6 +269,34 @@ def test_max_rms_refuses_a_loose_fit():
     assert _accept(loose, 2, MatchParams.from_config(load().association))  # default: no limit
 
 
+def test_max_chi2_refuses_a_fit_its_covariances_do_not_cover():
+    from common.config import load
+    from robot_agent.association import MatchParams, _accept, _Hyp
+
+    pairs = np.zeros((6, 2), dtype=np.int64)
+    chance = _Hyp(0.0, np.zeros(2), pairs=pairs, d2sum=6 * 3.2, rms=0.13)  # r10 step 121
+    true = _Hyp(0.0, np.zeros(2), pairs=pairs, d2sum=6 * 0.5, rms=0.13)
+    p = MatchParams.from_config(load(None, {"association.match_max_chi2": 3.0,
+                                            "association.match_max_rms": 0.15}).association)
+    assert not _accept(chance, 2, p) and _accept(true, 2, p)
+    assert _accept(chance, 2, MatchParams.from_config(load().association))  # default: none
+    assert load("paper_bound_r10.yaml").association.match_max_chi2 == 3.0
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_max_chi2_keeps_true_overlaps(seed):
+    """Under the maps' own covariances a true overlap's inliers average about chi2 2 (less,
+    gated at 9.21): the paper configs' limit of 3 must not refuse it, and the match carries
+    that mean."""
+    (sa, la, ca, fa), (sb, lb, cb, fb) = _overlapping_pair(seed)
+    m = match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(seed))
+    assert m is not None
+    strict = MatchParams(min_landmarks=4, tolerance=0.3, chi2=9.21, max_chi2=3.0)
+    m2 = match_maps(la, ca, lb, cb, strict, np.random.default_rng(seed))
+    assert m2 is not None and np.array_equal(m.pairs, m2.pairs)
+    assert 0.0 < m.chi2 < 3.0
+
+
 def _clustered(rng: np.random.Generator, clusters: int, size: float) -> list[np.ndarray]:
     """Landmarks in tight clusters as in MRCLAM run 6: 2-3 members 0.2-0.35 m apart,
     cluster centres at least 1.7 m apart. One (k, 2) array per cluster."""

@@ -17,6 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (yaml text, key the message must name, extra text the message must hold, caught where)
 BAD = {
+    "zero_match_max_chi2": (
+        "association: {match_max_chi2: 0}\n", "association.match_max_chi2", "> 0", "load",
+    ),
     "negative_obstacles": ("world: {obstacles: -1}\n", "world.obstacles", ">= 0", "load"),
     "negative_landmarks": ("world: {landmarks: -5}\n", "world.landmarks", ">= 0", "load"),
     "negative_robots": ("robots: {count: -3}\n", "robots.count", "> 0", "load"),
