@@ -95,7 +95,8 @@ def odometry_residuals(
     for i in range(n):
         tr = world.truth[idx, i], world.truth[idx + window, i]
         true = compose_relative(*tr)
-        dr = DeadReckoning(world.run.robots[i].odometry, lag)
+        rp = world.cfg.replay  # the turn calibration the world was built with
+        dr = DeadReckoning(world.run.robots[i].odometry, lag, rp.turn_scale, rp.turn_rate_bias)
         odo = dr.between(world.times[idx], world.times[idx + window])
         err[:, i, :2] = odo[:, :2] - true[:, :2]
         err[:, i, 2] = wrap_angle(odo[:, 2] - true[:, 2])
@@ -117,30 +118,67 @@ def fit_lag(world: ReplayWorld) -> float:
     return round(best, 2)
 
 
+def fit_turn(world: ReplayWorld, lag: float) -> tuple[float, float, float, float]:
+    """Systematic turn error: the least-squares fit, over every robot's steps, of the Vicon
+    heading change on the odometry's, ``true = a * odometry + b``, over the steps that
+    moved. Returns ``(a, b / dt
+    rad/s, heading error std per step before, after)`` (steps with an error over 0.1 rad,
+    Vicon glitches, left out of the fit and the stds). ``a`` and ``b / dt`` are the values
+    of ``replay.turn_scale`` and ``replay.turn_rate_bias`` that remove it; ``world`` must be
+    built with the defaults (1 and 0)."""
+    true_d, odo_d = [], []
+    idx = np.arange(0, world.steps_available - 1)
+    for i in range(world.robots):
+        true = compose_relative(world.truth[idx, i], world.truth[idx + 1, i])
+        odo = DeadReckoning(world.run.robots[i].odometry, lag).between(
+            world.times[idx], world.times[idx + 1]
+        )
+        # Steps commanded to move only: the bias applies to those (DeadReckoning).
+        keep = ~world.held[idx + 1, i] & ((np.abs(odo[:, 0]) > 1e-9) | (np.abs(odo[:, 2]) > 1e-9))
+        true_d.append(true[keep, 2])
+        odo_d.append(odo[keep, 2])
+    t, o = np.concatenate(true_d), np.concatenate(odo_d)
+    ok = np.abs(wrap_angle(o - t)) < 0.1
+    a, b = np.linalg.lstsq(np.column_stack([o[ok], np.ones(ok.sum())]), t[ok], rcond=None)[0]
+    after = t[ok] - (a * o[ok] + b)
+    return float(a), float(b / world.dt), float((o - t)[ok].std()), float(after.std())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data", nargs="?", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--dt", type=float, default=0.2, help="s; replay step")
     ap.add_argument("--until", default="truth", choices=("truth", "odometry"))
     ap.add_argument("--lag", type=float, default=None, help="s; odometry lag (default: fit)")
+    ap.add_argument("--turn-scale", type=float, default=1.0,
+                    help="replay.turn_scale applied to the odometry measured (default 1)")
+    ap.add_argument("--turn-bias", type=float, default=0.0,
+                    help="replay.turn_rate_bias (rad/s) applied likewise (default 0)")
     args = ap.parse_args()
     run = load_run(args.data)
     print(f"dataset {args.data}: {run.robot_count} robots, {len(run.landmarks)} landmarks")
 
-    def world(comp: bool, lag: float) -> ReplayWorld:
+    def world(comp: bool, lag: float, turn=(args.turn_scale, args.turn_bias)) -> ReplayWorld:
         over = {
             "sensing.range": 100.0,
             "replay.dt": args.dt,
             "replay.compensate": comp,
             "replay.until": args.until,
             "replay.odometry_lag": lag,
+            "replay.turn_scale": turn[0],
+            "replay.turn_rate_bias": turn[1],
             "run.steps": 0,
         }
         return ReplayWorld(cfgmod.load(overrides=over), run)
 
     # The lag first: compensation integrates the odometry too.
-    lag = fit_lag(world(False, 0.0)) if args.lag is None else args.lag
+    lag = fit_lag(world(False, 0.0, (1.0, 0.0))) if args.lag is None else args.lag
     print(f"odometry actuation lag: {lag:.2f} s ({'fitted' if args.lag is None else 'given'})")
+    a, bias, before, after = fit_turn(world(False, lag, (1.0, 0.0)), lag)
+    print(f"turn calibration at that lag (fit over every robot's steps): replay.turn_scale "
+          f"{a:.4f}, replay.turn_rate_bias {bias:+.5f} rad/s; heading error std per step "
+          f"{before:.4f} -> {after:.4f} rad (applied here: --turn-scale {args.turn_scale}, "
+          f"--turn-bias {args.turn_bias})")
     for comp in (False, True):
         w = world(comp, lag)
         if not comp:

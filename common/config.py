@@ -269,6 +269,14 @@ class ReplayConfig:
         "s; commanded velocities take effect this long after their time stamp (actuation "
         "lag of the robots; fit against Vicon: bench/measure_mrclam_noise.py)",
     )
+    turn_scale: float = _k(
+        1.0,
+        "ratio; the commanded turn rate is scaled by this before integration (a systematic "
+        "turn calibration, fit against Vicon: bench/measure_mrclam_noise.py)",
+    )
+    turn_rate_bias: float = _k(
+        0.0, "rad/s; added to the commanded turn rate after turn_scale (the same fit)"
+    )
     repeats: str = _k(
         "nearest",
         "nearest | all; a landmark detected more than once in one step's window: keep only "
@@ -678,6 +686,7 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         f"must be 'nearest' or 'all', got {rp.repeats!r}",
     )
     _check(rp.odometry_lag >= 0, source, "replay.odometry_lag", "must be >= 0 s")
+    _check(rp.turn_scale > 0, source, "replay.turn_scale", "must be > 0")
     _check(
         rp.until in ("truth", "odometry"),
         source,

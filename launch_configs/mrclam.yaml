@@ -34,8 +34,11 @@ motion:
   # per-step values gave the better centralized solve (bench/mrclam_centralized.py, prior
   # at robot 1's start: landmark RMSE 0.039 m against 0.055 m with the 5 s values, at
   # 0.2 s steps).
+  # With the turn calibration (replay.turn_scale / turn_rate_bias below, same command with
+  # --turn-scale 0.9002 --turn-bias -0.0020) the heading error std is 0.0160 rad (0.0171
+  # without it); its mean -0.0000 rad (+0.0012 without: a drift of 0.5 rad in 400 steps).
   odometry_sigma_xy: 0.0049   # m per step, per axis
-  odometry_sigma_theta: 0.0171  # rad per step
+  odometry_sigma_theta: 0.0160  # rad per step
 sensing:
   # Detections as delivered at their step (replay.compensate on, through the lagged
   # odometry) against truth from the Vicon pose at the step and the surveyed landmark,
@@ -80,6 +83,15 @@ agent:
   #     0.716 / 0.597 m, correspondences P / R 0.553 / 0.182, local association P / R
   #     0.608 / 0.248, wall 158 s; at the end robots 0 and 3 at 0.23 m, 1, 2 and 4 at
   #     0.80-0.88 m (robot 2's own map is 0.95 m off, and it is in their neighborhoods).
+  # With the turn calibration (replay.turn_scale, turn_rate_bias; every number above is
+  # without it): bench mean local RMSE 0.284 m (robots 0.573 / 0.193 / 0.163 / 0.170 /
+  # 0.321 m: robot 2's bent map is gone, robot 0 now takes a 2.2 m re-localization from 3
+  # landmarks with no competing hypothesis at step 1430); the full replay local 0.737 m,
+  # neighborhood 0.322 m (robots 0.18-0.49 m), centralized 0.033 m, correspondences P / R
+  # 0.561 / 0.188, local association P / R 0.638 / 0.331. (The unclipped least-squares
+  # fit, 0.889 and -0.00168 rad/s on every step, gave neighborhood 0.235 m, and 0.9002 with
+  # the bias on standing steps too 0.418 m: the unlabeled result swings with one robot's
+  # re-localizations, so compare settings over the whole table, not one run's mean.)
   # Inside the clusters nearest neighbour still mixes the members (pair precision 0.6
   # where every cluster is right), which alone keeps the maps at 0.2-0.3 m. Tried against
   # that, in the bench (mean local RMSE, 0.392 m with the settings here), and not enabled:
@@ -125,6 +137,15 @@ replay:
   # 0.4 s steps gives 0.20 s with almost the same std (0.0165 against 0.0171 rad), so the
   # finer fit is kept.
   odometry_lag: 0.17          # s
+  # The robots turn about 10 % less than commanded and drift slowly to the right:
+  # bench/measure_mrclam_noise.py --dt 0.4 --lag 0.17 fits, over every robot's steps that
+  # moved (Vicon glitches over 0.1 rad left out), true heading change = 0.9002 x the
+  # odometry's - 0.00200 rad/s x dt (the bias only while moving). Uncorrected, the heading
+  # error averaged +0.0004 to +0.0024 rad per step per robot (the most for the dataset's
+  # Robot3, index 2 here: its unlabeled map was bent by 1.2-1.8 m). A calibration of the
+  # odometry as the lag and the noise sigmas are, from the same Vicon comparison.
+  turn_scale: 0.9002
+  turn_rate_bias: -0.00200    # rad/s
   until: truth                # end where robot 1's Vicon truth ends (756 s)
 run:
   steps: 1890                 # every step of replay.until: truth at 0.4 s

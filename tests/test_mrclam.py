@@ -208,6 +208,43 @@ def test_dead_reckoning_is_an_exact_arc():
     assert lagged.pose_at([1.0])[0] == pytest.approx([0.5, 0.0, 0.0])
 
 
+def test_turn_calibration_scales_and_biases_the_turn_rate():
+    # 1 m/s at 0.5 rad/s, integrated as 0.9 * 0.5 - 0.05 = 0.4 rad/s: a circle of radius 2.5.
+    dr = DeadReckoning(np.array([[0.0, 1.0, 0.5]]), turn_scale=0.9, turn_bias=-0.05)
+    p = dr.pose_at([1.0])[0]
+    assert p == pytest.approx([2.5 * np.sin(0.4), 2.5 * (1 - np.cos(0.4)), 0.4])
+    # The defaults integrate the command as it is.
+    assert DeadReckoning(np.array([[0.0, 1.0, 0.5]])).pose_at([1.0])[0][2] == 0.5
+
+
+@needs_data
+def test_turn_calibration_removes_the_heading_bias(run):
+    """mrclam.yaml's replay.turn_scale / turn_rate_bias are the fit bench/
+    measure_mrclam_noise.py prints, and with them the per-step heading error of every
+    robot's odometry against Vicon has no systematic part left (before: +0.0012 rad per
+    0.4 s step on average, robot 3 +0.0024: its map bent by over a metre)."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from measure_mrclam_noise import fit_turn, odometry_residuals
+
+    cfg = cfgmod.load("mrclam.yaml", {"run.steps": 0})
+    lag = cfg.replay.odometry_lag
+    plain = ReplayWorld(cfgmod.load("mrclam.yaml", {
+        "run.steps": 0, "replay.turn_scale": 1.0, "replay.turn_rate_bias": 0.0}), run)
+    a, bias, before, after = fit_turn(plain, lag)
+    assert a == pytest.approx(cfg.replay.turn_scale, abs=1e-4)
+    assert bias == pytest.approx(cfg.replay.turn_rate_bias, abs=1e-5)
+    assert after < before
+    e_plain = odometry_residuals(plain, lag)[0][:, 2]
+    e_cal = odometry_residuals(ReplayWorld(cfg, run), lag)[0][:, 2]
+    ok_p, ok_c = np.abs(e_plain) < 0.1, np.abs(e_cal) < 0.1
+    assert e_plain[ok_p].mean() > 0.001
+    assert abs(e_cal[ok_c].mean()) < 0.0002
+    # The config's heading sigma is the calibrated per-step std (as the uncalibrated one
+    # was: every step, glitches included).
+    assert e_cal.std() == pytest.approx(cfg.motion.odometry_sigma_theta, abs=5e-4)
+
+
 def test_interpolation_unwraps_heading_and_never_extrapolates():
     track = np.array([[0.0, 0.0, 0.0, 3.1], [1.0, 1.0, 2.0, -3.1]])
     p = interpolate_poses(track, [0.5])[0]

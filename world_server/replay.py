@@ -118,14 +118,21 @@ class DeadReckoning:
     identity at ``t_0`` in an arbitrary "odometry frame"; only relative motion
     (:meth:`between`) means anything. Heading is kept unwrapped. Before ``t_0`` the robot
     is taken as standing still. ``lag`` (s): every record takes effect this much after its
-    time stamp (the robots' actuation lag).
+    time stamp (the robots' actuation lag). ``turn_scale`` (ratio) and ``turn_bias``
+    (rad/s): the turn rate integrated is ``turn_scale * omega + turn_bias``, the bias only
+    in records commanding motion (a systematic turn calibration; 1 and 0 = as commanded).
     """
 
-    def __init__(self, odometry: np.ndarray, lag: float = 0.0) -> None:
+    def __init__(
+        self, odometry: np.ndarray, lag: float = 0.0, turn_scale: float = 1.0,
+        turn_bias: float = 0.0,
+    ) -> None:
         o = np.asarray(odometry, float)
         self.t = o[:, 0] + float(lag)
         self.v = o[:, 1].copy()
-        self.w = o[:, 2].copy()
+        # The bias only while commanded to move: a robot standing still does not turn.
+        moving = (o[:, 1] != 0.0) | (o[:, 2] != 0.0)
+        self.w = o[:, 2] * float(turn_scale) + float(turn_bias) * moving
         h = np.diff(self.t)
         theta = np.concatenate([[0.0], np.cumsum(self.w[:-1] * h)])
         disp = _arc(theta[:-1], self.v[:-1], self.w[:-1], h)
@@ -242,7 +249,11 @@ class ReplayWorld(World):
         self.dt = dt
         self.times = t_start + dt * np.arange(k)
         logs = run.robots[:n]
-        self._reckon = [DeadReckoning(r.odometry, cfg.replay.odometry_lag) for r in logs]
+        rp = cfg.replay
+        self._reckon = [
+            DeadReckoning(r.odometry, rp.odometry_lag, rp.turn_scale, rp.turn_rate_bias)
+            for r in logs
+        ]
         held = np.zeros((k, n), dtype=bool)
         for i, r in enumerate(logs):
             t_gt = r.groundtruth[-1, 0]
