@@ -159,8 +159,9 @@ def test_known_association_accuracy(known):
 # target stands; strict, so the marker must go once the agents reach it.
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
-    reason="unlabeled local association fails on run 6's landmark clusters (robot_agent/"
-    "association.py); see the report of the replay issue",
+    reason="unlabeled association mixes up run 6's clustered landmarks (robot_agent/"
+    "association.py, relocalize.py): neighborhood 0.322 m against the 2 x centralized "
+    "target; see launch_configs/mrclam.yaml and the replay issue's notes",
 )
 
 
