@@ -119,13 +119,19 @@ def fit_lag(world: ReplayWorld) -> float:
 
 
 def fit_turn(world: ReplayWorld, lag: float) -> tuple[float, float, float, float]:
-    """Systematic turn error: the least-squares fit, over every robot's steps, of the Vicon
-    heading change on the odometry's, ``true = a * odometry + b``, over the steps that
-    moved. Returns ``(a, b / dt
-    rad/s, heading error std per step before, after)`` (steps with an error over 0.1 rad,
-    Vicon glitches, left out of the fit and the stds). ``a`` and ``b / dt`` are the values
-    of ``replay.turn_scale`` and ``replay.turn_rate_bias`` that remove it; ``world`` must be
-    built with the defaults (1 and 0)."""
+    """Systematic turn error: the least-squares fit, over every robot's steps that moved, of
+    the Vicon heading change on the odometry's, ``true = a * odometry + b``.
+
+    Returns ``(a, b / dt, std before, std after)``: ``a`` and ``b / dt`` (rad/s) are the
+    values of ``replay.turn_scale`` and ``replay.turn_rate_bias`` that remove it; the stds
+    are of the per-step heading error (rad). Steps with an error over 0.1 rad (Vicon
+    glitches) are left out of the fit and the stds. The odometry is integrated here as
+    commanded, whatever calibration ``world`` was built with. The intercept takes the bias
+    over the whole step, while ``DeadReckoning`` applies it only to records commanding
+    motion: on run 6 about 1,700 of 9,148 steps moved for part of the step only (0.965 of
+    it on average), so the fitted rate is about 3.5 % (7e-5 rad/s) short, far below what
+    the rest of the calibration resolves.
+    """
     true_d, odo_d = [], []
     idx = np.arange(0, world.steps_available - 1)
     for i in range(world.robots):
@@ -134,7 +140,7 @@ def fit_turn(world: ReplayWorld, lag: float) -> tuple[float, float, float, float
             world.times[idx], world.times[idx + 1]
         )
         # Steps commanded to move only: the bias applies to those (DeadReckoning).
-        keep = ~world.held[idx + 1, i] & ((np.abs(odo[:, 0]) > 1e-9) | (np.abs(odo[:, 2]) > 1e-9))
+        keep = ~world.held[idx + 1, i] & ((np.abs(odo[:, 0]) > 1e-6) | (np.abs(odo[:, 2]) > 1e-6))
         true_d.append(true[keep, 2])
         odo_d.append(odo[keep, 2])
     t, o = np.concatenate(true_d), np.concatenate(odo_d)

@@ -275,7 +275,9 @@ class ReplayConfig:
         "turn calibration, fit against Vicon: bench/measure_mrclam_noise.py)",
     )
     turn_rate_bias: float = _k(
-        0.0, "rad/s; added to the commanded turn rate after turn_scale (the same fit)"
+        0.0,
+        "rad/s; added to the commanded turn rate after turn_scale, in records commanding "
+        "motion only (a robot standing still does not turn; the same fit)",
     )
     repeats: str = _k(
         "nearest",

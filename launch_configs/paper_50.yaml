@@ -48,5 +48,6 @@ association:
   # RMS 0.12-0.14 m, runner-up 0-3, and broke robots 10 and 40 of paper_bound_r10 (14 m,
   # 29 m). Their inliers' mean chi2 was 3.07-5.76, that of the 198 true matches of the same
   # 260 steps 0.06-2.76, median 0.50 (bench/judge_matches.py --config
-  # launch_configs/paper_bound_r10.yaml --steps 260).
+  # launch_configs/paper_bound_r10.yaml --steps 260 --set association.match_max_chi2=null;
+  # the gate on, they are refused and never recorded).
   match_max_chi2: 3.0

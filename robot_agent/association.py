@@ -689,7 +689,8 @@ def match_maps(
         h = maps.verify(
             known_transform.theta(), np.array([known_transform.x(), known_transform.y()])
         )
-        return Match(h.pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1)
+        return Match(h.pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1,
+                     h.d2sum / h.n if h.n else 0.0)
     if maps.a.shape[0] < p.min_landmarks or maps.b.shape[0] < p.min_landmarks:
         return None
     if prior is not None:

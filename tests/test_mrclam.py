@@ -215,6 +215,10 @@ def test_turn_calibration_scales_and_biases_the_turn_rate():
     assert p == pytest.approx([2.5 * np.sin(0.4), 2.5 * (1 - np.cos(0.4)), 0.4])
     # The defaults integrate the command as it is.
     assert DeadReckoning(np.array([[0.0, 1.0, 0.5]])).pose_at([1.0])[0][2] == 0.5
+    # A record commanding no motion gets no bias: standing still, the robot does not turn.
+    stop = DeadReckoning(np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.0]]), turn_bias=-0.05)
+    assert stop.pose_at([2.0])[0] == pytest.approx([0.0, 0.0, 0.0])
+    assert stop.pose_at([3.0])[0][2] == pytest.approx(-0.05)
 
 
 @needs_data
