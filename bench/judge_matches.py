@@ -1,10 +1,12 @@
 """Every map match a full search accepted in a run, judged against truth.
 
     python bench/judge_matches.py [--config launch_configs/paper_50.yaml] [--steps N]
-                                  [--set section.key=value ...] [--csv OUT]
+                                  [--set section.key=value ...] [--csv OUT] [--tracked]
 
 Runs the config in memory mode and, after every agent step, records each match that step's
-full searches accepted (tracked matches are not new evidence): the robots, inliers,
+full searches accepted (tracked matches are not new evidence; ``--tracked`` records the
+re-verified ones too, runner-up -1, to see what the gates do to them as the maps
+tighten): the robots, inliers,
 conflicts, runner-up, fit RMS, mean chi2 per inlier and how many of its pairs join two
 robots' landmarks of the same true landmark (from the world's scorer; the agents never see
 it). A match with most pairs wrong is a chance alignment. Prints the chance alignments, the
@@ -41,6 +43,9 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--csv", type=Path, default=None)
+    ap.add_argument("--tracked", action="store_true",
+                    help="also record matches re-verified from a prior (runner_up -1): the "
+                         "gates apply to those too, as the maps tighten")
     args = ap.parse_args()
     over = cfgmod.parse_set(args.set)
     if args.steps is not None:
@@ -53,8 +58,10 @@ def main() -> int:
     def hook(agent, si, report) -> None:
         for (a, b), e in sorted(agent._matches.items()):
             m = e.match
-            if m is None or e.step != si.step or m.runner_up < 0:
-                continue  # no match, not this step's, or tracked from a prior
+            if m is None or e.step != si.step:
+                continue  # no match, or not this step's
+            if m.runner_up < 0 and not args.tracked:
+                continue  # tracked from a prior (not new evidence)
             ma = agent.own if a == agent.robot else agent.cache.decoded(a)
             mb = agent.cache.decoded(b)
             ok = bad = unk = 0
