@@ -45,6 +45,17 @@ def test_outputs_are_complete(default_run):
     assert all(c in rows[0] for c in need)
     # Bytes per robot in metrics add up to the delivered total.
     assert sum(int(r["bytes_in"]) for r in rows) == s["bytes_delivered"] > 0
+    # The spread of the final neighborhood RMSEs is that of the last step's rows (metrics.csv
+    # keeps 6 digits).
+    final = {int(r["robot"]): float(r["rmse_neighborhood_m"]) for r in rows
+             if int(r["step"]) == cfg.run.steps - 1}
+    sp = s["neighborhood_rmse_spread"]
+    assert sp["median_m"] == pytest.approx(float(np.median(list(final.values()))), abs=1e-6)
+    assert sp["worst_m"] == pytest.approx(max(final.values()), abs=1e-6)
+    assert final[sp["worst_robot"]] == pytest.approx(sp["worst_m"], abs=1e-6)
+    assert sp["robots_over_1m"] == sum(v > 1.0 for v in final.values())
+    assert sp["worst_m"] >= sp["median_m"] and np.mean(list(final.values())) == pytest.approx(
+        s["landmark_rmse_m"]["neighborhood"], abs=1e-6)
 
 
 def test_accuracy_against_centralized(default_run):

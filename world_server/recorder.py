@@ -63,6 +63,20 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else float("nan")
 
 
+def _spread(by_robot: dict[int, float | None]) -> dict[str, Any]:
+    """Median, worst (and whose) and the count over 1 m of the robots' final RMSEs (m)."""
+    ok = {r: v for r, v in by_robot.items() if v is not None and math.isfinite(v)}
+    if not ok:
+        return {"median_m": None, "worst_m": None, "worst_robot": None, "robots_over_1m": 0}
+    worst = max(ok, key=lambda r: (ok[r], -r))
+    return {
+        "median_m": float(np.median(list(ok.values()))),
+        "worst_m": float(ok[worst]),
+        "worst_robot": int(worst),
+        "robots_over_1m": int(sum(v > 1.0 for v in ok.values())),
+    }
+
+
 class Recorder:
     """Scores each step and writes the run folder.
 
@@ -214,6 +228,11 @@ class Recorder:
                 "centralized": _finite(c_rmse),
                 "centralized_on_neighborhood": _finite(_mean(per_robot_c)),
             },
+            # The mean over robots hides a few broken ones (one chance alignment can put a
+            # robot tens of metres off): the median and the count over 1 m show them.
+            "neighborhood_rmse_spread": _spread(
+                {r: self.scorer.last[r].rmse_neighborhood_m for r in sorted(self.scorer.last)}
+            ),
             "nees_neighborhood": _finite(_mean(s.nees_neighborhood for s in last)),
             "correspondences": {"precision": cp, "recall": cr},
             "local_association": {"precision": lp, "recall": lr},
