@@ -33,6 +33,9 @@ from world_server.recorder import Recorder  # noqa: E402
 from world_server.server import ServerOptions, WorldServer  # noqa: E402
 from world_server.world import World  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling diagnostic
+from trace_matches import judge_pairs  # noqa: E402
+
 FIELDS = ["step", "robot", "a", "b", "inliers", "conflicts", "runner_up", "rms", "chi2",
           "ok", "bad", "unlabelled"]
 
@@ -62,18 +65,7 @@ def main() -> int:
                 continue  # no match, or not this step's
             if m.runner_up < 0 and not args.tracked:
                 continue  # tracked from a prior (not new evidence)
-            ma = agent.own if a == agent.robot else agent.cache.decoded(a)
-            mb = agent.cache.decoded(b)
-            ok = bad = unk = 0
-            for ia, ib in m.pairs.tolist():
-                ta = rec.scorer.truth_of(a, int(ma.ids[ia])) if ma and ia < ma.size else None
-                tb = rec.scorer.truth_of(b, int(mb.ids[ib])) if mb and ib < mb.size else None
-                if ta is None or tb is None:
-                    unk += 1
-                elif ta == tb:
-                    ok += 1
-                else:
-                    bad += 1
+            ok, bad, unk = judge_pairs(rec.scorer, agent, a, b, m)
             rows.append(dict(step=si.step, robot=agent.robot, a=a, b=b, inliers=m.inliers,
                              conflicts=m.conflicts, runner_up=m.runner_up, rms=m.rms,
                              chi2=m.chi2, ok=ok, bad=bad, unlabelled=unk))

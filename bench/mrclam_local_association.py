@@ -28,24 +28,15 @@ from common import config as cfgmod  # noqa: E402
 from robot_agent.local_sam import LocalSAM  # noqa: E402
 from robot_agent.relocalize import LocalAssociator  # noqa: E402
 from world_server.replay import ReplayWorld  # noqa: E402
-from world_server.scoring import rigid_fit  # noqa: E402
+from world_server.scoring import association_pair_counts, rigid_fit  # noqa: E402
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared/data/mrclam6"
 
 
-def _pairs(counts: np.ndarray) -> float:
-    c = np.asarray(counts, float)
-    return float((c * (c - 1) / 2).sum())
-
-
 def pair_scores(log: np.ndarray) -> tuple[float, float]:
-    """(precision, recall) by pair counting over (truth, local id) rows (-1 = discarded)."""
-    truth, local = log[:, 0], log[:, 1]
-    kept = local >= 0
-    _, cell = np.unique(log[kept], axis=0, return_counts=True)
-    _, per_local = np.unique(local[kept], return_counts=True)
-    _, per_truth = np.unique(truth, return_counts=True)
-    tp, fp_tp, fn_tp = _pairs(cell), _pairs(per_local), _pairs(per_truth)
+    """(precision, recall) by pair counting over (truth, local id) rows (-1 = discarded),
+    as the scorer counts them."""
+    tp, fp_tp, fn_tp = association_pair_counts(log)
     return (tp / fp_tp if fp_tp else 1.0), (tp / fn_tp if fn_tp else 1.0)
 
 

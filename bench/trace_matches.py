@@ -28,6 +28,25 @@ from world_server.server import ServerOptions, WorldServer  # noqa: E402
 from world_server.world import World  # noqa: E402
 
 
+def judge_pairs(scorer, agent, a: int, b: int, match) -> tuple[int, int, int]:
+    """(ok, bad, unlabelled): of ``match``'s pairs between the maps of robots ``a`` and
+    ``b`` as ``agent`` holds them, how many join landmarks of one true landmark, of two,
+    or one without a truth label (the world's scorer; the agents never see it)."""
+    ma = agent.own if a == agent.robot else agent.cache.decoded(a)
+    mb = agent.cache.decoded(b)
+    ok = bad = unk = 0
+    for ia, ib in match.pairs.tolist():
+        ta = scorer.truth_of(a, int(ma.ids[ia])) if ma and ia < ma.size else None
+        tb = scorer.truth_of(b, int(mb.ids[ib])) if mb and ib < mb.size else None
+        if ta is None or tb is None:
+            unk += 1
+        elif ta == tb:
+            ok += 1
+        else:
+            bad += 1
+    return ok, bad, unk
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("robot", type=int)
@@ -51,18 +70,7 @@ def main() -> int:
             inside = a in agent._chosen and b in agent._chosen
             if e.match is None or (args.robot not in (a, b) and not inside):
                 continue
-            ma = agent.own if a == args.robot else agent.cache.decoded(a)
-            mb = agent.cache.decoded(b)
-            ok = bad = unk = 0
-            for ia, ib in e.match.pairs.tolist():
-                ta = rec.scorer.truth_of(a, int(ma.ids[ia])) if ia < ma.size else None
-                tb = rec.scorer.truth_of(b, int(mb.ids[ib])) if mb and ib < mb.size else None
-                if ta is None or tb is None:
-                    unk += 1
-                elif ta == tb:
-                    ok += 1
-                else:
-                    bad += 1
+            ok, bad, unk = judge_pairs(rec.scorer, agent, a, b, e.match)
             m = e.match
             print(f"  {a}->{b} versions {e.key} matched at {e.step}: {m.inliers} inliers, "
                   f"{m.conflicts} conflicts, rms {m.rms:.3f} m, runner-up {m.runner_up}; "

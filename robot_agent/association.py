@@ -281,8 +281,7 @@ class MatchParams:
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
         match_runner_ratio, match_max_rms, match_max_chi2, match_min_quality,
-        match_conflict_radius,
-        match_min_side)."""
+        match_conflict_radius, match_min_side)."""
         return cls(
             min_quality=int(assoc_cfg.match_min_quality),  # type: ignore[attr-defined]
             conflict_radius=float(assoc_cfg.match_conflict_radius),  # type: ignore[attr-defined]
@@ -535,10 +534,8 @@ class _Maps:
         n, m = self.a.shape[0], self.b.shape[0]
         out = np.zeros(th.shape[0], dtype=np.int64)
         step = max(1, 1_000_000 // max(1, n * m))
-        a2 = (self.a**2).sum(-1)
-        # R C R' of a symmetric 2x2 C = [[p, q], [q, r]] in closed form (double angle).
-        cbp, cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
-        half_sum, half_dif = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
+        # R C R' of cov_b in the closed form of __init__ (double angle).
+        a2, cbq, half_sum, half_dif = self._a2, self._cbq, self._hs, self._hd
         infl = inflate**2
         for lo in range(0, th.shape[0], step):
             thc = th[lo : lo + step]

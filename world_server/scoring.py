@@ -70,6 +70,19 @@ def _pairs(counts: np.ndarray) -> float:
     return float((counts * (counts - 1) / 2).sum())
 
 
+def association_pair_counts(pairs: np.ndarray) -> tuple[float, float, float]:
+    """Pair counts of local association over ``(truth id, local id)`` rows (local -1 =
+    discarded): pairs of measurements given one local id that share their truth, pairs
+    given one local id, pairs sharing a truth. Precision and recall are the first over
+    each of the others."""
+    truth, local = pairs[:, 0], pairs[:, 1]
+    kept = local >= 0
+    _, cell = np.unique(pairs[kept], axis=0, return_counts=True)
+    _, per_local = np.unique(local[kept], return_counts=True)
+    _, per_truth = np.unique(truth, return_counts=True)
+    return _pairs(cell), _pairs(per_local), _pairs(per_truth)
+
+
 def _pair_count(*cols: np.ndarray) -> int:
     """Pairs of rows equal in every column (the sum of C(count, 2) over groups)."""
     if cols[0].size == 0:
@@ -236,15 +249,10 @@ class Scorer:
         for logs in self._pairs_log.values():
             if not logs:
                 continue
-            pairs = np.concatenate(logs)
-            truth, local = pairs[:, 0], pairs[:, 1]
-            kept = local >= 0
-            _, cell = np.unique(pairs[kept], axis=0, return_counts=True)
-            _, per_local = np.unique(local[kept], return_counts=True)
-            _, per_truth = np.unique(truth, return_counts=True)
-            tp += _pairs(cell)
-            fp_tp += _pairs(per_local)
-            fn_tp += _pairs(per_truth)
+            t, a, f = association_pair_counts(np.concatenate(logs))
+            tp += t
+            fp_tp += a
+            fn_tp += f
         precision = tp / fp_tp if fp_tp else 1.0
         recall = tp / fn_tp if fn_tp else 1.0
         return precision, recall
