@@ -88,3 +88,20 @@ def test_neighborhood_rmse_uses_first_labelled_member(seed):
     xy = np.array([nl.xy for nl in rows])
     err = xy - scorer.landmarks[truths]  # known_start: no fit
     assert sc.rmse_neighborhood_m == pytest.approx(np.sqrt((err**2).sum(1).mean()), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_pair_count_equals_brute_force(seed):
+    """Packed-key pair counting equals counting equal row pairs one by one, for small
+    and negative values (truth -1) and for ranges that need the row-wise fallback."""
+    from world_server.scoring import _pair_count
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 40))
+    big = seed % 4 == 0  # columns spanning > 2**62 together: the fallback path
+    hi = 2**40 if big else 6
+    cols = [rng.integers(-1, 3, n) * (hi if big else 1) + rng.integers(0, 2, n)
+            for _ in range(int(rng.integers(1, 4)))]
+    rows = list(zip(*[c.tolist() for c in cols], strict=True))
+    brute = sum(rows[i] == rows[j] for i in range(n) for j in range(i + 1, n))
+    assert _pair_count(*cols) == brute

@@ -84,10 +84,27 @@ def association_pair_counts(pairs: np.ndarray) -> tuple[float, float, float]:
 
 
 def _pair_count(*cols: np.ndarray) -> int:
-    """Pairs of rows equal in every column (the sum of C(count, 2) over groups)."""
+    """Pairs of rows equal in every column (the sum of C(count, 2) over groups).
+
+    The integer columns are packed (offset by their minimum) into one int64 key per row, mixed
+    radix, and counted with a 1-D sort: ``np.unique(..., axis=0)`` sorts structured rows
+    and was most of the scorer's time (60 calls per step at paper scale). Columns whose
+    ranges would overflow 63 bits fall back to it.
+    """
     if cols[0].size == 0:
         return 0
-    _, counts = np.unique(np.stack(cols, axis=1), axis=0, return_counts=True)
+    key = np.zeros(cols[0].shape[0], dtype=np.int64)
+    span = 1
+    for c in cols:
+        c = np.asarray(c, dtype=np.int64)
+        lo, hi = int(c.min()), int(c.max())
+        width = hi - lo + 1
+        if span * width >= 2**62:
+            _, counts = np.unique(np.stack(cols, axis=1), axis=0, return_counts=True)
+            return int((counts * (counts - 1) // 2).sum())
+        key = key * width + (c - lo)
+        span *= width
+    counts = np.unique(key, return_counts=True)[1]
     return int((counts * (counts - 1) // 2).sum())
 
 
