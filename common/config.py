@@ -238,6 +238,13 @@ class AssociationConfig:
         10, "steps; any unmatched pair is searched again after this, doubled per failure "
         "(at most 16x)"
     )
+    track_shift: float | None = _k(
+        None,
+        "m or null; a verified match is kept without re-verifying it at a new map version "
+        "while neither map gained or lost a landmark and no landmark of either moved this "
+        "far since the verification (at most retry_every steps; null = re-verify at every "
+        "new version)",
+    )
 
 
 @dataclass(frozen=True)
@@ -661,6 +668,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     )
     _check(asc.retry_growth >= 1, source, "association.retry_growth", "must be >= 1")
     _check(asc.retry_every >= 1, source, "association.retry_every", "must be >= 1 step")
+    _check(
+        asc.track_shift is None or asc.track_shift >= 0,
+        source,
+        "association.track_shift",
+        f"must be null or >= 0 m, got {asc.track_shift}",
+    )
     _check(
         asc.search_budget is None or asc.search_budget >= 1,
         source,

@@ -36,6 +36,10 @@ agent:
   condense_lag: 10            # steps relinearized per condense; older poses folded once
 association:
   search_budget: 2            # full map-matching searches per refresh: contacts first
+  # A tracked match is re-verified only once a map gained a landmark or one moved 5 cm
+  # (or after retry_every steps): bench/bench_cpu.py, 200 steps, CPU 243.8 -> 230.1 s,
+  # landmark RMSEs equal to 5 digits.
+  track_shift: 0.05            # m
   # A chance alignment (7 inliers, runner-up 5: all 7 wrong) passed the margin at step 172
   # of this config and broke robot 42's neighborhood for the rest of the run; thousands of
   # searches a run need the ratio test too.

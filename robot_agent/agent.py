@@ -89,6 +89,8 @@ class _MatchEntry:
     step: int  # the step of the attempt
     match: Match | None
     failures: int = 0  # full searches in a row that found no match
+    # The maps' ids and means when ``match`` was verified (association.track_shift).
+    verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 class Agent:
@@ -133,6 +135,12 @@ class Agent:
         versions = (int(a.version), int(b.version))
         sizes = (a.size, b.size)
         if entry is not None and entry.key == versions:
+            return entry.match
+        if prior is None and self._unchanged(entry, a, b):
+            # Incremental tracking: the same landmarks on both sides, barely moved since the
+            # verification, give the same pairs; at paper scale most new versions only
+            # refine the means, and re-verifying them was most of the tracking time.
+            entry.key = versions
             return entry.match
         failures = 0
         if entry is not None and entry.match is None and prior is None:
@@ -185,10 +193,31 @@ class Agent:
             )
         if m is not None and m.inliers < self.params.min_landmarks:
             m = None
+        verified = None
+        if m is not None and self.cfg.association.track_shift is not None:
+            verified = (a.ids, b.ids, a.mean, b.mean)
         self._matches[key] = _MatchEntry(
-            versions, sizes, self.last_step, m, 0 if m is not None else failures + 1
+            versions, sizes, self.last_step, m, 0 if m is not None else failures + 1, verified
         )
         return m
+
+    def _unchanged(self, entry: _MatchEntry | None, a: Condensed, b: Condensed) -> bool:
+        """Whether ``entry``'s verified match still holds for maps ``a`` and ``b`` without
+        re-verifying it (``association.track_shift``): the same landmark ids in both, no
+        mean moved by ``track_shift`` m since the verification, and that verification at
+        most ``retry_every`` steps ago."""
+        shift = self.cfg.association.track_shift
+        if shift is None or entry is None or entry.match is None or entry.verified is None:
+            return False
+        if self.last_step - entry.step >= self.cfg.association.retry_every:
+            return False
+        ids_a, ids_b, mean_a, mean_b = entry.verified
+        return (
+            np.array_equal(ids_a, a.ids)
+            and np.array_equal(ids_b, b.ids)
+            and float(np.max(np.abs(a.mean - mean_a), initial=0.0)) < shift
+            and float(np.max(np.abs(b.mean - mean_b), initial=0.0)) < shift
+        )
 
     def _refresh_neighborhood(self) -> NeighborhoodResult:
         own = self.own

@@ -17,6 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (yaml text, key the message must name, extra text the message must hold, caught where)
 BAD = {
+    "negative_track_shift": (
+        "association: {track_shift: -0.1}\n", "association.track_shift", ">= 0", "load",
+    ),
     "zero_match_max_chi2": (
         "association: {match_max_chi2: 0}\n", "association.match_max_chi2", "> 0", "load",
     ),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import json
 
+import numpy as np
 import pytest
 
 import robot_agent.agent as agent_mod
@@ -79,3 +80,52 @@ def test_gossip_limit_bounds_every_message(tmp_path, monkeypatch):
         any(m[0] != int(r) for lm in v["landmarks"] for m in lm["members"])
         for r, v in robots.items()
     )
+
+
+def _map(robot, version, ids, xy, sigma=0.05):
+    from robot_agent.condense import Condensed
+
+    n = len(ids)
+    return Condensed(np.asarray(ids, np.int64), np.asarray(xy, float),
+                     np.eye(2 * n) / sigma**2, np.zeros(2 * n), robot, version)
+
+
+@pytest.mark.parametrize("shift", [None, 0.05])
+def test_track_shift_reuses_a_match_only_while_nothing_changed(monkeypatch, shift):
+    """``association.track_shift``: a new version of either map keeps the verified match
+    without calling match_maps while the ids are the same and no mean moved by the shift;
+    a new landmark, a larger move or retry_every steps re-verify it. Off (null), every
+    new version is re-verified."""
+    cfg = cfgmod.load(None, {"association.track_shift": shift, "association.retry_every": 10})
+    agent = agent_mod.Agent(0, cfg)
+    calls = []
+    orig = agent_mod.match_maps
+    monkeypatch.setattr(agent_mod, "match_maps",
+                        lambda *a, **k: calls.append(k.get("prior")) or orig(*a, **k))
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 20, (14, 2))
+    c, s = np.cos(0.4), np.sin(0.4)
+    other = (pts - [2.0, 1.0]) @ np.array([[c, -s], [s, c]])  # b's frame: a rotated copy
+    b = _map(1, 5, np.arange(14), other)
+
+    def a(version, moved=0.0, ids=14):
+        return _map(0, version, np.arange(ids), np.vstack([pts, [[30, 30]]])[:ids] + moved)
+
+    agent.last_step = 10
+    first = agent._match(a(10), b, None)
+    assert first is not None and first.inliers == 14 and len(calls) == 1
+    agent.last_step = 11
+    kept = agent._match(a(11, moved=0.01), b, None)  # same ids, moved 1 cm
+    if shift is None:
+        assert len(calls) == 2  # re-verified
+        return
+    assert kept is first and len(calls) == 1  # not re-verified
+    agent.last_step = 12
+    agent._match(a(12, moved=0.06), b, None)  # moved past the shift: re-verified
+    assert len(calls) == 2
+    agent.last_step = 13
+    agent._match(a(13, moved=0.06, ids=15), b, None)  # a new landmark: re-verified
+    assert len(calls) == 3
+    agent.last_step = 23
+    agent._match(a(23, moved=0.06, ids=15), b, None)  # unchanged, but retry_every passed
+    assert len(calls) == 4
