@@ -77,7 +77,8 @@ def run(cfg, data: Path, steps: int, robots: list[int], trace: bool = False) -> 
         if trace:
             for k, rel in assoc[r].relocalizations:
                 print(f"r{r} k{k} relocalized theta {rel.theta:+.3f} t {np.round(rel.t, 2)} "
-                      f"cost {rel.cost:.1f} runner-up {rel.runner_up:.1f} lm {rel.landmarks}")
+                      f"cost {rel.cost:.1f} runner-up {rel.runner_up:.1f} lm {rel.landmarks} "
+                      f"det {rel.detections} prior {rel.prior:.2f} span {rel.span:.2f}")
         log = np.concatenate(logs[r]) if logs[r] else np.zeros((0, 2), np.int64)
         counts: dict[int, dict[int, int]] = defaultdict(lambda: defaultdict(int))
         for t, lid in log.tolist():

@@ -165,6 +165,16 @@ class AgentConfig:
     relocalize_new_distance: float = _k(
         3.0, "m; while lost, a detection this far from every landmark is a new landmark"
     )
+    relocalize_min_span: float | None = _k(
+        None,
+        "m or null; the landmarks an accepted re-localization matches must lie this far apart "
+        "(null = any): one tight cluster fixes neither the heading nor which member is which",
+    )
+    joint_compatibility: bool = _k(
+        False,
+        "bool; unlabeled association pairs a step's detections by joint compatibility "
+        "(branch and bound, shared pose error) instead of greedy nearest neighbour",
+    )
     republish_shift: float = _k(
         0.01, "m; a condensed map is a new version once a landmark moved this far ..."
     )
@@ -608,6 +618,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     )
     _check(
         a.relocalize_new_distance > 0, source, "agent.relocalize_new_distance", "must be > 0"
+    )
+    _check(
+        a.relocalize_min_span is None or a.relocalize_min_span > 0,
+        source, "agent.relocalize_min_span", "must be null or > 0 m",
     )
     _check(
         a.new_landmark_gate >= a.association_gate,

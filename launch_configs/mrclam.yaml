@@ -98,9 +98,37 @@ agent:
   #   range_sigma_per_m: 0.03 (range std 0.03 m per m, in gating and factors): 0.663 m,
   #     0.045: 0.556 m (robots 0, 1 a little better, 2 and 4 worse; pair precision the same);
   #   association_max_range: 3.0: 2.44 m, 4.5: 2.35 m (the robots are lost far more often).
+  # Re-localizations matched on one cluster (issue 6, branch issue6-s5): judged against
+  # Vicon, every correction accepted on run 6 whose matched landmarks spanned under 0.5 m
+  # (one cluster: inliers closer than relocalize.py's pair_min, so a translation-only fit,
+  # mostly with no competing hypothesis) left the pose worse: robot 0 at step 1430 1.11 ->
+  # 2.54 m (its 0.59 rad heading error untouched), robot 1 k1504 0.89 -> 1.63 m, robot 4
+  # k829 1.30 -> 3.10 m and k1107 0.47 -> 3.00 m. relocalize_min_span 0.5 m (= pair_min, the
+  # shortest pair that fixes a rotation) refuses them: bench mean local RMSE 0.272 m
+  # (robots 0.582 / 0.186 / 0.163 / 0.170 / 0.261; 0.284 m without), full replay local
+  # 0.436 m, neighborhood 0.298 m (median 0.231, worst robot 0 at 0.521 m), centralized
+  # 0.033 m, local association P / R 0.644 / 0.319. With 1.0 m (match_min_side's reason):
+  # bench 0.293 m, full replay local 0.604 m, neighborhood 0.330 m (worse than without):
+  # the gain is inside the run's chaos, the rule's case is the Vicon judgement. Robot 0
+  # stays at 0.58 m: at step 1437 it takes a 1.6 m correction from 4 landmarks over two
+  # clusters (runner-up 90.7), its heading still 0.47 rad off.
+  # Other rules tried in the bench and not kept (mean local RMSE): 4 landmarks when there is
+  # no competing hypothesis 0.272 m (the same refusals here), 5: 0.330 m; a 'nothing
+  # matches' runner-up (m x outlier) 0.284 m (never binding); unopposed corrections capped at
+  # prior chi2 3.53: 0.393 m.
+  # joint_compatibility (JCBB over a step's detections; 83 % of the detections and of the
+  # within-cluster swaps are in steps with two or more): pair precision 0.65 / 0.65 / 0.65 /
+  # 0.76 / 0.59 -> 0.69 / 0.73 / 0.87 / 0.81 / 0.75, bench 0.294 m (robot 2 at 0.31 m keeps
+  # duplicate copies of half its map); full replay local 0.400 m, neighborhood 0.417 m,
+  # local association P / R 0.782 / 0.419, correspondences 0.625 / 0.219. With
+  # relocalize_min_span 0.5 / 1.0: bench 0.414 / 0.341 m. Not enabled. Discarding a
+  # detection whose runner-up landmark is within 2 or 4 chi2 (precision 0.68-0.89): far more
+  # detections discarded, the robots lost far more often, bench 0.46 m (0.31-0.40 m when an
+  # ambiguous detection still counts as seen).
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0
+  relocalize_min_span: 0.5    # m
 association:
   # Map matching for run 6's clustered landmarks (unlabeled association only; known mode
   # matches by truth id). bench/mrclam_match_maps.py --every 50 (local maps with the

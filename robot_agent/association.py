@@ -105,20 +105,26 @@ def _innovations(z: np.ndarray, qx: np.ndarray, qy: np.ndarray, r: np.ndarray) -
 
 def _assign(
     d2: np.ndarray, cand_ids: np.ndarray, gate: float, new_gate: float, next_id: int,
-    split: bool = False,
+    split: bool = False, pairing: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Greedy one-to-one assignment of measurements to candidates in increasing ``d2``
     (m, c) (deterministic tie-break by the stable sort over (measurement, candidate)
     order), then new landmarks (ids from ``next_id``) for the measurements left beyond
     ``new_gate`` of every candidate (``split``: see :func:`associate_local`). Returns
-    ``(ids, is_new)``; ``cand_ids`` (c,) are the candidates' landmark ids."""
+    ``(ids, is_new)``; ``cand_ids`` (c,) are the candidates' landmark ids. ``pairing``
+    (m,) candidate columns (-1 = none, e.g. from :func:`_jcbb`) replaces the greedy pass."""
     m, c = d2.shape
     ids = np.full(m, -1, dtype=np.int64)
     is_new = np.zeros(m, dtype=bool)
     best = d2.min(axis=1)
     used_m = np.zeros(m, dtype=bool)
     used_c = np.zeros(c, dtype=bool)
-    for f in np.argsort(d2, axis=None, kind="stable").tolist():
+    if pairing is not None:
+        for i, j in enumerate(pairing.tolist()):
+            if j >= 0:
+                used_m[i] = used_c[j] = True
+                ids[i] = cand_ids[j]
+    for f in [] if pairing is not None else np.argsort(d2, axis=None, kind="stable").tolist():
         i, j = divmod(f, c)
         if d2[i, j] >= gate:
             break
@@ -137,6 +143,67 @@ def _assign(
     return ids, is_new
 
 
+def _jcbb(
+    nu: np.ndarray, g: np.ndarray, r: np.ndarray, d2: np.ndarray, gate: float,
+    max_nodes: int = 4000,
+) -> np.ndarray | None:
+    """Joint compatibility branch and bound (Neira and Tardos 2001) over one step.
+
+    ``nu`` (m, c, 2) innovations of measurements against candidates; ``g`` (c, c, 2, 2)
+    covariances between the predicted measurements of candidates (pose and landmark terms,
+    cross terms included); ``r`` (m, 2, 2) measurement noise; ``d2`` (m, c) individual chi2.
+    Pairs are tried only where ``d2 < gate``; a hypothesis is kept when its joint chi2 is
+    under the quantile of ``gate``'s confidence at 2k dof. Returns (m,) the candidate column
+    of each measurement (-1 unpaired) of the hypothesis with the most pairs, then the
+    smallest joint chi2; None when the search exceeded ``max_nodes``.
+    """
+    from scipy.stats import chi2 as _chi2
+
+    m = d2.shape[0]
+    conf = float(_chi2.cdf(gate, 2))
+    thr = _chi2.ppf(conf, 2 * np.arange(1, m + 1))
+    compat = [np.nonzero(d2[i] < gate)[0][np.argsort(d2[i][d2[i] < gate])].tolist()
+              for i in range(m)]
+    best: list = [0, np.inf, [-1] * m]
+    nodes = [0]
+
+    def joint(pairs: list[tuple[int, int]]) -> float:
+        ii = [a for a, _ in pairs]
+        jj = [b for _, b in pairs]
+        k = len(pairs)
+        v = nu[ii, jj].reshape(-1)
+        sm = g[np.ix_(jj, jj)].transpose(0, 2, 1, 3).reshape(2 * k, 2 * k).copy()
+        for a, i in enumerate(ii):
+            sm[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] += r[i]
+        return float(v @ np.linalg.solve(sm, v))
+
+    def dfs(i: int, pairs: list[tuple[int, int]], used: set[int], cost: float) -> bool:
+        nodes[0] += 1
+        if nodes[0] > max_nodes:
+            return False
+        if len(pairs) + (m - i) < best[0]:
+            return True
+        if i == m:
+            if len(pairs) > best[0] or (len(pairs) == best[0] and cost < best[1]):
+                a = [-1] * m
+                for x, y in pairs:
+                    a[x] = y
+                best[0], best[1], best[2] = len(pairs), cost, a
+            return True
+        for j in compat[i]:
+            if j in used:
+                continue
+            trial = pairs + [(i, j)]
+            cj = joint(trial)
+            if cj < thr[len(trial) - 1] and not dfs(i + 1, trial, used | {j}, cj):
+                return False
+        return dfs(i + 1, pairs, used, cost)
+
+    if not dfs(0, [], set(), 0.0):
+        return None
+    return np.asarray(best[2], dtype=np.int64)
+
+
 def associate_local(
     sam: LocalSAM,
     odometry: Odometry | None,
@@ -147,6 +214,7 @@ def associate_local(
     new_gate: float,
     max_candidates: int = 6,
     split: bool = False,
+    joint: bool = False,
 ) -> LocalAssociation:
     """Nearest-neighbour association of unlabeled measurements before ``sam.update``.
 
@@ -159,6 +227,11 @@ def associate_local(
     measurement left unassigned whose every candidate inside ``new_gate`` went to another
     measurement of the same step is a new landmark too (one step sees a landmark at most
     once, so it can only be another one: how a tight cluster's members get separated).
+    ``joint``: with two or more measurements, the pairing is joint compatibility branch and
+    bound (:func:`_jcbb`) instead of greedy: the measurements of one step share the pose
+    error, so their relative geometry tells a cluster's members apart where each alone
+    (its innovation covariance dominated by the pose) cannot; the greedy pass remains the
+    fallback when the search is too large.
     """
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
     m = z.shape[0]
@@ -198,8 +271,21 @@ def associate_local(
     s = hx @ pxx @ hx.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1)
     s += hl @ pll @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2
-    d2 = _innovation_d2(_innovations(z, qx, qy, r), s, sigma_range)
-    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(), split)
+    nu = _innovations(z, qx, qy, r)
+    d2 = _innovation_d2(nu, s, sigma_range)
+    pairing = None
+    if joint and m >= 2:
+        pll_full = p[3:, 3:].reshape(c, 2, c, 2)
+        t1 = np.einsum("jab,bc,kdc->jkad", hx, pxx, hx)
+        t2 = np.einsum("jab,kbc,kdc->jkad", hx, pxl, hl)
+        t4 = np.einsum("jab,jbkc,kdc->jkad", hl, pll_full, hl)
+        g = t1 + t2 + t2.transpose(1, 0, 3, 2) + t4
+        rn = np.zeros((m, 2, 2))
+        rn[:, 0, 0] = sigma_bearing**2
+        rn[:, 1, 1] = np.broadcast_to(np.asarray(sigma_range, float), (m,)) ** 2
+        pairing = _jcbb(nu, g, rn, d2, gate)
+    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(), split,
+                          pairing)
     return LocalAssociation(ids, is_new, d2.min(axis=1))
 
 

@@ -41,7 +41,8 @@ if TYPE_CHECKING:  # pragma: no cover
 class RelocalizeParams:
     """Re-localization of a robot that went without detections (:class:`LocalAssociator`).
 
-    The first five are ``cfg.agent.relocalize_*`` (see common/config.py for each).
+    The first five and ``min_span`` are ``cfg.agent.relocalize_*`` (see common/config.py
+    for each).
     """
 
     after: int  # steps without a committed measurement that make the robot lost
@@ -59,6 +60,10 @@ class RelocalizeParams:
     distinct: float = 0.6  # m; hypotheses moving the buffer's centroid this far differ
     refine_iterations: int = 3  # count; fit-then-reassign rounds per hypothesis
     iterations: int = 3  # count; extra ISAM2 updates after a correction
+    # m or None; the landmarks the accepted correction matches must span this (one cluster,
+    # members closer than the range noise, fixes neither heading nor member); cfg
+    # agent.relocalize_min_span.
+    min_span: float | None = None
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,9 @@ class Relocalization:
     cost: float
     runner_up: float
     landmarks: int
+    detections: int = 0  # buffered detections matched
+    prior: float = 0.0  # chi2; the drift prior's cost of the correction
+    span: float = 0.0  # m; largest distance between two matched landmarks
 
     def apply(self, pose: gtsam.Pose2) -> gtsam.Pose2:
         xy = _rot(self.theta) @ (np.array([pose.x(), pose.y()]) - self.center)
@@ -112,7 +120,7 @@ def relocalize(
     detection its nearest landmark by chi2, weighted rigid fit on the inliers) and costed:
     sum over detections of min(chi2, ``outlier``) plus the drift prior on the correction.
     Accepted when the best different hypothesis costs ``margin`` more and the best
-    matches ``min_landmarks`` distinct landmarks.
+    matches ``min_landmarks`` distinct landmarks (spanning ``min_span`` m, when set).
     """
     n, m = lxy.shape[0], pts.shape[0]
     if n == 0 or m == 0:
@@ -201,22 +209,27 @@ def relocalize(
             continue
         cost, best, bd = score(np.array([th_h]), t_h[None, :])
         inl = bd[0] < p.outlier
-        refined.append((float(cost[0]), th_h, t_h, len(set(best[0][inl].tolist()))))
+        ml = lq[np.unique(best[0][inl])]
+        span = float(np.sqrt(((ml[:, None] - ml[None]) ** 2).sum(-1)).max()) if ml.size else 0.0
+        refined.append((float(cost[0]), th_h, t_h, len(set(best[0][inl].tolist())), span))
         if len(refined) >= 12:
             break
     if not refined:
         return None
     refined.sort(key=lambda r: r[0])
-    c0, th0, t0, nl = refined[0]
+    c0, th0, t0, nl, span0 = refined[0]
     cen0 = _rot(th0) @ cq + t0
     runner = min(
         (r[0] for r in refined[1:] if np.linalg.norm(_rot(r[1]) @ cq + r[2] - cen0) >= p.distinct
          or abs(_wrap(np.array(r[1] - th0))) >= 0.15),
         default=float("inf"),
     )
+    pr0 = (th0 / p.sigma_theta) ** 2 + float((t0**2).sum()) / p.sigma_xy**2
     if nl < p.min_landmarks or runner - c0 < p.margin:
         return None
-    return Relocalization(th0, t0, np.asarray(center, float), c0, runner, nl)
+    if p.min_span is not None and span0 < p.min_span:
+        return None
+    return Relocalization(th0, t0, np.asarray(center, float), c0, runner, nl, m, pr0, span0)
 
 
 class LocalAssociator:
@@ -244,6 +257,7 @@ class LocalAssociator:
         split: bool = False,
         max_range: float | None = None,
         range_sigma_per_m: float | None = None,
+        joint: bool = False,
     ) -> None:
         self.gate = float(gate)
         self.range_sigma_per_m = None if range_sigma_per_m is None else float(range_sigma_per_m)
@@ -251,6 +265,7 @@ class LocalAssociator:
         self.split = bool(split)
         self.max_range = None if max_range is None else float(max_range)
         self.params = relocalize
+        self.joint = bool(joint)
         self.last_commit: int | None = None
         self.buffer: list[tuple[int, np.ndarray]] = []
         self.relocalizations: list[tuple[int, Relocalization]] = []
@@ -266,10 +281,11 @@ class LocalAssociator:
                 margin=float(a.relocalize_margin),
                 min_landmarks=int(a.relocalize_min_landmarks),
                 new_distance=float(a.relocalize_new_distance),
+                min_span=None if a.relocalize_min_span is None else float(a.relocalize_min_span),
             )
         return cls(
             a.association_gate, a.new_landmark_gate, params, a.split_same_step,
-            a.association_max_range, a.range_sigma_per_m,
+            a.association_max_range, a.range_sigma_per_m, a.joint_compatibility,
         )
 
     def range_sigma(self, z: np.ndarray, sigma_range: float) -> float | np.ndarray:
@@ -306,7 +322,7 @@ class LocalAssociator:
         else:
             la = associate_local(
                 sam, odometry, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
-                self.new_gate, split=self.split,
+                self.new_gate, split=self.split, joint=self.joint,
             )
         if not use.all():
             ids = np.full(z_all.shape[0], -1, dtype=np.int64)

@@ -56,6 +56,12 @@ BAD = {
     "relocalize_after_zero": (
         "agent: {relocalize_after: 0}\n", "agent.relocalize_after", ">= 1", "load"
     ),
+    "relocalize_min_span_zero": (
+        "agent: {relocalize_min_span: 0}\n", "agent.relocalize_min_span", "> 0", "load"
+    ),
+    "joint_compatibility_not_bool": (
+        "agent: {joint_compatibility: 3}\n", "agent.joint_compatibility", "bool", "load"
+    ),
     "relocalize_window_zero": (
         "agent: {relocalize_window: 0}\n", "agent.relocalize_window", ">= 1", "load"
     ),

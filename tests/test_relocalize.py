@@ -193,3 +193,60 @@ def test_range_sigma_per_m_scales_gating_and_factor_with_range():
     assert fused(np.array([0.05, 0.05])) == pytest.approx(2.1, abs=1e-3)
     assert fused(np.array([0.02, 0.2])) == pytest.approx(2.0 + 0.2 / 101, abs=2e-3)
     assert fused(np.array([0.05, 0.05])) == fused(0.05)
+
+
+def test_min_span_refuses_an_unopposed_single_cluster_relocalization():
+    """MRCLAM run 6, robot 0 at step 1430: three detections of one tight cluster, no other
+    cluster inside the drift prior (runner-up inf), accepted as a 2.2 m translation that left
+    a 0.6 rad heading error. One cluster's members (closer than the range noise) fix neither
+    the heading nor which member is which; ``min_span`` refuses it, two clusters pass."""
+    rng = np.random.default_rng(3)
+    near = CLUSTERS[0] + OFFSETS[0]
+    far = np.array([[6.5, 0.6], [6.65, 0.8]])  # beyond the drift prior of a cluster-0 fit
+    lms = np.concatenate([near, far])
+    true = gtsam.Pose2(1.2, -2.0, 1.5)
+    est = _drifted(true, 0.0, np.array([0.4, 0.3]))
+    z = np.concatenate([_measure(true, near, rng) for _ in range(3)])
+    pts = measurement_points(est, z)
+    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    args = (lms, pts, cov, np.repeat(np.arange(3), near.shape[0]), np.array([est.x(), est.y()]))
+    rel = relocalize(*args, PARAMS)
+    assert rel is not None and rel.runner_up == float("inf") and rel.span < 0.5
+    spanned = RelocalizeParams(**{**PARAMS.__dict__, "min_span": 1.0})
+    assert relocalize(*args, spanned) is None
+    # Two clusters in view: the same rule accepts.
+    two = np.concatenate([near, CLUSTERS[1] + OFFSETS[1]])
+    lms2 = np.concatenate([two, far])
+    z2 = np.concatenate([_measure(true, two, rng) for _ in range(3)])
+    pts2 = measurement_points(est, z2)
+    cov2 = _point_covariances(np.full(len(z2), est.theta()), z2, SB, SR, PARAMS.point_sigma)
+    rel2 = relocalize(lms2, pts2, cov2, np.repeat(np.arange(3), two.shape[0]),
+                      np.array([est.x(), est.y()]), spanned)
+    assert rel2 is not None and rel2.span >= 1.0
+    assert np.hypot(*(np.array([rel2.apply(est).x(), rel2.apply(est).y()])
+                      - [true.x(), true.y()])) < 0.15
+
+
+def test_joint_compatibility_untangles_a_cluster_the_greedy_pairing_swaps():
+    """Two landmarks 0.3 m apart at 5 m (0.06 rad), seen in one step from a pose whose
+    heading is 0.05 rad off (inside its 0.1 rad std): each detection alone is nearer the
+    other landmark's prediction and greedy swaps them; jointly the shared heading error
+    explains the correct pairing and not the swap."""
+    from robot_agent.association import _assign, _jcbb
+
+    lxy = np.array([[5.0, 0.0], [5.0, 0.3]])
+    pred_b = np.arctan2(lxy[:, 1], lxy[:, 0])
+    pred_r = np.hypot(lxy[:, 0], lxy[:, 1])
+    err = 0.05
+    z = np.column_stack((pred_b - err, pred_r))  # truth: detection i is landmark i
+    nu = np.stack((z[:, None, 0] - pred_b[None], z[:, None, 1] - pred_r[None]), axis=-1)
+    g = np.zeros((2, 2, 2, 2))
+    g[:, :, 0, 0] = 0.1**2  # bearing shares the heading variance
+    r = np.tile(np.diag([SB**2, SR**2]), (2, 1, 1))
+    d2 = np.einsum("mci,cij,mcj->mc", nu, np.linalg.inv(g[[0, 1], [0, 1]] + r[0]), nu)
+    greedy, _ = _assign(d2, np.array([10, 11]), 9.21, 25.0, 12)
+    assert greedy.tolist() == [11, 10]  # swapped
+    pairing = _jcbb(nu, g, r, d2, 9.21)
+    assert pairing.tolist() == [0, 1]
+    ids, is_new = _assign(d2, np.array([10, 11]), 9.21, 25.0, 12, pairing=pairing)
+    assert ids.tolist() == [10, 11] and not is_new.any()

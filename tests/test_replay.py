@@ -160,7 +160,7 @@ def test_known_association_accuracy(known):
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
     reason="unlabeled association mixes up run 6's clustered landmarks (robot_agent/"
-    "association.py, relocalize.py): neighborhood 0.322 m against the 2 x centralized "
+    "association.py, relocalize.py): neighborhood 0.298 m against the 2 x centralized "
     "target; see launch_configs/mrclam.yaml and the replay issue's notes",
 )
 
