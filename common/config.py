@@ -248,6 +248,12 @@ class AssociationConfig:
         10, "steps; any unmatched pair is searched again after this, doubled per failure "
         "(at most 16x)"
     )
+    cycle_check: bool = _k(
+        False,
+        "bool; two neighbours whose frame composed through the own matches fails are also "
+        "searched directly (within search_budget); a direct match that contradicts the "
+        "composition drops the weakest of the three matches (fewest inliers)",
+    )
     track_shift: float | None = _k(
         None,
         "m or null; a verified match is kept without re-verifying it at a new map version "

@@ -40,6 +40,12 @@ association:
   # (or after retry_every steps): bench/bench_cpu.py, 200 steps, CPU 243.8 -> 230.1 s,
   # landmark RMSEs equal to 5 digits.
   track_shift: 0.05            # m
+  # The unbiased control (paper_bound_unbiased.yaml) broke robot 2 by 14.6 m for 67 steps:
+  # at step 252 it matched robot 26 by chance (6 inliers, none right, runner-up 3, RMS
+  # 0.089 m, mean chi2 1.68: every gate passed) while its neighbour 12 overlaps 26 for real
+  # (a direct search: 13 inliers, RMS 0.022 m, at a frame 0.54 rad and 28 m from the one
+  # composed through robot 2). Checking such cycles drops the weakest match.
+  cycle_check: true
   # A chance alignment (7 inliers, runner-up 5: all 7 wrong) passed the margin at step 172
   # of this config and broke robot 42's neighborhood for the rest of the run; thousands of
   # searches a run need the ratio test too.

@@ -80,6 +80,22 @@ def _implausible(cm: CondensedMap, step: int, robots: int) -> str | None:
     return None
 
 
+# Two frames of one map "disagree" when its centroid lands this far apart under them, or
+# they differ by this angle: far above the few cm and hundredths of a radian between two true
+# matches of one pair, far below what a chance alignment is off by (metres, tenths of rad).
+CYCLE_SHIFT = 1.0  # m
+CYCLE_ANGLE = 0.1  # rad
+
+
+def frames_disagree(t1: gtsam.Pose2, t2: gtsam.Pose2, points: np.ndarray) -> bool:
+    """Whether two poses of one map's frame disagree (``CYCLE_SHIFT``, ``CYCLE_ANGLE``),
+    judged at the centroid of ``points`` (n, 2) m in that map's frame."""
+    c = np.asarray(points, float).reshape(-1, 2).mean(0) if len(points) else np.zeros(2)
+    p1, p2 = t1.transformFrom(c), t2.transformFrom(c)
+    angle = abs(float(np.arctan2(np.sin(t1.theta() - t2.theta()), np.cos(t1.theta() - t2.theta()))))
+    return bool(np.hypot(*(np.asarray(p1) - np.asarray(p2))) > CYCLE_SHIFT or angle > CYCLE_ANGLE)
+
+
 @dataclass
 class _MatchEntry:
     """The last match attempt of two maps: versions and sizes it used, and its result."""
@@ -112,6 +128,9 @@ class Agent:
         self.condenser = LaggedCondenser(lag) if lag is not None else None
         self.neighborhood: NeighborhoodResult | None = None
         self._matches: dict[tuple[int, int], _MatchEntry] = {}
+        # Direct searches between two neighbours (association.cycle_check).
+        self._direct: dict[tuple[int, int], _MatchEntry] = {}
+        self.cycle_drops = 0  # own matches dropped as the weakest of an inconsistent cycle
         self._contacts: set[int] = set()  # robots linked to us this step
         self._nb_signature: tuple | None = None  # the maps (versions) of the last solve
         self._nb_reused = False  # the last refresh kept the previous solution
@@ -123,15 +142,24 @@ class Agent:
 
     # --- map matching --------------------------------------------------------------
 
-    def _match(self, a: Condensed, b: Condensed, prior: gtsam.Pose2 | None) -> Match | None:
+    def _match(
+        self,
+        a: Condensed,
+        b: Condensed,
+        prior: gtsam.Pose2 | None,
+        table: dict[tuple[int, int], _MatchEntry] | None = None,
+    ) -> Match | None:
         """Match map b into map a (a's frame), cached by the two maps' versions.
 
         ``prior``: b's frame in a's composed through this robot's own matches (two
         neighbours): only that transform is verified, never searched around (at paper
         scale a search where the composed frame failed found chance alignments, e.g.
-        paper_50.yaml robot 2 at step 198: 6 inliers, all wrong)."""
+        paper_50.yaml robot 2 at step 198: 6 inliers, all wrong). ``table``: the cache
+        of attempts (default the agent's matches; the cycle check keeps its direct
+        searches between neighbours apart from their composed verifications)."""
+        table = self._matches if table is None else table
         key = (int(a.robot), int(b.robot))
-        entry = self._matches.get(key)
+        entry = table.get(key)
         versions = (int(a.version), int(b.version))
         sizes = (a.size, b.size)
         if entry is not None and entry.key == versions:
@@ -196,7 +224,7 @@ class Agent:
         verified = None
         if m is not None and self.cfg.association.track_shift is not None:
             verified = (a.ids, b.ids, a.mean, b.mean)
-        self._matches[key] = _MatchEntry(
+        table[key] = _MatchEntry(
             versions, sizes, self.last_step, m, 0 if m is not None else failures + 1, verified
         )
         return m
@@ -280,6 +308,8 @@ class Agent:
             now = int(own.version)
             chosen = [r for r in chosen if r not in stale or (
                 r in matches and self._matches[(self.robot, r)].key == (now, versions[r]))]
+        if self.cfg.association.cycle_check and not (self.known_association or self.known_frames):
+            chosen = self._check_cycles(own, chosen, matches)
         self._chosen = set(chosen)
         others = [cache.decoded(r) for r in chosen]
         # The same maps (by version) as the last solve give the same links and the same
@@ -316,6 +346,49 @@ class Agent:
             initial=self.neighborhood,
             max_iterations=self.cfg.neighborhood.max_iterations,
         )
+
+    def _check_cycles(
+        self, own: Condensed, chosen: list[int], matches: dict[int, Match]
+    ) -> list[int]:
+        """Drop from ``chosen`` every robot whose own match is the weakest link of an
+        inconsistent cycle (``association.cycle_check``).
+
+        For two chosen neighbours whose frame composed through this robot's matches fails
+        to verify, their maps are also searched directly (within the search budget, with
+        the backoff of any failed search). A direct match whose frame disagrees with the
+        composed one means one of the three matches is wrong: the one with the fewest
+        inliers goes. An own match that goes is forgotten (searched again after the
+        backoff); a direct one that goes changes nothing. Seen at paper scale: robot 2 of
+        paper_bound_unbiased.yaml took a chance alignment with robot 26 (6 inliers, none
+        right) at step 252 while its neighbour 12 matched 26 directly with 13 inliers.
+        """
+        cache = self.cache
+        dropped: set[int] = set()
+        for ia in range(len(chosen)):
+            for ib in range(ia + 1, len(chosen)):
+                ra, rb = chosen[ia], chosen[ib]
+                if ra in dropped or rb in dropped or ra not in matches or rb not in matches:
+                    continue
+                ma, mb = cache.decoded(ra), cache.decoded(rb)
+                prior = matches[ra].transform.inverse().compose(matches[rb].transform)
+                if self._match(ma, mb, prior) is not None:
+                    continue
+                direct = self._match(ma, mb, None, table=self._direct)
+                if direct is None or not frames_disagree(direct.transform, prior, mb.mean):
+                    continue
+                weakest = min(
+                    (matches[ra].inliers, 0, ra), (matches[rb].inliers, 0, rb),
+                    (direct.inliers, 1, -1),
+                )
+                if weakest[2] >= 0:
+                    dropped.add(weakest[2])
+        for r in sorted(dropped):
+            e = self._matches[(self.robot, r)]
+            self._matches[(self.robot, r)] = _MatchEntry(
+                e.key, e.sizes, self.last_step, None, e.failures + 1
+            )
+            self.cycle_drops += 1
+        return [r for r in chosen if r not in dropped]
 
     # --- one step ------------------------------------------------------------------
 
