@@ -309,7 +309,7 @@ class Agent:
             chosen = [r for r in chosen if r not in stale or (
                 r in matches and self._matches[(self.robot, r)].key == (now, versions[r]))]
         if self.cfg.association.cycle_check and not (self.known_association or self.known_frames):
-            chosen = self._check_cycles(own, chosen, matches)
+            chosen = self._check_cycles(chosen, matches)
         self._chosen = set(chosen)
         others = [cache.decoded(r) for r in chosen]
         # The same maps (by version) as the last solve give the same links and the same
@@ -347,9 +347,7 @@ class Agent:
             max_iterations=self.cfg.neighborhood.max_iterations,
         )
 
-    def _check_cycles(
-        self, own: Condensed, chosen: list[int], matches: dict[int, Match]
-    ) -> list[int]:
+    def _check_cycles(self, chosen: list[int], matches: dict[int, Match]) -> list[int]:
         """Drop from ``chosen`` every robot whose own match is the weakest link of an
         inconsistent cycle (``association.cycle_check``).
 
