@@ -37,8 +37,8 @@ agent:
 association:
   search_budget: 2            # full map-matching searches per refresh: contacts first
   # A tracked match is re-verified only once a map gained a landmark or one moved 5 cm
-  # (or after retry_every steps): bench/bench_cpu.py, 200 steps, CPU 243.8 -> 230.1 s,
-  # landmark RMSEs equal to 5 digits.
+  # (or after retry_every steps): bench/bench_cpu.py, 200 steps, A and B side by side, CPU
+  # 248.4 -> 244.3 s (-1.7 %), landmark RMSEs equal to 5 digits.
   track_shift: 0.05            # m
   # The unbiased control (paper_bound_unbiased.yaml) broke robot 2 by 14.6 m for 67 steps:
   # at step 252 it matched robot 26 by chance (6 inliers, none right, runner-up 3, RMS
