@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import config as cfgmod  # noqa: E402
-from common.transport import MemoryBus  # noqa: E402
-from robot_agent.pool import AgentPool  # noqa: E402
-from world_server.recorder import Recorder  # noqa: E402
-from world_server.server import ServerOptions, WorldServer  # noqa: E402
-from world_server.world import World  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling diagnostic
-from trace_matches import judge_pairs  # noqa: E402
+from trace_matches import judge_pairs, run_hooked  # noqa: E402
 
 FIELDS = ["step", "robot", "a", "b", "inliers", "conflicts", "runner_up", "rms", "chi2",
           "ok", "bad", "unlabelled"]
@@ -54,27 +48,21 @@ def main() -> int:
     if args.steps is not None:
         over["run.steps"] = args.steps
     cfg = cfgmod.load(args.config, over)
-    world, bus = World(cfg), MemoryBus()
-    rec = Recorder(cfg, Path(tempfile.mkdtemp()), world, mode="memory")
     rows: list[dict] = []
 
-    def hook(agent, si, report) -> None:
+    def hook(agent, si, report, scorer) -> None:
         for (a, b), e in sorted(agent._matches.items()):
             m = e.match
             if m is None or e.step != si.step:
                 continue  # no match, or not this step's
             if m.runner_up < 0 and not args.tracked:
                 continue  # tracked from a prior (not new evidence)
-            ok, bad, unk = judge_pairs(rec.scorer, agent, a, b, m)
+            ok, bad, unk = judge_pairs(scorer, agent, a, b, m)
             rows.append(dict(step=si.step, robot=agent.robot, a=a, b=b, inliers=m.inliers,
                              conflicts=m.conflicts, runner_up=m.runner_up, rms=m.rms,
                              chi2=m.chi2, ok=ok, bad=bad, unlabelled=unk))
 
-    pool = AgentPool(cfg, list(range(cfg.robots.count)), bus, "judge", declare_tokens=False,
-                     on_step=hook)
-    server = WorldServer(cfg, bus, "judge", world, rec,
-                         ServerOptions(wait_for_tokens=False, pump=pool.poll))
-    summary = server.run()
+    summary = run_hooked(cfg, hook, "judge")
     if args.csv:
         with args.csv.open("w", newline="") as f:
             w = csv.DictWriter(f, FIELDS)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,15 +28,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import config as cfgmod  # noqa: E402
-from common.transport import MemoryBus  # noqa: E402
 from robot_agent.association import match_maps  # noqa: E402
-from robot_agent.pool import AgentPool  # noqa: E402
-from world_server.recorder import Recorder  # noqa: E402
-from world_server.server import ServerOptions, WorldServer  # noqa: E402
-from world_server.world import World  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling diagnostic
-from trace_matches import judge_pairs  # noqa: E402
+from trace_matches import judge_pairs, run_hooked  # noqa: E402
 
 
 def shared_truth(scorer, maps: dict, a: int, b: int) -> int:
@@ -99,18 +93,12 @@ def main() -> int:
     over = cfgmod.parse_set(args.set)
     over["run.steps"] = args.step + 1  # steps 0 .. STEP
     cfg = cfgmod.load(args.config, over)
-    world, bus = World(cfg), MemoryBus()
-    rec = Recorder(cfg, Path(tempfile.mkdtemp()), world, mode="memory")
 
-    def hook(agent, si, _report) -> None:
+    def hook(agent, si, _report, scorer) -> None:
         if agent.robot == args.robot and si.step == args.step:
-            report(agent, rec.scorer)
+            report(agent, scorer)
 
-    pool = AgentPool(cfg, list(range(cfg.robots.count)), bus, "snapshot",
-                     declare_tokens=False, on_step=hook)
-    server = WorldServer(cfg, bus, "snapshot", world, rec,
-                         ServerOptions(wait_for_tokens=False, pump=pool.poll))
-    server.run()
+    run_hooked(cfg, hook, "snapshot")
     return 0
 
 

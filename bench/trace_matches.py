@@ -47,6 +47,19 @@ def judge_pairs(scorer, agent, a: int, b: int, match) -> tuple[int, int, int]:
     return ok, bad, unk
 
 
+def run_hooked(cfg, hook, run_id: str = "trace") -> dict:
+    """Run ``cfg`` in memory mode, calling ``hook(agent, step_input, report, scorer)`` after
+    every agent step (``scorer``: the world's, with the truth labels the agents never see);
+    returns the run's summary. The harness of this file's diagnostics and its siblings."""
+    world, bus = World(cfg), MemoryBus()
+    rec = Recorder(cfg, Path(tempfile.mkdtemp()), world, mode="memory")
+    pool = AgentPool(cfg, list(range(cfg.robots.count)), bus, run_id, declare_tokens=False,
+                     on_step=lambda agent, si, report: hook(agent, si, report, rec.scorer))
+    server = WorldServer(cfg, bus, run_id, world, rec,
+                         ServerOptions(wait_for_tokens=False, pump=pool.poll))
+    return server.run()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("robot", type=int)
@@ -58,10 +71,8 @@ def main() -> int:
     over = cfgmod.parse_set(args.set)
     over["run.steps"] = args.until
     cfg = cfgmod.load(args.config, over)
-    world, bus = World(cfg), MemoryBus()
-    rec = Recorder(cfg, Path(tempfile.mkdtemp()), world, mode="memory")
 
-    def hook(agent, si, report) -> None:
+    def hook(agent, si, report, scorer) -> None:
         if agent.robot != args.robot or si.step < args.first:
             return
         nb = agent.neighborhood
@@ -70,17 +81,13 @@ def main() -> int:
             inside = a in agent._chosen and b in agent._chosen
             if e.match is None or (args.robot not in (a, b) and not inside):
                 continue
-            ok, bad, unk = judge_pairs(rec.scorer, agent, a, b, e.match)
+            ok, bad, unk = judge_pairs(scorer, agent, a, b, e.match)
             m = e.match
             print(f"  {a}->{b} versions {e.key} matched at {e.step}: {m.inliers} inliers, "
                   f"{m.conflicts} conflicts, rms {m.rms:.3f} m, runner-up {m.runner_up}; "
                   f"truth ok/bad/unlabelled {ok}/{bad}/{unk}")
 
-    pool = AgentPool(cfg, list(range(cfg.robots.count)), bus, "trace", declare_tokens=False,
-                     on_step=hook)
-    server = WorldServer(cfg, bus, "trace", world, rec,
-                         ServerOptions(wait_for_tokens=False, pump=pool.poll))
-    print(server.run()["landmark_rmse_m"])
+    print(run_hooked(cfg, hook)["landmark_rmse_m"])
     return 0
 
 

@@ -91,9 +91,8 @@ def frames_disagree(t1: gtsam.Pose2, t2: gtsam.Pose2, points: np.ndarray) -> boo
     """Whether two poses of one map's frame disagree (``CYCLE_SHIFT``, ``CYCLE_ANGLE``),
     judged at the centroid of ``points`` (n, 2) m in that map's frame."""
     c = np.asarray(points, float).reshape(-1, 2).mean(0) if len(points) else np.zeros(2)
-    p1, p2 = t1.transformFrom(c), t2.transformFrom(c)
-    angle = abs(float(np.arctan2(np.sin(t1.theta() - t2.theta()), np.cos(t1.theta() - t2.theta()))))
-    return bool(np.hypot(*(np.asarray(p1) - np.asarray(p2))) > CYCLE_SHIFT or angle > CYCLE_ANGLE)
+    shift = np.linalg.norm(np.asarray(t1.transformFrom(c)) - np.asarray(t2.transformFrom(c)))
+    return bool(shift > CYCLE_SHIFT or abs(t1.between(t2).theta()) > CYCLE_ANGLE)
 
 
 @dataclass

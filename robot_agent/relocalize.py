@@ -209,9 +209,9 @@ def relocalize(
             continue
         cost, best, bd = score(np.array([th_h]), t_h[None, :])
         inl = bd[0] < p.outlier
-        ml = lq[np.unique(best[0][inl])]
+        ml = lq[np.unique(best[0][inl])]  # the distinct landmarks matched
         span = float(np.sqrt(((ml[:, None] - ml[None]) ** 2).sum(-1)).max()) if ml.size else 0.0
-        refined.append((float(cost[0]), th_h, t_h, len(set(best[0][inl].tolist())), span))
+        refined.append((float(cost[0]), th_h, t_h, ml.shape[0], span))
         if len(refined) >= 12:
             break
     if not refined:
@@ -224,11 +224,11 @@ def relocalize(
          or abs(_wrap(np.array(r[1] - th0))) >= 0.15),
         default=float("inf"),
     )
-    pr0 = (th0 / p.sigma_theta) ** 2 + float((t0**2).sum()) / p.sigma_xy**2
     if nl < p.min_landmarks or runner - c0 < p.margin:
         return None
     if p.min_span is not None and span0 < p.min_span:
         return None
+    pr0 = (th0 / p.sigma_theta) ** 2 + float((t0**2).sum()) / p.sigma_xy**2
     return Relocalization(th0, t0, np.asarray(center, float), c0, runner, nl, m, pr0, span0)
 
 

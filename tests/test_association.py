@@ -5,6 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from scene_util import separated_points
 
 from common.messages import Odometry
 from robot_agent.association import (
@@ -20,15 +21,6 @@ from robot_agent.local_sam import LocalSAM
 SIGMA_BEARING = 0.02  # rad
 SIGMA_RANGE = 0.05  # m
 GATE, NEW_GATE = 9.21, 25.0  # cfg.agent defaults
-
-
-def _landmarks(rng: np.random.Generator, n: int, size: float, sep: float = 1.0) -> np.ndarray:
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
-        p = rng.uniform(0, size, 2)
-        if all(np.hypot(*(p - q)) >= sep for q in pts):
-            pts.append(p)
-    return np.array(pts)
 
 
 def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
@@ -72,7 +64,7 @@ def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_local_association_precision(seed):
     rng = np.random.default_rng(seed)
-    lms = _landmarks(rng, 45, 18.0)
+    lms = separated_points(rng, 45, 18.0)
     sam = LocalSAM(1e-3, 1e-3)
     creator: dict[int, int] = {}  # local id -> truth id of the measurement that made it
     correct = wrong = discarded = 0
@@ -133,7 +125,7 @@ def _local_map(rng, world, centre, radius, sigma):
 
 def _overlapping_pair(seed, min_shared=6):
     rng = np.random.default_rng(seed)
-    world = _landmarks(rng, 110, 30.0)
+    world = separated_points(rng, 110, 30.0)
     while True:
         ca = rng.uniform(10, 20, 2)
         ang = rng.uniform(0, 2 * np.pi)
@@ -170,8 +162,8 @@ def test_match_recovers_transform_on_partial_overlap(seed):
 def test_no_match_on_disjoint_maps(seed):
     rng = np.random.default_rng(100 + seed)
     # Two different worlds over the same area: every constellation overlaps, none agrees.
-    wa = _landmarks(rng, 110, 30.0)
-    wb = _landmarks(rng, 110, 30.0)
+    wa = separated_points(rng, 110, 30.0)
+    wb = separated_points(rng, 110, 30.0)
     _, la, ca, _ = _local_map(rng, wa, np.array([15.0, 15.0]), 7.0, 0.03)
     _, lb, cb, _ = _local_map(rng, wb, np.array([15.0, 15.0]), 7.0, 0.03)
     assert match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(seed)) is None
@@ -179,7 +171,7 @@ def test_no_match_on_disjoint_maps(seed):
 
 def test_no_match_on_far_apart_regions():
     rng = np.random.default_rng(7)
-    world = _landmarks(rng, 200, 40.0)
+    world = separated_points(rng, 200, 40.0)
     _, la, ca, _ = _local_map(rng, world, np.array([8.0, 8.0]), 6.0, 0.03)
     _, lb, cb, _ = _local_map(rng, world, np.array([32.0, 32.0]), 6.0, 0.03)
     assert match_maps(la, ca, lb, cb, PARAMS, np.random.default_rng(0)) is None
@@ -225,7 +217,7 @@ def test_false_match_rate_on_many_partial_overlaps():
     wrong = found = eligible = 0
     for seed in range(120):
         rng = np.random.default_rng(50_000 + seed)
-        world = _landmarks(rng, int(rng.choice([100, 150])), 30.0)
+        world = separated_points(rng, int(rng.choice([100, 150])), 30.0)
         rad = float(rng.uniform(4, 8))
         ca = rng.uniform(10, 20, 2)
         ang = rng.uniform(0, 2 * np.pi)
@@ -300,7 +292,7 @@ def test_max_chi2_keeps_true_overlaps(seed):
 def _clustered(rng: np.random.Generator, clusters: int, size: float) -> list[np.ndarray]:
     """Landmarks in tight clusters as in MRCLAM run 6: 2-3 members 0.2-0.35 m apart,
     cluster centres at least 1.7 m apart. One (k, 2) array per cluster."""
-    centres = _landmarks(rng, clusters, size, sep=1.7)
+    centres = separated_points(rng, clusters, size, sep=1.7)
     out = []
     for c in centres:
         k = int(rng.integers(2, 4))

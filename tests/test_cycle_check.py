@@ -6,20 +6,12 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from scene_util import separated_points
 
 import robot_agent.agent as agent_mod
 from common import config as cfgmod
 from robot_agent.association import Match, rigid_fit
 from robot_agent.condense import Condensed, to_message
-
-
-def _points(rng, n=200, size=45.0, sep=1.5):
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
-        p = rng.uniform(0, size, 2)
-        if all(np.hypot(*(p - q)) >= sep for q in pts):
-            pts.append(p)
-    return np.array(pts)
 
 
 def _map(robot, world, pose, sigma=0.03):
@@ -37,7 +29,7 @@ def _agent(seed, cycle_check):
     planted chance match 0 -> 2 of 6 wrong pairs."""
     cfg = cfgmod.load(None, {"association.cycle_check": cycle_check, "neighborhood.k": 4})
     rng = np.random.default_rng(seed)
-    world = _points(rng)
+    world = separated_points(rng, 200, 45.0, 1.5)
     xs = world[:, 0]
     own = _map(0, world[xs < 17], (1.0, 2.0, 0.3))
     b = _map(1, world[(xs > 11) & (xs < 34)], (20.0, 5.0, -1.0))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from scene_util import separated_points
 
 from common.messages import Odometry
 from robot_agent.association import KnownAssociator
@@ -14,15 +15,6 @@ SIGMA_BEARING = 0.02  # rad
 SIGMA_RANGE = 0.05  # m
 PRIOR_XY = 1e-3  # m
 PRIOR_TH = 1e-3  # rad
-
-
-def _landmarks(rng: np.random.Generator, n: int, size: float, sep: float = 1.0) -> np.ndarray:
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
-        p = rng.uniform(0, size, 2)
-        if all(np.hypot(*(p - q)) >= sep for q in pts):
-            pts.append(p)
-    return np.array(pts)
 
 
 def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
@@ -75,7 +67,7 @@ def _known_sam(run, start=None) -> LocalSAM:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_incremental_matches_batch(seed):
     rng = np.random.default_rng(seed)
-    lms = _landmarks(rng, 40, 16.0)
+    lms = separated_points(rng, 40, 16.0)
     run = _run(rng, lms, np.array([8.0, 8.0, 0.5]), 60)
     sam = _known_sam(run)
     batch = gtsam.LevenbergMarquardtOptimizer(
@@ -93,7 +85,7 @@ def test_incremental_matches_batch(seed):
 
 def test_own_frame_and_known_start():
     rng = np.random.default_rng(3)
-    lms = _landmarks(rng, 30, 16.0)
+    lms = separated_points(rng, 30, 16.0)
     start = np.array([5.0, 7.0, 1.0])
     run = _run(rng, lms, start, 20)
     own = _known_sam(run)
@@ -112,7 +104,7 @@ def test_own_frame_and_known_start():
 
 def test_marginals_and_predicted_joint_covariance():
     rng = np.random.default_rng(4)
-    lms = _landmarks(rng, 30, 16.0)
+    lms = separated_points(rng, 30, 16.0)
     run = _run(rng, lms, np.array([8.0, 8.0, 0.0]), 30)
     sam = _known_sam(run)
     marg = gtsam.Marginals(sam.graph, sam.estimate)
@@ -169,7 +161,7 @@ def test_new_landmark_initialized_from_measurement():
 
 def test_robust_kernel_condenses_like_marginals():
     rng = np.random.default_rng(6)
-    lms = _landmarks(rng, 30, 16.0)
+    lms = separated_points(rng, 30, 16.0)
     run = _run(rng, lms, np.array([8.0, 8.0, 0.0]), 25)
     run[10]["z"][0, 1] += 2.0  # one gross range outlier
     sam = LocalSAM(PRIOR_XY, PRIOR_TH, robust_kernel=1.345)

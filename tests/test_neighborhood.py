@@ -5,6 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from scene_util import separated_points
 
 from common.messages import Odometry
 from robot_agent.association import (
@@ -28,15 +29,6 @@ from robot_agent.neighborhood import (
 
 SB, SR = 0.02, 0.05  # rad, m: measurement noise
 PRIOR = 1e-3  # m and rad
-
-
-def _landmarks(rng: np.random.Generator, n: int, size: float, sep: float = 1.0) -> np.ndarray:
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
-        p = rng.uniform(0, size, 2)
-        if all(np.hypot(*(p - q)) >= sep for q in pts):
-            pts.append(p)
-    return np.array(pts)
 
 
 def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
@@ -135,7 +127,7 @@ def _centralized(runs, sams, frames, priors, landmark_init=None):
 
 def _two_robot_world(seed, steps=50):
     rng = np.random.default_rng(seed)
-    lms = _landmarks(rng, 55, 20.0)
+    lms = separated_points(rng, 55, 20.0)
     starts = [np.array([8.0, 10.0, 0.3]), np.array([11.5, 9.5, 2.0])]
     runs = [_run(rng, lms, s, steps) for s in starts]
     return lms, starts, runs
@@ -361,7 +353,7 @@ def test_transform_factor_jacobians_numerically():
 
 def test_three_robots_unknown_frames_equal_centralized():
     rng = np.random.default_rng(9)
-    lms = _landmarks(rng, 60, 20.0)
+    lms = separated_points(rng, 60, 20.0)
     starts = [np.array([8.0, 10.0, 0.3]), np.array([11.5, 9.5, 2.0]), np.array([10, 12.5, -1.0])]
     runs = [_run(rng, lms, s, 40) for s in starts]
     sams = [_local(r) for r in runs]  # every robot in its own frame

@@ -65,24 +65,6 @@ def pose_of(r: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
     return float(t[0]), float(t[1]), float(np.arctan2(r[1, 0], r[0, 0]))
 
 
-def _pairs(counts: np.ndarray) -> float:
-    counts = np.asarray(counts, float)
-    return float((counts * (counts - 1) / 2).sum())
-
-
-def association_pair_counts(pairs: np.ndarray) -> tuple[float, float, float]:
-    """Pair counts of local association over ``(truth id, local id)`` rows (local -1 =
-    discarded): pairs of measurements given one local id that share their truth, pairs
-    given one local id, pairs sharing a truth. Precision and recall are the first over
-    each of the others."""
-    truth, local = pairs[:, 0], pairs[:, 1]
-    kept = local >= 0
-    _, cell = np.unique(pairs[kept], axis=0, return_counts=True)
-    _, per_local = np.unique(local[kept], return_counts=True)
-    _, per_truth = np.unique(truth, return_counts=True)
-    return _pairs(cell), _pairs(per_local), _pairs(per_truth)
-
-
 def _pair_count(*cols: np.ndarray) -> int:
     """Pairs of rows equal in every column (the sum of C(count, 2) over groups).
 
@@ -106,6 +88,17 @@ def _pair_count(*cols: np.ndarray) -> int:
         span *= width
     counts = np.unique(key, return_counts=True)[1]
     return int((counts * (counts - 1) // 2).sum())
+
+
+def association_pair_counts(pairs: np.ndarray) -> tuple[int, int, int]:
+    """Pair counts of local association over ``(truth id, local id)`` rows (local -1 =
+    discarded): pairs of measurements given one local id that share their truth, pairs
+    given one local id, pairs sharing a truth. Precision and recall are the first over
+    each of the others."""
+    truth, local = pairs[:, 0], pairs[:, 1]
+    kept = local >= 0
+    return (_pair_count(truth[kept], local[kept]), _pair_count(local[kept]),
+            _pair_count(truth))
 
 
 @dataclass(frozen=True)
