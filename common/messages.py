@@ -157,6 +157,9 @@ class Metrics(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # version, spoofed, stale or duplicate inputs), cumulative; the world sums the last
     # reported values into summary.json so agent-side rejections are visible in one place.
     rejected: int = 0
+    # Own map matches association.cycle_check dropped so far (the weakest of a cycle of
+    # three matches whose composed frame contradicts a direct search), cumulative.
+    cycle_drops: int = 0
 
 
 class NeighborhoodLandmark(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

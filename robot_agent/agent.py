@@ -484,6 +484,7 @@ class Agent:
             messages_in=len(si.delivered),
             cache_size=len(self.cache),
             rejected=self.rejected,
+            cycle_drops=self.cycle_drops,
         )
         report = StepReport(
             v=SCHEMA_VERSION,

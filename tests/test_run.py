@@ -151,3 +151,20 @@ def test_known_start_and_oracle_association(tmp_path):
     assert s["local_association"] == {"precision": 1.0, "recall": 1.0}
     rm = s["landmark_rmse_m"]
     assert rm["neighborhood"] <= 1.25 * rm["centralized"], rm
+
+
+def test_summary_sums_the_agents_cycle_drops(tmp_path, monkeypatch):
+    """summary.json's cycle_drops is the sum of every agent's last reported count."""
+    import robot_agent.agent as agent_mod
+
+    init = agent_mod.Agent.__init__
+
+    def planted(self, robot, *args, **kwargs):
+        init(self, robot, *args, **kwargs)
+        self.cycle_drops = 10 * (robot + 1)  # as if that many matches had been dropped
+
+    monkeypatch.setattr(agent_mod.Agent, "__init__", planted)
+    cfg = cfgmod.load(None, {"run.steps": 3})
+    s = run_memory(cfg, tmp_path)
+    n = cfg.robots.count
+    assert s["cycle_drops"] == 10 * n * (n + 1) // 2

@@ -246,6 +246,8 @@ class Recorder:
                 "p95": float(np.percentile(times, 95)),
                 "max": float(times.max()),
             },
+            # Matches association.cycle_check dropped, over every robot (last reports).
+            "cycle_drops": sum(r.metrics.cycle_drops for r in self.last_reports.values()),
             "dead_robots": sorted(dead_since),
             "dead_since": {str(k): v for k, v in sorted(dead_since.items())},
         }

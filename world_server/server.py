@@ -371,6 +371,8 @@ def summary_table(summary: dict) -> str:
     # Rows of the process modes only, so memory mode's table reads as before.
     if summary.get("agent_messages_rejected"):
         rows.insert(-1, ("rejected by agents", str(summary["agent_messages_rejected"])))
+    if summary.get("cycle_drops"):
+        rows.insert(-1, ("matches dropped by cycle_check", str(summary["cycle_drops"])))
     if summary.get("processes"):
         procs = summary["processes"]
         failed = [p["role"] for p in procs if p.get("exit_code") not in (0, None)]
