@@ -105,3 +105,57 @@ def test_pair_count_equals_brute_force(seed):
     rows = list(zip(*[c.tolist() for c in cols], strict=True))
     brute = sum(rows[i] == rows[j] for i in range(n) for j in range(i + 1, n))
     assert _pair_count(*cols) == brute
+
+
+def _frame_case(rng, known_start: bool, broken: bool):
+    """Robot 0's local map: 8 true landmarks seen from a random frame, with 2 cm noise; its
+    neighborhood the same landmarks, rotated by a wrong match when ``broken``."""
+    landmarks = rng.uniform(0, 20, (8, 2))
+    th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-10, 10, 2)
+    if known_start:
+        th, t = 0.0, np.zeros(2)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    local = (landmarks - t) @ rot + rng.normal(0, 0.02, (8, 2))  # world -> own frame
+    nb_xy = local.copy()
+    if broken:  # half the neighborhood moved 5 m by a chance alignment
+        nb_xy[4:] += 5.0
+    scorer = Scorer(landmarks, known_start=known_start)
+    scorer._labels[0] = {i: i for i in range(8)}
+    nls = [NeighborhoodLandmark(members=[(0, i)], xy=tuple(nb_xy[i]), cov=(1e-4, 0, 0, 1e-4))
+           for i in range(8)]
+    report = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
+        associations=Array.of([], "<i8"), local_ids=Array.of(np.arange(8), "<i8"),
+        local_xy=Array.of(local), neighborhood=nls, transforms=[], pose=(0.0, 0.0, 0.0),
+    )
+    return scorer, report, landmarks, local
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_local_map_is_scored_in_its_own_rigid_fit(seed):
+    """A neighborhood broken by a wrong match does not show as a broken local map: the local
+    RMSE is that of the local map's own best rigid fit (brute force: the closed form over
+    the same pairs), whatever the neighborhood's alignment."""
+    from world_server.scoring import rigid_fit
+
+    rng = np.random.default_rng(seed)
+    scorer, report, landmarks, local = _frame_case(rng, known_start=False, broken=True)
+    sc = scorer.score(0, report)
+    rot, t = rigid_fit(local, landmarks)
+    own = np.sqrt((((local @ rot.T + t) - landmarks) ** 2).sum(1).mean())
+    assert sc.rmse_local_m == pytest.approx(own, rel=1e-9)
+    assert sc.rmse_local_m < 0.05 < 1.0 < sc.rmse_neighborhood_m
+    # Unbroken, both maps are scored at the noise level.
+    scorer, report, *_ = _frame_case(np.random.default_rng(seed), known_start=False,
+                                     broken=False)
+    sc = scorer.score(0, report)
+    assert sc.rmse_local_m == pytest.approx(sc.rmse_neighborhood_m, rel=1e-9)
+
+
+def test_known_start_scores_the_local_map_without_a_fit():
+    rng = np.random.default_rng(5)
+    scorer, report, landmarks, local = _frame_case(rng, known_start=True, broken=True)
+    sc = scorer.score(0, report)
+    assert sc.alignment == "known_start"
+    assert sc.rmse_local_m == pytest.approx(
+        np.sqrt(((local - landmarks) ** 2).sum(1).mean()), rel=1e-12)

@@ -8,8 +8,10 @@ What is scored and how (all distances in metres, world frame unless said otherwi
 - *Frame alignment*: with ``agent.known_start`` every robot frame is the world frame
   (alignment ``known_start``). Otherwise each robot's frame is aligned by a least-squares
   rigid 2D fit (rotation + translation, no scale) of its neighborhood map (which contains
-  its own landmarks) onto truth (alignment ``rigid_fit``). The same transform scores the
-  local and the neighborhood map of that robot.
+  its own landmarks) onto truth (alignment ``rigid_fit``); that transform scores the
+  neighborhood map and is the robot's reported frame. The local map is scored in its own
+  rigid fit (of its labelled landmarks, when it has three): in the neighborhood's, a
+  neighborhood broken by one wrong match showed as a broken local map too.
 - *Landmark RMSE*: root mean square of the aligned position errors over the map's
   landmarks with a truth.
 - *NEES*: mean over neighborhood landmarks of ``e' P^-1 e`` (2 dof: 2.0 when consistent),
@@ -201,8 +203,11 @@ class Scorer:
         out.transform = pose_of(rot, trans)
         sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
         if sel:
-            est = xy[sel] @ rot.T + trans
             tru = self.landmarks[[labels[int(ids[i])] for i in sel]]
+            rot_l, trans_l = rot, trans
+            if not self.known_start and len(sel) >= 3:
+                rot_l, trans_l = rigid_fit(xy[sel], tru)
+            est = xy[sel] @ rot_l.T + trans_l
             out.rmse_local_m = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
         if n_truth:
             nxy = np.asarray(n_xy)
