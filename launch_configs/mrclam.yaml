@@ -125,6 +125,14 @@ agent:
   # detection whose runner-up landmark is within 2 or 4 chi2 (precision 0.68-0.89): far more
   # detections discarded, the robots lost far more often, bench 0.46 m (0.31-0.40 m when an
   # ambiguous detection still counts as seen).
+  # Max-mixture detection factors (branch issue6-mixture: each detection may pull on any
+  # cluster-mate inside the 9.21 gate, whichever fits best at each relinearization): bench
+  # 0.275 m leaving out the step's other landmarks, 0.333 m not; the back end's final
+  # association precision barely moves (robot 0 0.646 -> 0.658): blended members are a
+  # self-consistent optimum. Full replay: local 0.372 m, neighborhood 0.369 m. Not merged.
+  # The ceiling with perfect poses (bench/mrclam_member_ceiling.py, README): a Gaussian
+  # mixture over each true cluster's detections from the Vicon poses reaches 0.213 m when it
+  # must count the members (BIC), 0.095 m told the count; the barcodes give 0.057 m.
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0
