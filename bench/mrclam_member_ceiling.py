@@ -1,33 +1,43 @@
-"""How well can run 6's cluster members be told apart at all? Ceilings with perfect poses.
+"""Run 6's cluster members told apart from perfect poses: a diagnostic, not a bound.
 
     python bench/mrclam_member_ceiling.py [DATASET_DIR] [--config mrclam.yaml]
+        [--range-sigma-per-m S] [--min-separation M] [--min-weight W]
 
 Issue 6's unlabeled target asks the neighborhood maps to reach 2 x the centralized
 known-association RMSE. Run 6's 15 landmarks stand in 6 tight clusters whose members are
-closer (0.18-0.36 m) than the range noise (0.178 m), and every local map the agents build
-blends the members of a cluster. This diagnostic takes the agents out of the question:
-every detection is projected from the robot's *Vicon* pose at its step (truth: a
-scoring-side diagnostic; no agent ever sees it), and each robot's landmarks are estimated
-from its own detections (the information-weighted mean of the projected points, each with
-the covariance of its bearing and range noise) under four association rules:
+0.18-0.36 m apart, one to two range-noise sigmas (0.178 m), and every local map the agents
+build blends the members of a cluster. This diagnostic takes the trajectory out of the
+question: every detection is projected from the robot's *Vicon* pose at its step (truth:
+a scoring-side diagnostic; no agent ever sees it), and each robot's landmarks are
+estimated from its own detections alone (the information-weighted mean of the projected
+points, each with the covariance of its bearing and range noise: no smoothing, no other
+robot) under four association rules:
 
-- ``true ids``: the dataset's barcodes (the floor of this estimator);
-- ``nearest surveyed``: the nearest surveyed landmark by chi2 under the measurement noise
-  (association knowing both the pose and the map);
+- ``barcodes``: the dataset's ids (what this estimator reaches when association is right);
+- ``nearest surveyed``: the nearest surveyed landmark by chi2 under the measurement noise.
+  It knows the true map as well as the pose, so it is biased toward truth (it can beat the
+  barcodes): an upper reference, not a rule an agent could run;
 - ``mixture, k by BIC``: the detections of each true *cluster* (cluster-level association
-  given: the agents reach 0.99 there) split by a Gaussian mixture over the points, EM (best of 8
-  farthest-point seedings), the number of members chosen by BIC (1-4); each member labelled
-  with its detections' majority truth for scoring (points farther than 1 m from the
-  cluster's median point, the gross outliers, left out);
-- ``mixture, true k``: the same with the true number of members that hold at least 5 % of
-  the cluster's detections.
+  given: the agents reach 0.99 there) split by a Gaussian mixture over the points (EM, the
+  best of 8 k-means++ seedings from a fixed seed, to convergence), the number of members
+  chosen by BIC (1-4); each member labelled with its detections' majority truth;
+- ``mixture, true k``: the same, told the number of members that hold at least 5 % of the
+  cluster's detections.
 
-(Also tried: refusing a k whose members come closer than 0.15 m or hold under 5 % of the
-points: mean RMSE 0.187 m against 0.213 m for plain BIC; still 17-20 members for 15.)
+Every rule sees the same points: those farther than 1 m from their cluster's median point
+(the 0.1 % gross outliers, range off by ~3 m) are left out of all four. Printed per robot:
+landmark RMSE after a rigid fit to truth (as the scorer) and the estimated landmarks; for
+the mixtures also the share of points whose member's label is their truth (it rises with
+over-splitting, so read it beside the member count). ``--range-sigma-per-m``: range std
+this times the range (at least 0.05 m) instead of sensing.sigma_range; ``--min-separation``
+/ ``--min-weight``: BIC may not choose a k whose members come closer than M metres or hold
+under a share W of the points. About 30-60 s.
 
-Printed per robot: landmark RMSE after a rigid fit to truth (as the scorer), the
-per-detection precision of the rule (its detection's landmark has its truth), estimated
-landmarks. About 30 s.
+It is not a ceiling on what the agents can do: the mixture models one Gaussian per member
+with the configured noise, which the real range errors (growing with range, quantized)
+do not follow, and it uses one robot's detections without smoothing; on robots 2-4 the
+agents' own local maps (bench/mrclam_local_association.py) are already better than its
+BIC row.
 """
 
 from __future__ import annotations
@@ -49,9 +59,10 @@ from world_server.replay import ReplayWorld  # noqa: E402
 from world_server.scoring import rigid_fit  # noqa: E402
 
 
-def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float):
+def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float | np.ndarray):
     """Points (m, 2) [m, world] of detections ``z`` (m, 2) [bearing, range] from ``pose``
-    [x, y, theta], and their covariances (m, 2, 2) from the bearing / range stds."""
+    [x, y, theta], and their covariances (m, 2, 2) from the bearing std (rad) and the
+    range std (m; one, or one per detection)."""
     x, y, th = pose
     ang = th + z[:, 0]
     c, s = np.cos(ang), np.sin(ang)
@@ -59,7 +70,10 @@ def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float):
     jac = np.empty((z.shape[0], 2, 2))
     jac[:, 0, 0], jac[:, 0, 1] = -z[:, 1] * s, c
     jac[:, 1, 0], jac[:, 1, 1] = z[:, 1] * c, s
-    cov = jac @ np.diag([sb**2, sr**2]) @ jac.transpose(0, 2, 1)
+    noise = np.zeros((z.shape[0], 2, 2))
+    noise[:, 0, 0] = sb**2
+    noise[:, 1, 1] = np.broadcast_to(np.asarray(sr, float), (z.shape[0],)) ** 2
+    cov = jac @ noise @ jac.transpose(0, 2, 1)
     return pts, cov
 
 
@@ -71,34 +85,48 @@ def weighted_mean(pts: np.ndarray, info: np.ndarray, w: np.ndarray | None = None
 
 
 def mixture(pts: np.ndarray, cov: np.ndarray, k: int, restarts: int = 8):
-    """The best (highest likelihood) of ``restarts`` EM runs from farthest-point seeds
-    begun at evenly spaced points: ``(means (k, 2), responsibilities (n, k), log-lik)``."""
-    starts = np.linspace(0, pts.shape[0] - 1, restarts if k > 1 else 1).astype(int)
-    return max((_em(pts, cov, k, int(s)) for s in starts), key=lambda r: r[2])
+    """The best (highest likelihood) of ``restarts`` EM runs from k-means++ seeds drawn
+    with a fixed seed: ``(means (k, 2), responsibilities (n, k), log-likelihood)``."""
+    rng = np.random.default_rng(0)
+    runs = []
+    for _ in range(restarts if k > 1 else 1):
+        seeds = [int(rng.integers(pts.shape[0]))]
+        for _ in range(k - 1):
+            d = np.min([((pts - pts[i]) ** 2).sum(1) for i in seeds], axis=0)
+            seeds.append(int(rng.choice(pts.shape[0], p=d / d.sum())) if d.sum() > 0
+                         else int(rng.integers(pts.shape[0])))
+        runs.append(_em(pts, cov, pts[seeds].astype(float)))
+    return max(runs, key=lambda r: r[2])
 
 
-def _em(pts: np.ndarray, cov: np.ndarray, k: int, first: int, iters: int = 60):
-    """EM for a k-member Gaussian mixture whose member j explains point i with the point's
-    own covariance: ``(means (k, 2), responsibilities (n, k), log-likelihood)``."""
+def _e_step(pts, info, logdet, mu, pi):
+    """Responsibilities (n, k) and the log-likelihood of the mixture at ``mu``, ``pi``."""
+    diff = pts[:, None, :] - mu[None]
+    ll = (-0.5 * np.einsum("nki,nij,nkj->nk", diff, info, diff)
+          - 0.5 * logdet[:, None] - np.log(2 * np.pi) + np.log(pi)[None])
+    top = ll.max(1, keepdims=True)
+    tot = np.exp(ll - top).sum(1, keepdims=True)
+    return np.exp(ll - top) / tot, float((np.log(tot[:, 0]) + top[:, 0]).sum())
+
+
+def _em(pts: np.ndarray, cov: np.ndarray, mu: np.ndarray, iters: int = 500, tol: float = 1e-8):
+    """EM for a mixture whose member j explains point i with the point's own covariance,
+    from means ``mu`` (k, 2), until the log-likelihood gains under ``tol`` (relative)."""
     info = np.linalg.inv(cov)
-    mu = [pts[first]]
-    for _ in range(k - 1):  # farthest-point seeds (deterministic)
-        d = np.min([((pts - m) ** 2).sum(1) for m in mu], axis=0)
-        mu.append(pts[int(np.argmax(d))])
-    mu_a = np.array(mu, dtype=float)
-    pi = np.full(k, 1.0 / k)
     logdet = np.log(np.linalg.det(cov))
+    k = mu.shape[0]
+    pi = np.full(k, 1.0 / k)
+    resp, ll = _e_step(pts, info, logdet, mu, pi)
     for _ in range(iters):
-        diff = pts[:, None, :] - mu_a[None]
-        ll = (-0.5 * np.einsum("nki,nij,nkj->nk", diff, info, diff)
-              - 0.5 * logdet[:, None] - np.log(2 * np.pi) + np.log(pi)[None])
-        top = ll.max(1, keepdims=True)
-        tot = np.exp(ll - top).sum(1, keepdims=True)
-        resp = np.exp(ll - top) / tot
         for j in range(k):
-            mu_a[j] = weighted_mean(pts, info, resp[:, j])
+            mu[j] = weighted_mean(pts, info, resp[:, j])
         pi = resp.sum(0) / pts.shape[0] + 1e-12
-    return mu_a, resp, float((np.log(tot[:, 0]) + top[:, 0]).sum())
+        resp, new = _e_step(pts, info, logdet, mu, pi)
+        done = abs(new - ll) <= tol * abs(ll)
+        ll = new
+        if done:
+            break
+    return mu, resp, ll
 
 
 def score(xy: list, labels: list, truth_xy: np.ndarray) -> float:
@@ -113,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", nargs="?", default=str(DEFAULT_DATA))
     ap.add_argument("--config", default="mrclam.yaml")
+    ap.add_argument("--range-sigma-per-m", type=float, default=None)
+    ap.add_argument("--min-separation", type=float, default=0.0, help="m")
+    ap.add_argument("--min-weight", type=float, default=0.0, help="share of the points")
     args = ap.parse_args(argv)
     cfg = cfgmod.load(args.config)
     world = ReplayWorld(cfg, Path(args.data))
@@ -128,45 +159,55 @@ def main(argv: list[str] | None = None) -> int:
         for r in robots:
             z = ws.measurements[r]
             if z.shape[0]:
-                p, c = project(ws.poses[r], z, sb, sr)
+                rs = (sr if args.range_sigma_per_m is None
+                      else np.maximum(0.05, args.range_sigma_per_m * z[:, 1]))
+                p, c = project(ws.poses[r], z, sb, rs)
                 pts[r].append(p)
                 covs[r].append(c)
                 tru[r].append(ws.truth_ids[r])
-    print("| robot | detections | true ids RMSE m | nearest surveyed: precision, RMSE m "
-          "| mixture, k by BIC: precision, RMSE m (landmarks) | mixture, true k: precision, "
-          "RMSE m (landmarks) |")
+    print("| robot | points | barcodes: RMSE m | nearest surveyed: RMSE m | mixture, k by BIC: "
+          "RMSE m (members; labels right) | mixture, true k: RMSE m (members; labels right) |")
     print("|---|---|---|---|---|---|")
     means = defaultdict(list)
     for r in robots:
         p, c, t = np.concatenate(pts[r]), np.concatenate(covs[r]), np.concatenate(tru[r])
+        # The same points for every rule: gross outliers (farther than 1 m from their
+        # cluster's median point) would each seed a member or drag a mean.
+        keep = np.zeros(t.shape[0], dtype=bool)
+        for g in set(cluster_of[t].tolist()):
+            sel = cluster_of[t] == g
+            keep[sel] = np.hypot(*(p[sel] - np.median(p[sel], axis=0)).T) < 1.0
+        p, c, t = p[keep], c[keep], t[keep]
         info = np.linalg.inv(c)
         ids = sorted(set(t.tolist()))
         exact = score([weighted_mean(p[t == i], info[t == i]) for i in ids], ids, truth_xy)
-        # Nearest surveyed landmark, chi2 with each point's covariance.
         diff = p[:, None, :] - truth_xy[None]
         near = np.einsum("nki,nij,nkj->nk", diff, info, diff).argmin(1)
         got = sorted(set(near.tolist()))
         nearest = score([weighted_mean(p[near == i], info[near == i]) for i in got], got,
                         truth_xy)
-        row = [f"{(near == t).mean():.3f}, {nearest:.3f}"]
-        means["exact"].append(exact)
-        means["nearest"].append(nearest)
-        for rule in ("bic", "true_k"):
+        row = [f"{exact:.3f}", f"{nearest:.3f}"]
+        means["barcodes"].append(exact)
+        means["nearest surveyed"].append(nearest)
+        for rule in ("k by BIC", "true k"):
             xy, lab, right = [], [], 0
             for g in sorted(set(cluster_of[t].tolist())):
                 sel = cluster_of[t] == g
-                # Gross outliers (0.1 %, range off by ~3 m) would each seed a member: the
-                # points farther than 1 m from the cluster's median point are left out.
-                sel &= np.hypot(*(p - np.median(p[sel], axis=0)).T) < 1.0
                 pg, cg, tg = p[sel], c[sel], t[sel]
-                vals, cnt = np.unique(tg, return_counts=True)
-                if rule == "true_k":
+                _, cnt = np.unique(tg, return_counts=True)
+                if rule == "true k":
                     ks = [max(1, int((cnt >= 0.05 * tg.shape[0]).sum()))]
                 else:
                     ks = [k for k in range(1, 5) if k == 1 or pg.shape[0] >= 3 * k]
                 best = None
                 for k in ks:
                     mu, resp, ll = mixture(pg, cg, k)
+                    if rule == "k by BIC" and k > 1:
+                        sep = np.where(np.eye(k, dtype=bool), np.inf,
+                                       np.sqrt(((mu[:, None] - mu[None]) ** 2).sum(-1)))
+                        if (sep.min() < args.min_separation
+                                or resp.sum(0).min() < args.min_weight * pg.shape[0]):
+                            continue
                     bic = -2.0 * ll + (3 * k - 1) * np.log(pg.shape[0])
                     if best is None or bic < best[0]:
                         best = (bic, mu, resp)
@@ -182,8 +223,8 @@ def main(argv: list[str] | None = None) -> int:
                     right += int(n.max())
             rm = score(xy, lab, truth_xy)
             means[rule].append(rm)
-            row.append(f"{right / t.shape[0]:.3f}, {rm:.3f} ({len(xy)})")
-        print(f"| {r} | {t.shape[0]} | {exact:.3f} | " + " | ".join(row) + " |")
+            row.append(f"{rm:.3f} ({len(xy)}; {right / t.shape[0]:.3f})")
+        print(f"| {r} | {t.shape[0]} | " + " | ".join(row) + " |")
     print("mean RMSE m: " + ", ".join(f"{k} {np.mean(v):.3f}" for k, v in means.items()))
     return 0
 

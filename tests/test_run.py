@@ -168,3 +168,7 @@ def test_summary_sums_the_agents_cycle_drops(tmp_path, monkeypatch):
     s = run_memory(cfg, tmp_path)
     n = cfg.robots.count
     assert s["cycle_drops"] == 10 * n * (n + 1) // 2
+    from world_server.server import summary_table
+
+    row = [ln for ln in summary_table(s).splitlines() if "cycle_check" in ln]
+    assert len(row) == 1 and row[0].split()[-1] == str(s["cycle_drops"])

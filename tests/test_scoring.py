@@ -107,9 +107,10 @@ def test_pair_count_equals_brute_force(seed):
     assert _pair_count(*cols) == brute
 
 
-def _frame_case(rng, known_start: bool, broken: bool):
+def _frame_case(rng, known_start: bool, broken: bool, truths=None):
     """Robot 0's local map: 8 true landmarks seen from a random frame, with 2 cm noise; its
-    neighborhood the same landmarks, rotated by a wrong match when ``broken``."""
+    neighborhood the same landmarks, half of them shifted 5 m by a wrong match when
+    ``broken``. ``truths``: the truth label of each local landmark (default: its own)."""
     landmarks = rng.uniform(0, 20, (8, 2))
     th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-10, 10, 2)
     if known_start:
@@ -117,10 +118,11 @@ def _frame_case(rng, known_start: bool, broken: bool):
     rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
     local = (landmarks - t) @ rot + rng.normal(0, 0.02, (8, 2))  # world -> own frame
     nb_xy = local.copy()
-    if broken:  # half the neighborhood moved 5 m by a chance alignment
+    if broken:
         nb_xy[4:] += 5.0
     scorer = Scorer(landmarks, known_start=known_start)
-    scorer._labels[0] = {i: i for i in range(8)}
+    truths = list(range(8)) if truths is None else truths
+    scorer._labels[0] = {i: int(truths[i]) for i in range(8)}
     nls = [NeighborhoodLandmark(members=[(0, i)], xy=tuple(nb_xy[i]), cov=(1e-4, 0, 0, 1e-4))
            for i in range(8)]
     report = StepReport(
@@ -128,33 +130,58 @@ def _frame_case(rng, known_start: bool, broken: bool):
         associations=Array.of([], "<i8"), local_ids=Array.of(np.arange(8), "<i8"),
         local_xy=Array.of(local), neighborhood=nls, transforms=[], pose=(0.0, 0.0, 0.0),
     )
-    return scorer, report, landmarks, local
+    return scorer, report, landmarks, local, nb_xy
+
+
+def _best_fit_rmse(src: np.ndarray, dst: np.ndarray) -> float:
+    """The smallest RMSE of a rigid 2D map of src onto dst, by numerical minimization over
+    (theta, tx, ty) from 8 starting angles (independent of the closed form)."""
+    from scipy.optimize import minimize
+
+    def cost(p):
+        c, s_ = np.cos(p[0]), np.sin(p[0])
+        e = src @ np.array([[c, s_], [-s_, c]]) + p[1:] - dst
+        return float((e**2).sum(1).mean())
+
+    best = min((minimize(cost, [a, 0.0, 0.0], method="BFGS", options={"gtol": 1e-12})
+                for a in np.linspace(-np.pi, np.pi, 8, endpoint=False)), key=lambda r: r.fun)
+    return float(np.sqrt(best.fun))
 
 
 @pytest.mark.parametrize("seed", range(10))
 def test_local_map_is_scored_in_its_own_rigid_fit(seed):
     """A neighborhood broken by a wrong match does not show as a broken local map: the local
-    RMSE is that of the local map's own best rigid fit (brute force: the closed form over
-    the same pairs), whatever the neighborhood's alignment."""
-    from world_server.scoring import rigid_fit
+    RMSE is the local map's best rigid fit (numerical minimization as the oracle), while
+    the robot's frame (transform) stays the neighborhood's fit."""
+    from world_server.scoring import pose_of, rigid_fit
 
     rng = np.random.default_rng(seed)
-    scorer, report, landmarks, local = _frame_case(rng, known_start=False, broken=True)
+    scorer, report, landmarks, local, nb_xy = _frame_case(rng, known_start=False, broken=True)
     sc = scorer.score(0, report)
-    rot, t = rigid_fit(local, landmarks)
-    own = np.sqrt((((local @ rot.T + t) - landmarks) ** 2).sum(1).mean())
-    assert sc.rmse_local_m == pytest.approx(own, rel=1e-9)
+    assert sc.rmse_local_m == pytest.approx(_best_fit_rmse(local, landmarks), rel=1e-5)
     assert sc.rmse_local_m < 0.05 < 1.0 < sc.rmse_neighborhood_m
-    # Unbroken, both maps are scored at the noise level.
-    scorer, report, *_ = _frame_case(np.random.default_rng(seed), known_start=False,
-                                     broken=False)
+    assert sc.transform == pytest.approx(pose_of(*rigid_fit(nb_xy, landmarks)))
+    assert sc.local_transform == pytest.approx(pose_of(*rigid_fit(local, landmarks)))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_local_map_of_two_distinct_truths_is_scored_in_the_neighborhoods_fit(seed):
+    """Fewer than three distinct truths fix no frame of their own (here 8 landmarks, all
+    labelled 0 or 1): the local map is scored in the neighborhood's transform."""
+    rng = np.random.default_rng(50 + seed)
+    truths = [0, 1] * 4
+    scorer, report, landmarks, local, _ = _frame_case(rng, False, True, truths=truths)
     sc = scorer.score(0, report)
-    assert sc.rmse_local_m == pytest.approx(sc.rmse_neighborhood_m, rel=1e-9)
+    assert sc.local_transform == sc.transform
+    x, y, th = sc.transform
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    err = local @ rot.T + [x, y] - landmarks[truths]
+    assert sc.rmse_local_m == pytest.approx(np.sqrt((err**2).sum(1).mean()), rel=1e-9)
 
 
 def test_known_start_scores_the_local_map_without_a_fit():
     rng = np.random.default_rng(5)
-    scorer, report, landmarks, local = _frame_case(rng, known_start=True, broken=True)
+    scorer, report, landmarks, local, _ = _frame_case(rng, known_start=True, broken=True)
     sc = scorer.score(0, report)
     assert sc.alignment == "known_start"
     assert sc.rmse_local_m == pytest.approx(

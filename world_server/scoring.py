@@ -9,9 +9,11 @@ What is scored and how (all distances in metres, world frame unless said otherwi
   (alignment ``known_start``). Otherwise each robot's frame is aligned by a least-squares
   rigid 2D fit (rotation + translation, no scale) of its neighborhood map (which contains
   its own landmarks) onto truth (alignment ``rigid_fit``); that transform scores the
-  neighborhood map and is the robot's reported frame. The local map is scored in its own
-  rigid fit (of its labelled landmarks, when it has three): in the neighborhood's, a
-  neighborhood broken by one wrong match showed as a broken local map too.
+  neighborhood map and is the robot frame's placement (``RobotScore.transform``: the pose,
+  the drawn maps and the trajectory error go through it). The local map's RMSE uses its
+  own rigid fit (``RobotScore.local_transform``) once its labelled landmarks carry three
+  distinct truths, else the neighborhood's transform: in the neighborhood's, a
+  neighborhood broken by one wrong match made a sound local map read broken too.
 - *Landmark RMSE*: root mean square of the aligned position errors over the map's
   landmarks with a truth.
 - *NEES*: mean over neighborhood landmarks of ``e' P^-1 e`` (2 dof: 2.0 when consistent),
@@ -123,6 +125,9 @@ class RobotScore:
     nees_neighborhood: float = float("nan")
     transform: tuple[float, float, float] = (0.0, 0.0, 0.0)  # robot frame in world [x, y, th]
     alignment: str = "none"
+    # The local map's own fit [x, y, th] that scored rmse_local_m (= transform when the
+    # local map has fewer than three distinct truths, or with known_start).
+    local_transform: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -205,8 +210,10 @@ class Scorer:
         if sel:
             tru = self.landmarks[[labels[int(ids[i])] for i in sel]]
             rot_l, trans_l = rot, trans
-            if not self.known_start and len(sel) >= 3:
+            n_distinct = len({labels[int(ids[i])] for i in sel})
+            if not self.known_start and n_distinct >= 3:
                 rot_l, trans_l = rigid_fit(xy[sel], tru)
+            out.local_transform = pose_of(rot_l, trans_l)
             est = xy[sel] @ rot_l.T + trans_l
             out.rmse_local_m = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
         if n_truth:

@@ -368,7 +368,7 @@ def summary_table(summary: dict) -> str:
          f"{summary['messages_dropped']} / {summary['messages_rejected']}"),
         ("dead robots", ", ".join(map(str, summary["dead_robots"])) or "none"),
     ]
-    # Rows of the process modes only, so memory mode's table reads as before.
+    # Rows shown only when non-zero (agent-side rejections happen in the process modes).
     if summary.get("agent_messages_rejected"):
         rows.insert(-1, ("rejected by agents", str(summary["agent_messages_rejected"])))
     if summary.get("cycle_drops"):
