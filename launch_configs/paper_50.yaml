@@ -61,3 +61,14 @@ association:
   # launch_configs/paper_bound_r10.yaml --steps 260 --set association.match_max_chi2=null;
   # the gate on, they are refused and never recorded).
   match_max_chi2: 3.0
+  # Every chance alignment traced at paper scale had 6 or 7 inliers, and the 20 m run's
+  # (robots 30, 5, 18, 37: 5-31 m off, 147 robot-steps) passed every gate with no cycle to
+  # contradict them (robot 5 at step 109: 7 inliers, none right, runner-up 3, RMS 0.143 m,
+  # mean chi2 1.70; bench/snapshot_matches.py 5 109). Quality >= 7 instead of the default
+  # 6, the four exploration-bound runs (ddfsim run ... --set association.match_min_quality=7,
+  # against the rows of the README without it): broken robot-steps (neighborhood over 1 m)
+  # 20 m 147 -> 18, unbiased 1 -> 0, 5 m and 10 m 0 -> 0; final neighborhood RMSE the same
+  # (20 m 0.029, 10 m 0.027, 5 m 0.036 m) or better (unbiased 0.034 -> 0.033 m). Fusion comes
+  # a little later: robots per neighborhood at step 199 5 m 2.68 -> 2.48, 10 m 3.62 -> 3.54,
+  # unbiased 3.28 -> 3.08, 20 m 3.78 -> 3.78.
+  match_min_quality: 7
