@@ -130,10 +130,12 @@ agent:
   # 0.275 m leaving out the step's other landmarks, 0.333 m not; the back end's final
   # association precision barely moves (robot 0 0.646 -> 0.658): blended members are a
   # self-consistent optimum. Full replay: local 0.372 m, neighborhood 0.369 m. Not merged.
-  # With perfect poses (bench/mrclam_member_ceiling.py, README; a diagnostic, not a bound):
-  # a Gaussian mixture over each true cluster's detections projected from the Vicon poses
-  # reaches 0.208 m when it must count the members (BIC: 17-21 for 15), 0.095 m told the
-  # count; the barcodes give 0.056 m. Counting a cluster's members is the hard part.
+  # bench/mrclam_member_ceiling.py (README; a diagnostic, not a bound): a Gaussian mixture
+  # over each true cluster's detections projected from the Vicon poses reaches 0.208 m when
+  # BIC counts the members (17-21 for 15), 0.095 m with k = the most detections of the
+  # cluster in one step (= the true count on every robot, no truth needed); the barcodes
+  # 0.056 m. From the agents' smoothed trajectories (--poses smoothed) the barcodes give
+  # 0.161 m and that rule 0.177 m: the trajectories are the limit of a one-shot fix.
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0
