@@ -136,6 +136,10 @@ agent:
   # cluster in one step (= the true count on every robot, no truth needed); the barcodes
   # 0.056 m. From the agents' smoothed trajectories (--poses smoothed) the barcodes give
   # 0.161 m and that rule 0.177 m: the trajectories are the limit of a one-shot fix.
+  # Re-associating that way during the run and rebuilding the local graph
+  # (bench/mrclam_reassociate.py, local maps only, not in the agents yet): every 100 steps
+  # mean local RMSE 0.272 -> 0.205 m (robots 1, 2, 4 at 0.085-0.110 m; robot 0 0.55 m, its
+  # trajectory bent by a wrong re-localization), every 50: 0.210 m, every 20: 0.215 m.
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0

@@ -1,0 +1,213 @@
+"""Prototype: in-run re-association of run 6's cluster members, local maps only, vs truth.
+
+    python bench/mrclam_reassociate.py [DATASET_DIR] [--every N] [--config mrclam.yaml]
+        [--robots 0,1]
+
+Each robot runs the unlabeled local SAM of ``Agent.step`` (``LocalAssociator``, no comms)
+over the replay, as ``bench/mrclam_local_association.py``. Every ``--every`` steps its
+committed detections are associated again, cluster by cluster, and the local graph is
+rebuilt with the new associations:
+
+1. the current landmarks are grouped into clusters (single linkage at 0.6 m, own frame);
+2. each cluster's detections are projected from the current smoothed poses and split by
+   a Gaussian mixture (``bench/mrclam_member_ceiling.py``: EM, the best of 8 k-means++
+   seedings) with k = the most detections of the cluster in one step (one detection per
+   landmark and step: a lower bound on the members, no truth needed); each detection goes
+   to its most responsible member, one member per detection within a step (greedy);
+3. the graph (prior, odometry, bearing-range factors with the new landmark ids, the same
+   robust noise) is solved in batch (Levenberg-Marquardt, from the current poses and the
+   member means) and handed to a fresh ISAM2; the robot goes on from there.
+
+Only what the agent could do: truth is used for scoring only (each landmark labelled with
+its detections' majority truth, rigid fit, as the scorer). Printed per robot: local RMSE
+with and without re-association, landmarks. A diagnostic for issue 6 (not wired into the
+agents: it would need ``StepReport`` to carry the relabelled measurements to the scorer,
+and new map versions for the neighbours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from mrclam_local_association import DEFAULT_DATA  # noqa: E402
+from mrclam_member_ceiling import mixture, project  # noqa: E402
+
+from common import config as cfgmod  # noqa: E402
+from robot_agent.local_sam import LocalSAM, landmark_key, pose_key  # noqa: E402
+from robot_agent.relocalize import LocalAssociator  # noqa: E402
+from world_server.replay import ReplayWorld  # noqa: E402
+from world_server.scoring import rigid_fit  # noqa: E402
+
+
+def groups(xy: np.ndarray, radius: float = 0.6) -> np.ndarray:
+    """(n,) cluster index of each landmark: single linkage at ``radius`` m."""
+    lab = np.arange(xy.shape[0])
+    d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
+    for _ in range(xy.shape[0]):
+        new = np.array([lab[d[i] < radius].min() for i in range(xy.shape[0])])
+        if (new == lab).all():
+            break
+        lab = new
+    return lab
+
+
+def reassociate(sam: LocalSAM, log: list, sb: float, sr: float) -> dict:
+    """New landmark ids for every committed detection of ``log`` (rows ``[step, z (m, 2),
+    ids (m,), truth (m,)]``, updated in place) and a rebuilt ``sam``; returns stats."""
+    lids = sam.landmark_ids
+    xy = sam.landmark_xy()
+    grp = dict(zip(lids.tolist(), groups(xy).tolist(), strict=True))
+    # Every committed detection: (log row, index in row, cluster, point, cov, step).
+    rows = defaultdict(list)
+    for li, (k, z, ids, _) in enumerate(log):
+        pose = sam.pose_at(k)
+        p, c = project(np.array([pose.x(), pose.y(), pose.theta()]), z, sb, sr)
+        for i, lid in enumerate(ids.tolist()):
+            if lid >= 0 and lid in grp:
+                rows[grp[lid]].append((li, i, p[i], c[i], k))
+    new_id = 0
+    init: dict[int, np.ndarray] = {}
+    for g in sorted(rows):
+        rs = rows[g]
+        pts = np.array([r[2] for r in rs])
+        cov = np.array([r[3] for r in rs])
+        steps = np.array([r[4] for r in rs])
+        k = int(np.unique(steps, return_counts=True)[1].max())
+        k = min(k, max(1, pts.shape[0] // 3))
+        mu, resp, _ = mixture(pts, cov, k)
+        member = resp.argmax(1)
+        # One member per detection within a step: greedy by responsibility.
+        for s in np.unique(steps).tolist():
+            idx = np.nonzero(steps == s)[0]
+            if idx.size < 2:
+                continue
+            order = sorted(((resp[i, j], i, j) for i in idx for j in range(k)), reverse=True)
+            done_i, done_j = set(), set()
+            for _, i, j in order:
+                if i in done_i or j in done_j:
+                    continue
+                member[i] = j
+                done_i.add(i)
+                done_j.add(j)
+        for j in range(k):
+            init[new_id + j] = mu[j]
+        for (li, i, *_), j in zip(rs, member.tolist(), strict=True):
+            log[li][2][i] = new_id + j
+        new_id += k
+    _rebuild(sam, log, init, sb, sr)
+    return {"landmarks": new_id}
+
+
+def _rebuild(sam: LocalSAM, log: list, init: dict, sb: float, sr: float) -> None:
+    """Replace ``sam``'s bearing-range factors by ``log``'s, solve in batch, fresh ISAM2."""
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(sam.graph.size()):
+        f = sam.graph.at(i)
+        if not isinstance(f, gtsam.BearingRangeFactor2D):
+            graph.add(f)
+    noise = sam._noise((float(sb), float(sr)), robust=True)
+    used = set()
+    for k, z, ids, _ in log:
+        for (b, r), lid in zip(z, ids.tolist(), strict=True):
+            if lid >= 0:
+                graph.add(gtsam.BearingRangeFactor2D(pose_key(k), landmark_key(lid),
+                                                     gtsam.Rot2(b), r, noise))
+                used.add(lid)
+    values = gtsam.Values()
+    for k in sam.steps:
+        values.insert(pose_key(k), sam.pose_at(k))
+    for lid in sorted(used):
+        values.insert(landmark_key(lid), gtsam.Point2(*init[lid]))
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(10)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+    sam._isam = gtsam.ISAM2(sam._params if hasattr(sam, "_params") else _params())
+    sam._isam.update(graph, result)
+    sam.graph = graph
+    sam._lm_set = set(used)
+    sam._lm_ids = sorted(used)
+    sam._refresh()
+
+
+def _params() -> gtsam.ISAM2Params:
+    from robot_agent.local_sam import default_isam2_params
+
+    return default_isam2_params()
+
+
+def local_rmse(sam: LocalSAM, log: list, truth_xy: np.ndarray) -> tuple[float, int]:
+    counts: dict[int, dict[int, int]] = defaultdict(lambda: defaultdict(int))
+    for _, _, ids, truth in log:
+        for lid, t in zip(ids.tolist(), truth.tolist(), strict=True):
+            if lid >= 0:
+                counts[lid][t] += 1
+    xy = sam.landmark_xy()
+    est, tru = [], []
+    for row, lid in enumerate(sam.landmark_ids.tolist()):
+        c = counts.get(lid)
+        if c:
+            est.append(xy[row])
+            tru.append(truth_xy[min(c, key=lambda k: (-c[k], k))])
+    est_a, tru_a = np.asarray(est), np.asarray(tru)
+    rot, t = rigid_fit(est_a, tru_a)
+    e = est_a @ rot.T + t - tru_a
+    return float(np.sqrt((e**2).sum(1).mean())), len(est)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="?", default=str(DEFAULT_DATA))
+    ap.add_argument("--config", default="mrclam.yaml")
+    ap.add_argument("--every", type=int, default=100, help="steps between re-associations")
+    ap.add_argument("--robots", default=None)
+    args = ap.parse_args(argv)
+    cfg = cfgmod.load(args.config)
+    robots = ([int(x) for x in args.robots.split(",")] if args.robots
+              else list(range(cfg.robots.count)))
+    a, s = cfg.agent, cfg.sensing
+    out = {}
+    for every in (None, args.every):
+        world = ReplayWorld(cfg, Path(args.data))
+        truth_xy = np.asarray(world.scenario.landmarks)
+        sams = {r: LocalSAM(a.prior_sigma_xy, a.prior_sigma_theta, robust_kernel=a.robust_kernel)
+                for r in robots}
+        assoc = {r: LocalAssociator.from_config(cfg) for r in robots}
+        logs: dict[int, list] = defaultdict(list)
+        t0 = time.perf_counter()
+        for _ in range(cfg.run.steps):
+            ws = world.step()
+            for r in robots:
+                z = ws.measurements[r]
+                la = assoc[r].step(sams[r], ws.step, ws.odometry[r], z, s.sigma_bearing,
+                                   s.sigma_range)
+                if z.shape[0]:
+                    logs[r].append([ws.step, z, la.ids.copy(), ws.truth_ids[r]])
+                if every and ws.step > 0 and ws.step % every == 0 and sams[r].landmark_ids.size:
+                    reassociate(sams[r], logs[r], s.sigma_bearing, s.sigma_range)
+        out[every] = ({r: local_rmse(sams[r], logs[r], truth_xy) for r in robots},
+                      time.perf_counter() - t0)
+    print("| robot | local RMSE, no re-association (landmarks) | every "
+          f"{args.every} steps (landmarks) |")
+    print("|---|---|---|")
+    for r in robots:
+        (a0, n0), (a1, n1) = out[None][0][r], out[args.every][0][r]
+        print(f"| {r} | {a0:.3f} ({n0}) | {a1:.3f} ({n1}) |")
+    m0 = np.mean([out[None][0][r][0] for r in robots])
+    m1 = np.mean([out[args.every][0][r][0] for r in robots])
+    print(f"mean local RMSE {m0:.3f} -> {m1:.3f} m; wall {out[None][1]:.0f} s / "
+          f"{out[args.every][1]:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
