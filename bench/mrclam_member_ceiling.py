@@ -67,79 +67,10 @@ from mrclam_local_association import DEFAULT_DATA, clusters  # noqa: E402
 
 from common import config as cfgmod  # noqa: E402
 from robot_agent.local_sam import LocalSAM  # noqa: E402
+from robot_agent.members import mixture, project, weighted_mean  # noqa: E402
 from robot_agent.relocalize import LocalAssociator  # noqa: E402
 from world_server.replay import ReplayWorld  # noqa: E402
 from world_server.scoring import rigid_fit  # noqa: E402
-
-
-def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float | np.ndarray):
-    """Points (m, 2) [m, world] of detections ``z`` (m, 2) [bearing, range] from ``pose``
-    [x, y, theta], and their covariances (m, 2, 2) from the bearing std (rad) and the
-    range std (m; one, or one per detection)."""
-    x, y, th = pose
-    ang = th + z[:, 0]
-    c, s = np.cos(ang), np.sin(ang)
-    pts = np.column_stack([x + z[:, 1] * c, y + z[:, 1] * s])
-    jac = np.empty((z.shape[0], 2, 2))
-    jac[:, 0, 0], jac[:, 0, 1] = -z[:, 1] * s, c
-    jac[:, 1, 0], jac[:, 1, 1] = z[:, 1] * c, s
-    noise = np.zeros((z.shape[0], 2, 2))
-    noise[:, 0, 0] = sb**2
-    noise[:, 1, 1] = np.broadcast_to(np.asarray(sr, float), (z.shape[0],)) ** 2
-    cov = jac @ noise @ jac.transpose(0, 2, 1)
-    return pts, cov
-
-
-def weighted_mean(pts: np.ndarray, info: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Information-weighted mean of points (n, 2) with informations (n, 2, 2), weights w."""
-    w = np.ones(pts.shape[0]) if w is None else w
-    a = np.einsum("n,nij->ij", w, info) + 1e-9 * np.eye(2)
-    return np.linalg.solve(a, np.einsum("n,nij,nj->i", w, info, pts))
-
-
-def mixture(pts: np.ndarray, cov: np.ndarray, k: int, restarts: int = 8):
-    """The best (highest likelihood) of ``restarts`` EM runs from k-means++ seeds drawn
-    with a fixed seed: ``(means (k, 2), responsibilities (n, k), log-likelihood)``."""
-    rng = np.random.default_rng(0)
-    runs = []
-    for _ in range(restarts if k > 1 else 1):
-        seeds = [int(rng.integers(pts.shape[0]))]
-        for _ in range(k - 1):
-            d = np.min([((pts - pts[i]) ** 2).sum(1) for i in seeds], axis=0)
-            seeds.append(int(rng.choice(pts.shape[0], p=d / d.sum())) if d.sum() > 0
-                         else int(rng.integers(pts.shape[0])))
-        runs.append(_em(pts, cov, pts[seeds].astype(float)))
-    return max(runs, key=lambda r: r[2])
-
-
-def _e_step(pts, info, logdet, mu, pi):
-    """Responsibilities (n, k) and the log-likelihood of the mixture at ``mu``, ``pi``."""
-    diff = pts[:, None, :] - mu[None]
-    ll = (-0.5 * np.einsum("nki,nij,nkj->nk", diff, info, diff)
-          - 0.5 * logdet[:, None] - np.log(2 * np.pi) + np.log(pi)[None])
-    top = ll.max(1, keepdims=True)
-    tot = np.exp(ll - top).sum(1, keepdims=True)
-    return np.exp(ll - top) / tot, float((np.log(tot[:, 0]) + top[:, 0]).sum())
-
-
-def _em(pts: np.ndarray, cov: np.ndarray, mu: np.ndarray, iters: int = 500, tol: float = 1e-8):
-    """EM for a mixture whose member j explains point i with the point's own covariance,
-    from means ``mu`` (k, 2), until the log-likelihood gains under ``tol`` (relative)."""
-    info = np.linalg.inv(cov)
-    logdet = np.log(np.linalg.det(cov))
-    k = mu.shape[0]
-    pi = np.full(k, 1.0 / k)
-    resp, ll = _e_step(pts, info, logdet, mu, pi)
-    for _ in range(iters):
-        for j in range(k):
-            mu[j] = weighted_mean(pts, info, resp[:, j])
-        pi = resp.sum(0) / pts.shape[0] + 1e-12
-        resp, new = _e_step(pts, info, logdet, mu, pi)
-        done = abs(new - ll) <= tol * abs(ll)
-        ll = new
-        if done:
-            break
-    return mu, resp, ll
 
 
 def score(xy: list, labels: list, truth_xy: np.ndarray) -> float:

@@ -10,13 +10,13 @@ rebuilt with the new associations:
 
 1. the current landmarks are grouped into clusters (single linkage at 0.6 m, own frame);
 2. each cluster's detections are projected from the current smoothed poses and split by
-   a Gaussian mixture (``bench/mrclam_member_ceiling.py``: EM, the best of 8 k-means++
+   a Gaussian mixture (``robot_agent.members.split_cluster``: EM, the best of 8 k-means++
    seedings) with k = the most detections of the cluster in one step (one detection per
    landmark and step: a lower bound on the members, no truth needed); each detection goes
    to its most responsible member, one member per detection within a step (greedy);
 3. the graph (prior, odometry, bearing-range factors with the new landmark ids, the same
-   robust noise) is solved in batch (Levenberg-Marquardt, from the current poses and the
-   member means) and handed to a fresh ISAM2; the robot goes on from there.
+   robust noise) is solved in batch (``LocalSAM.rebuild``: Levenberg-Marquardt, from the
+   current poses and the member means) and handed to a fresh ISAM2; the robot goes on.
 
 Only what the agent could do: truth is used for scoring only (each landmark labelled with
 its detections' majority truth, rigid fit, as the scorer). Printed per robot: local RMSE
@@ -33,17 +33,16 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import gtsam
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from mrclam_local_association import DEFAULT_DATA  # noqa: E402
-from mrclam_member_ceiling import mixture, project  # noqa: E402
 
 from common import config as cfgmod  # noqa: E402
-from robot_agent.local_sam import LocalSAM, landmark_key, pose_key  # noqa: E402
+from robot_agent.local_sam import LocalSAM  # noqa: E402
+from robot_agent.members import project, split_cluster  # noqa: E402
 from robot_agent.relocalize import LocalAssociator  # noqa: E402
 from world_server.replay import ReplayWorld  # noqa: E402
 from world_server.scoring import rigid_fit  # noqa: E402
@@ -65,8 +64,7 @@ def reassociate(sam: LocalSAM, log: list, sb: float, sr: float) -> dict:
     """New landmark ids for every committed detection of ``log`` (rows ``[step, z (m, 2),
     ids (m,), truth (m,)]``, updated in place) and a rebuilt ``sam``; returns stats."""
     lids = sam.landmark_ids
-    xy = sam.landmark_xy()
-    grp = dict(zip(lids.tolist(), groups(xy).tolist(), strict=True))
+    grp = dict(zip(lids.tolist(), groups(sam.landmark_xy()).tolist(), strict=True))
     # Every committed detection: (log row, index in row, cluster, point, cov, step).
     rows = defaultdict(list)
     for li, (k, z, ids, _) in enumerate(log):
@@ -79,70 +77,15 @@ def reassociate(sam: LocalSAM, log: list, sb: float, sr: float) -> dict:
     init: dict[int, np.ndarray] = {}
     for g in sorted(rows):
         rs = rows[g]
-        pts = np.array([r[2] for r in rs])
-        cov = np.array([r[3] for r in rs])
-        steps = np.array([r[4] for r in rs])
-        k = int(np.unique(steps, return_counts=True)[1].max())
-        k = min(k, max(1, pts.shape[0] // 3))
-        mu, resp, _ = mixture(pts, cov, k)
-        member = resp.argmax(1)
-        # One member per detection within a step: greedy by responsibility.
-        for s in np.unique(steps).tolist():
-            idx = np.nonzero(steps == s)[0]
-            if idx.size < 2:
-                continue
-            order = sorted(((resp[i, j], i, j) for i in idx for j in range(k)), reverse=True)
-            done_i, done_j = set(), set()
-            for _, i, j in order:
-                if i in done_i or j in done_j:
-                    continue
-                member[i] = j
-                done_i.add(i)
-                done_j.add(j)
-        for j in range(k):
+        member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
+                                   np.array([r[4] for r in rs]))
+        for j in range(mu.shape[0]):
             init[new_id + j] = mu[j]
         for (li, i, *_), j in zip(rs, member.tolist(), strict=True):
             log[li][2][i] = new_id + j
-        new_id += k
-    _rebuild(sam, log, init, sb, sr)
+        new_id += mu.shape[0]
+    sam.rebuild([(k, z, ids) for k, z, ids, _ in log], init, sb, sr)
     return {"landmarks": new_id}
-
-
-def _rebuild(sam: LocalSAM, log: list, init: dict, sb: float, sr: float) -> None:
-    """Replace ``sam``'s bearing-range factors by ``log``'s, solve in batch, fresh ISAM2."""
-    graph = gtsam.NonlinearFactorGraph()
-    for i in range(sam.graph.size()):
-        f = sam.graph.at(i)
-        if not isinstance(f, gtsam.BearingRangeFactor2D):
-            graph.add(f)
-    noise = sam._noise((float(sb), float(sr)), robust=True)
-    used = set()
-    for k, z, ids, _ in log:
-        for (b, r), lid in zip(z, ids.tolist(), strict=True):
-            if lid >= 0:
-                graph.add(gtsam.BearingRangeFactor2D(pose_key(k), landmark_key(lid),
-                                                     gtsam.Rot2(b), r, noise))
-                used.add(lid)
-    values = gtsam.Values()
-    for k in sam.steps:
-        values.insert(pose_key(k), sam.pose_at(k))
-    for lid in sorted(used):
-        values.insert(landmark_key(lid), gtsam.Point2(*init[lid]))
-    lm = gtsam.LevenbergMarquardtParams()
-    lm.setMaxIterations(10)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-    sam._isam = gtsam.ISAM2(sam._params if hasattr(sam, "_params") else _params())
-    sam._isam.update(graph, result)
-    sam.graph = graph
-    sam._lm_set = set(used)
-    sam._lm_ids = sorted(used)
-    sam._refresh()
-
-
-def _params() -> gtsam.ISAM2Params:
-    from robot_agent.local_sam import default_isam2_params
-
-    return default_isam2_params()
 
 
 def local_rmse(sam: LocalSAM, log: list, truth_xy: np.ndarray) -> tuple[float, int]:

@@ -97,7 +97,8 @@ class LocalSAM:
         params: gtsam.ISAM2Params | None = None,
         robust_kernel: float | None = None,
     ) -> None:
-        self._isam = gtsam.ISAM2(params if params is not None else default_isam2_params())
+        self._params = params if params is not None else default_isam2_params()
+        self._isam = gtsam.ISAM2(self._params)
         self._prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([prior_sigma_xy, prior_sigma_xy, prior_sigma_theta], dtype=float)
         )
@@ -302,6 +303,55 @@ class LocalSAM:
         self._isam.update(factors, values)
         self.graph.push_back(factors)
         self._steps.append(step)
+        self._refresh()
+
+    def rebuild(
+        self,
+        measurements: Sequence[tuple[int, np.ndarray, np.ndarray]],
+        landmarks: dict[int, np.ndarray],
+        sigma_bearing: float,
+        sigma_range: float,
+        iterations: int = 10,
+    ) -> None:
+        """Replace every bearing-range factor by ``measurements`` and re-solve in batch.
+
+        ``measurements``: per step ``(step, z (m, 2) [bearing rad, range m], landmark ids
+        (m,))``, ids -1 = not used, e.g. associated again against the smoothed trajectory.
+        ``landmarks``: local id -> initial [x, y] (m, own frame) of every id they use. The
+        prior and the odometry are kept; the map becomes exactly the ids used. The graph is
+        solved by Levenberg-Marquardt (at most ``iterations``) from the current poses and
+        handed to a fresh ISAM2, so later updates go on from there. Plain bearing-range
+        factors only (scalar ``sigma_range``, the robust kernel as in :meth:`update`).
+        """
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(self.graph.size()):
+            f = self.graph.at(i)
+            if not isinstance(f, gtsam.BearingRangeFactor2D):
+                graph.add(f)
+        noise = self._noise((float(sigma_bearing), float(sigma_range)), robust=True)
+        used: set[int] = set()
+        for step, z, ids in measurements:
+            xk = pose_key(int(step))
+            for (b, r), lid in zip(np.asarray(z, float).reshape(-1, 2),
+                                   np.asarray(ids, np.int64).reshape(-1).tolist(), strict=True):
+                if lid >= 0:
+                    graph.add(gtsam.BearingRangeFactor2D(xk, landmark_key(lid), gtsam.Rot2(b),
+                                                         r, noise))
+                    used.add(lid)
+        values = gtsam.Values()
+        for k in self._steps:
+            values.insert(pose_key(k), self._estimate.atPose2(pose_key(k)))
+        for lid in sorted(used):
+            x, y = np.asarray(landmarks[lid], float)
+            values.insert(landmark_key(lid), gtsam.Point2(x, y))
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(int(iterations))
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+        self._isam = gtsam.ISAM2(self._params)
+        self._isam.update(graph, result)
+        self.graph = graph
+        self._lm_set = used
+        self._lm_ids = sorted(used)
         self._refresh()
 
     def iterate(self, iterations: int) -> None:

@@ -1,0 +1,134 @@
+"""Cluster members from detections: a Gaussian mixture over projected points.
+
+Where landmarks stand closer together than the range noise (MRCLAM run 6: members
+0.18-0.36 m apart, range std 0.178 m), which member a single detection saw is ambiguous,
+but many detections from different poses tell the members apart once it is known how many
+there are. This module holds the pieces, each on plain arrays:
+
+- :func:`project`: detections ``[bearing rad, range m]`` from a pose ``[x, y, theta]`` to
+  points (m, frame of the pose) with the covariance of the bearing and range noise;
+- :func:`mixture`: EM for a mixture whose member j explains point i with the point's own
+  covariance (means free, weights free), the best of several k-means++ seedings drawn from
+  a fixed seed (deterministic);
+- :func:`members_seen_at_once`: the number of members of a cluster as the most detections
+  of it in one step (a sensor that reports each landmark at most once per step makes that
+  a lower bound on the members; on run 6 it equals the true count on every robot and
+  cluster, ``bench/mrclam_member_ceiling.py``);
+- :func:`split_cluster`: the two together, with one member per detection within a step.
+
+Used by ``bench/mrclam_member_ceiling.py`` and ``bench/mrclam_reassociate.py`` (issue 6);
+not yet by the agents. Pure module (numpy).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float | np.ndarray):
+    """Points (m, 2) [m, world] of detections ``z`` (m, 2) [bearing, range] from ``pose``
+    [x, y, theta], and their covariances (m, 2, 2) from the bearing std (rad) and the
+    range std (m; one, or one per detection)."""
+    x, y, th = pose
+    ang = th + z[:, 0]
+    c, s = np.cos(ang), np.sin(ang)
+    pts = np.column_stack([x + z[:, 1] * c, y + z[:, 1] * s])
+    jac = np.empty((z.shape[0], 2, 2))
+    jac[:, 0, 0], jac[:, 0, 1] = -z[:, 1] * s, c
+    jac[:, 1, 0], jac[:, 1, 1] = z[:, 1] * c, s
+    noise = np.zeros((z.shape[0], 2, 2))
+    noise[:, 0, 0] = sb**2
+    noise[:, 1, 1] = np.broadcast_to(np.asarray(sr, float), (z.shape[0],)) ** 2
+    cov = jac @ noise @ jac.transpose(0, 2, 1)
+    return pts, cov
+
+
+def weighted_mean(pts: np.ndarray, info: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Information-weighted mean of points (n, 2) with informations (n, 2, 2), weights w."""
+    w = np.ones(pts.shape[0]) if w is None else w
+    a = np.einsum("n,nij->ij", w, info) + 1e-9 * np.eye(2)
+    return np.linalg.solve(a, np.einsum("n,nij,nj->i", w, info, pts))
+
+
+def mixture(pts: np.ndarray, cov: np.ndarray, k: int, restarts: int = 8, seed: int = 0):
+    """The best (highest likelihood) of ``restarts`` EM runs from k-means++ seeds drawn
+    from ``seed``: ``(means (k, 2), responsibilities (n, k), log-likelihood)``. ``pts``
+    (n, 2) m, ``cov`` (n, 2, 2) m^2."""
+    rng = np.random.default_rng(seed)
+    runs = []
+    for _ in range(restarts if k > 1 else 1):
+        seeds = [int(rng.integers(pts.shape[0]))]
+        for _ in range(k - 1):
+            d = np.min([((pts - pts[i]) ** 2).sum(1) for i in seeds], axis=0)
+            seeds.append(int(rng.choice(pts.shape[0], p=d / d.sum())) if d.sum() > 0
+                         else int(rng.integers(pts.shape[0])))
+        runs.append(_em(pts, cov, pts[seeds].astype(float)))
+    return max(runs, key=lambda r: r[2])
+
+
+def _e_step(pts, info, logdet, mu, pi):
+    """Responsibilities (n, k) and the log-likelihood of the mixture at ``mu``, ``pi``."""
+    diff = pts[:, None, :] - mu[None]
+    ll = (-0.5 * np.einsum("nki,nij,nkj->nk", diff, info, diff)
+          - 0.5 * logdet[:, None] - np.log(2 * np.pi) + np.log(pi)[None])
+    top = ll.max(1, keepdims=True)
+    tot = np.exp(ll - top).sum(1, keepdims=True)
+    return np.exp(ll - top) / tot, float((np.log(tot[:, 0]) + top[:, 0]).sum())
+
+
+def _em(pts: np.ndarray, cov: np.ndarray, mu: np.ndarray, iters: int = 500, tol: float = 1e-8):
+    """EM for a mixture whose member j explains point i with the point's own covariance,
+    from means ``mu`` (k, 2), until the log-likelihood gains under ``tol`` (relative)."""
+    info = np.linalg.inv(cov)
+    logdet = np.log(np.linalg.det(cov))
+    k = mu.shape[0]
+    pi = np.full(k, 1.0 / k)
+    resp, ll = _e_step(pts, info, logdet, mu, pi)
+    for _ in range(iters):
+        for j in range(k):
+            mu[j] = weighted_mean(pts, info, resp[:, j])
+        pi = resp.sum(0) / pts.shape[0] + 1e-12
+        resp, new = _e_step(pts, info, logdet, mu, pi)
+        done = abs(new - ll) <= tol * abs(ll)
+        ll = new
+        if done:
+            break
+    return mu, resp, ll
+
+
+def members_seen_at_once(steps: np.ndarray) -> int:
+    """The most detections of one step among ``steps`` (n,) (the step of each detection of
+    a cluster): a lower bound on the cluster's members when each landmark is reported at
+    most once per step. 0 for no detections."""
+    steps = np.asarray(steps).reshape(-1)
+    return int(np.unique(steps, return_counts=True)[1].max()) if steps.size else 0
+
+
+def split_cluster(
+    pts: np.ndarray, cov: np.ndarray, steps: np.ndarray, k: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(member (n,), means (k, 2))``: a cluster's detections (points ``pts`` (n, 2) with
+    covariances ``cov`` (n, 2, 2), taken at ``steps`` (n,)) split into ``k`` members
+    (default :func:`members_seen_at_once`, at most n // 3 so each member has points) by
+    :func:`mixture`. Each detection goes to its most responsible member, except that the
+    detections of one step take distinct members (greedy by responsibility)."""
+    steps = np.asarray(steps).reshape(-1)
+    if k is None:
+        k = members_seen_at_once(steps)
+    k = max(1, min(int(k), max(1, pts.shape[0] // 3)))
+    mu, resp, _ = mixture(pts, cov, k)
+    member = resp.argmax(1)
+    for s in np.unique(steps).tolist():
+        idx = np.nonzero(steps == s)[0]
+        if idx.size < 2:
+            continue
+        order = sorted(((resp[i, j], int(i), j) for i in idx for j in range(k)), reverse=True)
+        done_i: set[int] = set()
+        done_j: set[int] = set()
+        for _, i, j in order:
+            if i in done_i or j in done_j:
+                continue
+            member[i] = j
+            done_i.add(i)
+            done_j.add(j)
+    return member, mu
