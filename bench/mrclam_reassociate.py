@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mrclam_local_association import DEFAULT_DATA  # noqa: E402
+from mrclam_local_association import DEFAULT_DATA, clusters  # noqa: E402
 
 from common import config as cfgmod  # noqa: E402
 from robot_agent.local_sam import LocalSAM  # noqa: E402
@@ -48,23 +48,11 @@ from world_server.replay import ReplayWorld  # noqa: E402
 from world_server.scoring import rigid_fit  # noqa: E402
 
 
-def groups(xy: np.ndarray, radius: float = 0.6) -> np.ndarray:
-    """(n,) cluster index of each landmark: single linkage at ``radius`` m."""
-    lab = np.arange(xy.shape[0])
-    d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
-    for _ in range(xy.shape[0]):
-        new = np.array([lab[d[i] < radius].min() for i in range(xy.shape[0])])
-        if (new == lab).all():
-            break
-        lab = new
-    return lab
-
-
 def reassociate(sam: LocalSAM, log: list, sb: float, sr: float) -> dict:
     """New landmark ids for every committed detection of ``log`` (rows ``[step, z (m, 2),
     ids (m,), truth (m,)]``, updated in place) and a rebuilt ``sam``; returns stats."""
     lids = sam.landmark_ids
-    grp = dict(zip(lids.tolist(), groups(sam.landmark_xy()).tolist(), strict=True))
+    grp = dict(zip(lids.tolist(), clusters(sam.landmark_xy(), 0.6).tolist(), strict=True))
     # Every committed detection: (log row, index in row, cluster, point, cov, step).
     rows = defaultdict(list)
     for li, (k, z, ids, _) in enumerate(log):

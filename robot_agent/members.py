@@ -17,30 +17,44 @@ there are. This module holds the pieces, each on plain arrays:
 - :func:`split_cluster`: the two together, with one member per detection within a step.
 
 Used by ``bench/mrclam_member_ceiling.py`` and ``bench/mrclam_reassociate.py`` (issue 6);
-not yet by the agents. Pure module (numpy).
+not yet by the agents; :func:`point_covariances` also by re-localization. Pure module
+(numpy, gtsam).
 """
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
+
+from .local_sam import measurement_points
+
+
+def point_covariances(
+    headings: np.ndarray, z: np.ndarray, sigma_bearing: float,
+    sigma_range: float | np.ndarray, extra: float = 0.0,
+) -> np.ndarray:
+    """(m, 2, 2) covariances [m^2] of the points of bearing-range detections ``z`` (m, 2)
+    taken at ``headings`` (m,) rad: the bearing std (rad) across the ray, the range std (m;
+    one, or one per detection) along it, plus ``extra`` m isotropic (same frame as the
+    headings)."""
+    phi = headings + z[:, 0]
+    c, s = np.cos(phi), np.sin(phi)
+    rr = np.asarray(sigma_range, float) ** 2
+    bb = (z[:, 1] * sigma_bearing) ** 2
+    cov = np.empty((z.shape[0], 2, 2))
+    cov[:, 0, 0] = c * c * rr + s * s * bb + extra**2
+    cov[:, 1, 1] = s * s * rr + c * c * bb + extra**2
+    cov[:, 0, 1] = cov[:, 1, 0] = c * s * (rr - bb)
+    return cov
 
 
 def project(pose: np.ndarray, z: np.ndarray, sb: float, sr: float | np.ndarray):
-    """Points (m, 2) [m, world] of detections ``z`` (m, 2) [bearing, range] from ``pose``
-    [x, y, theta], and their covariances (m, 2, 2) from the bearing std (rad) and the
-    range std (m; one, or one per detection)."""
-    x, y, th = pose
-    ang = th + z[:, 0]
-    c, s = np.cos(ang), np.sin(ang)
-    pts = np.column_stack([x + z[:, 1] * c, y + z[:, 1] * s])
-    jac = np.empty((z.shape[0], 2, 2))
-    jac[:, 0, 0], jac[:, 0, 1] = -z[:, 1] * s, c
-    jac[:, 1, 0], jac[:, 1, 1] = z[:, 1] * c, s
-    noise = np.zeros((z.shape[0], 2, 2))
-    noise[:, 0, 0] = sb**2
-    noise[:, 1, 1] = np.broadcast_to(np.asarray(sr, float), (z.shape[0],)) ** 2
-    cov = jac @ noise @ jac.transpose(0, 2, 1)
-    return pts, cov
+    """Points (m, 2) [m, frame of the pose] of detections ``z`` (m, 2) [bearing, range]
+    from ``pose`` [x, y, theta] (:func:`robot_agent.local_sam.measurement_points`), and
+    their covariances (m, 2, 2) (:func:`point_covariances`)."""
+    x, y, th = (float(v) for v in pose)
+    pts = measurement_points(gtsam.Pose2(x, y, th), z)
+    return pts, point_covariances(np.full(z.shape[0], th), z, sb, sr)
 
 
 def weighted_mean(pts: np.ndarray, info: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:

@@ -32,6 +32,7 @@ from .association import (
     rigid_fit,
 )
 from .local_sam import LocalSAM, measurement_points
+from .members import point_covariances
 
 if TYPE_CHECKING:  # pragma: no cover
     from common.messages import Odometry
@@ -84,21 +85,6 @@ class Relocalization:
         xy = _rot(self.theta) @ (np.array([pose.x(), pose.y()]) - self.center)
         xy = xy + self.center + self.t
         return gtsam.Pose2(float(xy[0]), float(xy[1]), pose.theta() + self.theta)
-
-
-def _point_covariances(
-    headings: np.ndarray, z: np.ndarray, sigma_bearing: float, sigma_range: float, extra: float
-) -> np.ndarray:
-    """(m, 2, 2) covariances [m^2] of bearing-range points (own frame)."""
-    phi = headings + z[:, 0]
-    c, s = np.cos(phi), np.sin(phi)
-    rr = sigma_range**2
-    bb = (z[:, 1] * sigma_bearing) ** 2
-    cov = np.empty((z.shape[0], 2, 2))
-    cov[:, 0, 0] = c * c * rr + s * s * bb + extra**2
-    cov[:, 1, 1] = s * s * rr + c * c * bb + extra**2
-    cov[:, 0, 1] = cov[:, 1, 0] = c * s * (rr - bb)
-    return cov
 
 
 def relocalize(
@@ -367,7 +353,7 @@ class LocalAssociator:
             groups.append(np.full(zz.shape[0], s))
         pts_a = np.concatenate(pts)
         zs_a = np.concatenate(zs)
-        cov = _point_covariances(
+        cov = point_covariances(
             np.concatenate(heads), zs_a, sigma_bearing, self.range_sigma(zs_a, sigma_range),
             p.point_sigma,
         )

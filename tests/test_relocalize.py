@@ -12,10 +12,10 @@ from common import config as cfgmod
 from common.messages import Odometry
 from robot_agent.association import associate_local
 from robot_agent.local_sam import LocalSAM, measurement_points
+from robot_agent.members import point_covariances
 from robot_agent.relocalize import (
     LocalAssociator,
     RelocalizeParams,
-    _point_covariances,
     relocalize,
 )
 
@@ -54,7 +54,7 @@ def test_relocalize_recovers_the_cluster_nearest_neighbour_gets_wrong(seed):
     nn = np.argmin(((pts[:, None] - MAP[None]) ** 2).sum(-1), axis=1)
     truth = np.tile(np.arange(MAP.shape[0]), 3)
     assert np.mean(CLUSTER_OF[nn] != CLUSTER_OF[truth]) > 0.3
-    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    cov = point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
     rel = relocalize(MAP, pts, cov, np.repeat(np.arange(3), MAP.shape[0]),
                      np.array([est.x(), est.y()]), PARAMS)
     assert rel is not None
@@ -77,7 +77,7 @@ def test_relocalize_refuses_an_ambiguous_constellation():
     seen = np.array([1, 1 + 9])  # cluster at (0, 2)... and its twin member
     z = np.concatenate([_measure(true, lms[seen], rng) for _ in range(4)])
     pts = measurement_points(est, z)
-    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    cov = point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
     p = RelocalizeParams(after=10, window=10, margin=30.0, min_landmarks=2, new_distance=3.0)
     assert relocalize(lms, pts, cov, np.repeat(np.arange(4), 2),
                       np.array([est.x(), est.y()]), p) is None
@@ -208,7 +208,7 @@ def test_min_span_refuses_an_unopposed_single_cluster_relocalization():
     est = _drifted(true, 0.0, np.array([0.4, 0.3]))
     z = np.concatenate([_measure(true, near, rng) for _ in range(3)])
     pts = measurement_points(est, z)
-    cov = _point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+    cov = point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
     args = (lms, pts, cov, np.repeat(np.arange(3), near.shape[0]), np.array([est.x(), est.y()]))
     rel = relocalize(*args, PARAMS)
     assert rel is not None and rel.runner_up == float("inf") and rel.span < 0.5
@@ -219,7 +219,7 @@ def test_min_span_refuses_an_unopposed_single_cluster_relocalization():
     lms2 = np.concatenate([two, far])
     z2 = np.concatenate([_measure(true, two, rng) for _ in range(3)])
     pts2 = measurement_points(est, z2)
-    cov2 = _point_covariances(np.full(len(z2), est.theta()), z2, SB, SR, PARAMS.point_sigma)
+    cov2 = point_covariances(np.full(len(z2), est.theta()), z2, SB, SR, PARAMS.point_sigma)
     rel2 = relocalize(lms2, pts2, cov2, np.repeat(np.arange(3), two.shape[0]),
                       np.array([est.x(), est.y()]), spanned)
     assert rel2 is not None and rel2.span >= 1.0

@@ -190,6 +190,9 @@ class Scorer:
         nbl = report.neighborhood
         n_xy = [nbl[k].xy for k in rows.tolist()]
         n_cov = [nbl[k].cov for k in rows.tolist()]
+        # The local landmarks with a truth, and their truths.
+        sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
+        sel_truth = [labels[int(ids[i])] for i in sel]
         out = RobotScore()
         if self.known_start:
             rot, trans, out.alignment = np.eye(2), np.zeros(2), "known_start"
@@ -197,21 +200,18 @@ class Scorer:
             if len(n_truth) >= 3:
                 src, dst = np.asarray(n_xy), self.landmarks[np.asarray(n_truth)]
             else:
-                sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
                 src = xy[sel]
-                dst = self.landmarks[[labels[int(ids[i])] for i in sel]] if sel else src
+                dst = self.landmarks[sel_truth] if sel else src
             if len(src) < 3:
                 self.last[robot] = out
                 return out
             rot, trans = rigid_fit(src, dst)
             out.alignment = "rigid_fit"
         out.transform = pose_of(rot, trans)
-        sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
         if sel:
-            tru = self.landmarks[[labels[int(ids[i])] for i in sel]]
+            tru = self.landmarks[sel_truth]
             rot_l, trans_l = rot, trans
-            n_distinct = len({labels[int(ids[i])] for i in sel})
-            if not self.known_start and n_distinct >= 3:
+            if not self.known_start and len(set(sel_truth)) >= 3:
                 rot_l, trans_l = rigid_fit(xy[sel], tru)
             out.local_transform = pose_of(rot_l, trans_l)
             est = xy[sel] @ rot_l.T + trans_l
