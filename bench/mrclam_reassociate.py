@@ -38,47 +38,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mrclam_local_association import DEFAULT_DATA, clusters  # noqa: E402
+from mrclam_local_association import DEFAULT_DATA  # noqa: E402
 
 from common import config as cfgmod  # noqa: E402
 from robot_agent.local_sam import LocalSAM  # noqa: E402
-from robot_agent.members import project, split_cluster  # noqa: E402
+from robot_agent.reassociate import DetectionLog, reassociate  # noqa: E402
 from robot_agent.relocalize import LocalAssociator  # noqa: E402
 from world_server.replay import ReplayWorld  # noqa: E402
 from world_server.scoring import rigid_fit  # noqa: E402
 
 
-def reassociate(sam: LocalSAM, log: list, sb: float, sr: float) -> dict:
-    """New landmark ids for every committed detection of ``log`` (rows ``[step, z (m, 2),
-    ids (m,), truth (m,)]``, updated in place) and a rebuilt ``sam``; returns stats."""
-    lids = sam.landmark_ids
-    grp = dict(zip(lids.tolist(), clusters(sam.landmark_xy(), 0.6).tolist(), strict=True))
-    # Every committed detection: (log row, index in row, cluster, point, cov, step).
-    rows = defaultdict(list)
-    for li, (k, z, ids, _) in enumerate(log):
-        pose = sam.pose_at(k)
-        p, c = project(np.array([pose.x(), pose.y(), pose.theta()]), z, sb, sr)
-        for i, lid in enumerate(ids.tolist()):
-            if lid >= 0 and lid in grp:
-                rows[grp[lid]].append((li, i, p[i], c[i], k))
-    new_id = 0
-    init: dict[int, np.ndarray] = {}
-    for g in sorted(rows):
-        rs = rows[g]
-        member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
-                                   np.array([r[4] for r in rs]))
-        for j in range(mu.shape[0]):
-            init[new_id + j] = mu[j]
-        for (li, i, *_), j in zip(rs, member.tolist(), strict=True):
-            log[li][2][i] = new_id + j
-        new_id += mu.shape[0]
-    sam.rebuild([(k, z, ids) for k, z, ids, _ in log], init, sb, sr)
-    return {"landmarks": new_id}
-
-
-def local_rmse(sam: LocalSAM, log: list, truth_xy: np.ndarray) -> tuple[float, int]:
+def local_rmse(sam: LocalSAM, log: DetectionLog, truths: list[np.ndarray],
+               truth_xy: np.ndarray) -> tuple[float, int]:
     counts: dict[int, dict[int, int]] = defaultdict(lambda: defaultdict(int))
-    for _, _, ids, truth in log:
+    for (_, _, ids, _), truth in zip(log.rows, truths, strict=True):
         for lid, t in zip(ids.tolist(), truth.tolist(), strict=True):
             if lid >= 0:
                 counts[lid][t] += 1
@@ -113,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         sams = {r: LocalSAM(a.prior_sigma_xy, a.prior_sigma_theta, robust_kernel=a.robust_kernel)
                 for r in robots}
         assoc = {r: LocalAssociator.from_config(cfg) for r in robots}
-        logs: dict[int, list] = defaultdict(list)
+        logs = {r: DetectionLog() for r in robots}
+        truths: dict[int, list[np.ndarray]] = defaultdict(list)
         t0 = time.perf_counter()
         for _ in range(cfg.run.steps):
             ws = world.step()
@@ -121,11 +95,12 @@ def main(argv: list[str] | None = None) -> int:
                 z = ws.measurements[r]
                 la = assoc[r].step(sams[r], ws.step, ws.odometry[r], z, s.sigma_bearing,
                                    s.sigma_range)
-                if z.shape[0]:
-                    logs[r].append([ws.step, z, la.ids.copy(), ws.truth_ids[r]])
+                if np.any(la.ids >= 0):
+                    logs[r].record(ws.step, z, la.ids, s.sigma_range)
+                    truths[r].append(ws.truth_ids[r])
                 if every and ws.step > 0 and ws.step % every == 0 and sams[r].landmark_ids.size:
-                    reassociate(sams[r], logs[r], s.sigma_bearing, s.sigma_range)
-        out[every] = ({r: local_rmse(sams[r], logs[r], truth_xy) for r in robots},
+                    reassociate(sams[r], logs[r], s.sigma_bearing, radius=0.6)
+        out[every] = ({r: local_rmse(sams[r], logs[r], truths[r], truth_xy) for r in robots},
                       time.perf_counter() - t0)
     print("| robot | local RMSE, no re-association (landmarks) | every "
           f"{args.every} steps (landmarks) |")

@@ -170,6 +170,16 @@ class AgentConfig:
         "m or null; the landmarks an accepted re-localization matches must lie this far apart "
         "(null = any): one tight cluster fixes neither the heading nor which member is which",
     )
+    reassociate_every: int | None = _k(
+        None,
+        "steps or null; unlabeled association: every this many steps every committed "
+        "detection is associated again, cluster by cluster, from the smoothed trajectory "
+        "and the local graph rebuilt (robot_agent/reassociate.py; null = never, an "
+        "association is final; ignored with association.mode known)",
+    )
+    reassociate_radius: float = _k(
+        0.6, "m; re-association clusters the landmarks by single linkage at this distance"
+    )
     joint_compatibility: bool = _k(
         False,
         "bool; unlabeled association pairs a step's detections by joint compatibility "
@@ -624,6 +634,19 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     )
     _check(
         a.relocalize_new_distance > 0, source, "agent.relocalize_new_distance", "must be > 0"
+    )
+    _check(
+        a.reassociate_every is None or a.reassociate_every >= 1,
+        source, "agent.reassociate_every", f"must be null or >= 1 step, got {a.reassociate_every}",
+    )
+    _check(
+        a.reassociate_every is None or a.condense_lag is None,
+        source, "agent.reassociate_every", "needs agent.condense_lag null: a rebuilt local "
+        "graph has no folded part for the lagged condenser to keep",
+    )
+    _check(
+        a.reassociate_radius > 0,
+        source, "agent.reassociate_radius", f"must be > 0 m, got {a.reassociate_radius}",
     )
     _check(
         a.relocalize_min_span is None or a.relocalize_min_span > 0,

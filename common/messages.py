@@ -181,7 +181,10 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     was given (-1 = discarded). ``local_ids`` (n,) / ``local_xy`` (n, 2): the local map in
     the robot's own frame. ``neighborhood``: the neighborhood map at its last refresh.
     ``transforms``: for each other robot j in the neighborhood, ``[j, x, y, theta]``, the
-    pose of j's frame in this robot's frame.
+    pose of j's frame in this robot's frame. ``relabels``: (r, 3) int64 rows ``[step,
+    measurement index, new local id >= 0]``, measurements of this or earlier steps whose
+    local id changed at this step (``agent.reassociate_every``; a discarded measurement
+    stays discarded), or None.
     """
 
     v: int
@@ -194,6 +197,7 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     neighborhood: list[NeighborhoodLandmark]
     transforms: list[tuple[int, float, float, float]] = []
     pose: tuple[float, float, float] | None = None
+    relabels: Array | None = None
 
 
 class Control(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="control"):
@@ -315,6 +319,14 @@ def decode(
         assoc = msg.associations.numpy()
         if assoc.ndim != 1 or assoc.dtype.kind != "i":
             raise MessageError("StepReport.associations: expected (m,) integers")
+        if msg.relabels is not None:
+            rl = msg.relabels.numpy()
+            if rl.ndim != 2 or rl.shape[1] != 3 or rl.dtype.kind != "i":
+                raise MessageError("StepReport.relabels: expected (r, 3) integers")
+            if rl.size and (int(rl[:, 0].max()) > msg.step or int(rl[:, 0].min()) < 0
+                            or int(rl[:, 1].min()) < 0 or int(rl[:, 2].min()) < 0):
+                raise MessageError("StepReport.relabels: a row [step, index, id] out of range "
+                                   f"(steps 0..{msg.step}, index >= 0, id >= 0)")
     return msg
 
 

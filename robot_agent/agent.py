@@ -58,6 +58,7 @@ from robot_agent.cache import MapCache
 from robot_agent.condense import Condensed, LaggedCondenser, condense, to_message
 from robot_agent.local_sam import LocalSAM, pose_key
 from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve_neighborhood
+from robot_agent.reassociate import DetectionLog, reassociate
 from robot_agent.relocalize import LocalAssociator
 
 
@@ -120,6 +121,11 @@ class Agent:
         self.cache = MapCache(self.robot)
         self.known = KnownAssociator() if self.known_association else None
         self.local_association = LocalAssociator.from_config(cfg)
+        # Committed detections, kept for re-association (agent.reassociate_every).
+        every = cfg.agent.reassociate_every
+        self.reassociate_every = None if self.known_association else every
+        self.detections = DetectionLog() if self.reassociate_every else None
+        self.reassociations = 0  # rebuilds of the local graph so far
         self.params = MatchParams.from_config(cfg.association)
         self.rng = generator(cfg.run.seed, "agent_match", self.robot)
         self.own: Condensed | None = None
@@ -408,6 +414,7 @@ class Agent:
                 robust_kernel=cfg.agent.robust_kernel,
             )
         sam = self.sam
+        relabels = None
         if self.known is not None:
             if si.landmark_ids is None:
                 raise ValueError("association.mode known: the input carries no landmark ids")
@@ -418,12 +425,14 @@ class Agent:
             ids = self.local_association.step(
                 sam, si.step, si.odometry, z, si.sigma_bearing, si.sigma_range
             ).ids
+            relabels = self._reassociate(si, z, ids)
         if self.condenser is not None:
             self.condenser.observe(sam.graph, si.step)
         local_time = time.perf_counter() - t0
 
         condense_time = 0.0
-        if si.step % cfg.agent.condense_every == 0 or self.own is None:
+        # A rebuilt graph is condensed at once: its ids may have changed.
+        if si.step % cfg.agent.condense_every == 0 or self.own is None or relabels is not None:
             t1 = time.perf_counter()
             if self.condenser is not None:
                 fresh = self.condenser.condense(
@@ -497,8 +506,27 @@ class Agent:
             neighborhood=nb_report,
             transforms=transforms,
             pose=(float(pose.x()), float(pose.y()), float(pose.theta())),
+            relabels=None if relabels is None else Array.of(relabels, "<i8"),
         )
         return out, report
+
+    def _reassociate(self, si: StepInput, z: np.ndarray, ids: np.ndarray) -> np.ndarray | None:
+        """Log this step's committed detections and, every ``agent.reassociate_every``
+        steps, associate all of them again and rebuild the local graph
+        (:func:`robot_agent.reassociate.reassociate`); returns the relabel rows, or None
+        when nothing was rebuilt."""
+        if self.detections is None:
+            return None
+        sam = self.sam
+        assert sam is not None
+        self.detections.record(
+            si.step, z, ids, self.local_association.range_sigma(z, si.sigma_range))
+        if si.step == 0 or si.step % self.reassociate_every or not sam.landmark_ids.size:
+            return None
+        done = reassociate(sam, self.detections, si.sigma_bearing,
+                           self.cfg.agent.reassociate_radius)
+        self.reassociations += 1
+        return done.relabels
 
     def _screen(self, delivered: list[MapMessage], step: int) -> list[MapMessage]:
         """Drop (and count in ``rejected``) delivered maps the cache would take but that

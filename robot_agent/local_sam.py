@@ -109,6 +109,7 @@ class LocalSAM:
         self._lm_ids: list[int] = []  # sorted ascending (== key order of the Values)
         self._lm_set: set[int] = set()
         self._lm_xy = np.zeros((0, 2))
+        self._id_floor = 0  # ids below it were used once (a rebuild may drop some)
         self._noise_cache: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}
         self._robust_kernel = None if robust_kernel is None else float(robust_kernel)
 
@@ -146,8 +147,9 @@ class LocalSAM:
         return int(local_id) in self._lm_set
 
     def next_landmark_id(self) -> int:
-        """The smallest id above every existing landmark id (new landmarks count up)."""
-        return self._lm_ids[-1] + 1 if self._lm_ids else 0
+        """The smallest id above every landmark id used so far (new landmarks count up; an
+        id a :meth:`rebuild` dropped is never given to another landmark)."""
+        return max(self._id_floor, self._lm_ids[-1] + 1 if self._lm_ids else 0)
 
     def landmark_xy(self) -> np.ndarray:
         """(n, 2) landmark estimates [m] in the own frame, rows in :attr:`landmark_ids`."""
@@ -307,34 +309,43 @@ class LocalSAM:
 
     def rebuild(
         self,
-        measurements: Sequence[tuple[int, np.ndarray, np.ndarray]],
+        measurements: Sequence[tuple],
         landmarks: dict[int, np.ndarray],
         sigma_bearing: float,
-        sigma_range: float,
+        sigma_range: float | None = None,
         iterations: int = 10,
     ) -> None:
         """Replace every bearing-range factor by ``measurements`` and re-solve in batch.
 
         ``measurements``: per step ``(step, z (m, 2) [bearing rad, range m], landmark ids
-        (m,))``, ids -1 = not used, e.g. associated again against the smoothed trajectory.
-        ``landmarks``: local id -> initial [x, y] (m, own frame) of every id they use. The
-        prior and the odometry are kept; the map becomes exactly the ids used. The graph is
-        solved by Levenberg-Marquardt (at most ``iterations``) from the current poses and
-        handed to a fresh ISAM2, so later updates go on from there. Plain bearing-range
-        factors only (scalar ``sigma_range``, the robust kernel as in :meth:`update`).
+        (m,))``, ids -1 = not used, e.g. associated again against the smoothed trajectory;
+        a fourth element, when there, is that step's range std (m; scalar or (m,)) instead
+        of ``sigma_range``. ``landmarks``: local id -> initial [x, y] (m, own frame) of
+        every id they use. The prior and the odometry are kept; the map becomes exactly the
+        ids used. The graph is solved by Levenberg-Marquardt (at most ``iterations``) from
+        the current poses and handed to a fresh ISAM2, so later updates go on from there.
+        Noise as in :meth:`update` (the robust kernel on every bearing-range factor).
         """
         graph = gtsam.NonlinearFactorGraph()
         for i in range(self.graph.size()):
             f = self.graph.at(i)
             if not isinstance(f, gtsam.BearingRangeFactor2D):
                 graph.add(f)
-        noise = self._noise((float(sigma_bearing), float(sigma_range)), robust=True)
         used: set[int] = set()
-        for step, z, ids in measurements:
+        for row in measurements:
+            step, z, ids = row[:3]
+            z = np.asarray(z, float).reshape(-1, 2)
+            ids = np.asarray(ids, np.int64).reshape(-1)
+            if len(row) < 4 and sigma_range is None:
+                raise ValueError(f"step {step}: no range std (row or sigma_range)")
+            sr = np.asarray(row[3] if len(row) > 3 else sigma_range, float)
+            # One range std per measurement is not cached (continuous), as in update.
+            make = self._noise if sr.ndim == 0 else self._make_noise
             xk = pose_key(int(step))
-            for (b, r), lid in zip(np.asarray(z, float).reshape(-1, 2),
-                                   np.asarray(ids, np.int64).reshape(-1).tolist(), strict=True):
+            for (b, r), lid, s in zip(z, ids.tolist(), np.broadcast_to(sr, ids.shape).tolist(),
+                                      strict=True):
                 if lid >= 0:
+                    noise = make((float(sigma_bearing), float(s)), robust=True)
                     graph.add(gtsam.BearingRangeFactor2D(xk, landmark_key(lid), gtsam.Rot2(b),
                                                          r, noise))
                     used.add(lid)
@@ -347,6 +358,7 @@ class LocalSAM:
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(int(iterations))
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+        self._id_floor = max(self.next_landmark_id(), max(used, default=-1) + 1)
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(graph, result)
         self.graph = graph

@@ -17,6 +17,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (yaml text, key the message must name, extra text the message must hold, caught where)
 BAD = {
+    "zero_reassociate_every": (
+        "agent: {reassociate_every: 0}\n", "agent.reassociate_every", ">= 1", "load",
+    ),
+    "reassociate_with_condense_lag": (
+        "agent: {reassociate_every: 50, condense_lag: 20}\n", "agent.reassociate_every",
+        "condense_lag", "load",
+    ),
+    "zero_reassociate_radius": (
+        "agent: {reassociate_radius: 0}\n", "agent.reassociate_radius", "> 0", "load",
+    ),
     "negative_track_shift": (
         "association: {track_shift: -0.1}\n", "association.track_shift", ">= 0", "load",
     ),

@@ -116,6 +116,28 @@ def test_same_estimates_in_memory_pool_and_processes_mode(tmp_path):
         assert "processes" in res.stdout.split("ddfsim run:")[-1]  # the summary table
 
 
+def test_reassociation_is_the_same_in_memory_and_pool_mode(tmp_path):
+    """With agent.reassociate_every (relabels in the reports, rebuilt maps gossiped) the
+    layout still changes nothing: estimates, metrics and results byte for byte."""
+    from test_reassociate import DENSE
+
+    runs = {}
+    for mode in ("memory", "pool"):
+        out = tmp_path / mode
+        res = ddfsim("run", "--mode", mode, "--quiet", "--steps", "60", *set_args(DENSE),
+                     "--out", str(out))
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+        runs[mode] = out
+    mem, pool = runs["memory"], runs["pool"]
+    assert (pool / "final_estimates.json").read_bytes() == (
+        mem / "final_estimates.json").read_bytes()
+    assert _metrics(pool) == _metrics(mem)
+    drop = RUN_KEYS | {"processes"}
+    assert ({k: v for k, v in summary(pool).items() if k not in drop}
+            == {k: v for k, v in summary(mem).items() if k not in drop})
+    assert summary(mem)["bad_relabels"] == 0
+
+
 @pytest.mark.slow
 def test_processes_mode_ten_robots(tmp_path):
     out = tmp_path / "run"

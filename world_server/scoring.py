@@ -146,11 +146,16 @@ class Scorer:
     _labels: dict[int, dict[int, int]] = field(default_factory=dict)
     # robot -> (truth id, local id or -1) of every measurement, for association scores
     _pairs_log: dict[int, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
+    _log_row: dict[int, dict[int, int]] = field(default_factory=dict)  # robot -> step -> row
     last: dict[int, RobotScore] = field(default_factory=dict)
     last_corr: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+    relabels: int = 0  # measurements whose id a report's relabels changed
+    # Relabel rows naming no measurement this robot reported (dropped, counted).
+    bad_relabels: int = 0
 
     def observe(self, robot: int, truth_ids: np.ndarray, report: StepReport) -> None:
-        """Record which local id the agent gave each measurement of this step."""
+        """Record which local id the agent gave each measurement of this step, then apply
+        the report's relabels (earlier measurements, and this step's, whose id changed)."""
         assoc = report.associations.numpy()
         truth_ids = np.asarray(truth_ids, dtype=np.int64)
         if assoc.shape != truth_ids.shape:
@@ -164,12 +169,48 @@ class Scorer:
             if a >= 0:
                 counts[a][t] += 1
                 changed.add(a)
+        self._log_row.setdefault(robot, {})[int(report.step)] = len(self._pairs_log[robot])
+        self._pairs_log[robot].append(np.stack([truth_ids, assoc], axis=1))
+        if report.relabels is not None:
+            changed |= self._relabel(robot, report.relabels.numpy())
         labels = self._labels.setdefault(robot, {})
         for a in changed:
             c = counts[a]
+            if not c:  # every measurement of it went to other ids
+                labels.pop(a, None)
+                continue
             # Majority; ties to the lowest truth id, so the label never depends on order.
             labels[a] = min(c, key=lambda t: (-c[t], t))
-        self._pairs_log[robot].append(np.stack([truth_ids, assoc], axis=1))
+
+    def _relabel(self, robot: int, rows: np.ndarray) -> set[int]:
+        """Apply ``[step, measurement index, new local id]`` rows to the logged
+        associations and the label counts; returns the local ids whose counts changed. A
+        row naming no reported measurement, or one that was never used (-1: the agent
+        cannot give a discarded measurement an id, nor the other way round), is dropped and
+        counted in :attr:`bad_relabels`."""
+        counts = self._counts[robot]
+        where = self._log_row.get(robot, {})
+        log = self._pairs_log[robot]
+        changed: set[int] = set()
+        for step, i, new in rows.tolist():
+            row = where.get(int(step))
+            if row is None or not 0 <= i < log[row].shape[0] or new < 0 or log[row][i, 1] < 0:
+                self.bad_relabels += 1
+                continue
+            t, old = (int(v) for v in log[row][i])
+            if old == new:
+                continue
+            c = counts[old]
+            c[t] -= 1
+            if c[t] == 0:
+                del c[t]
+            if not c:
+                del counts[old]
+            counts[new][t] += 1
+            changed |= {old, new}
+            log[row][i, 1] = new
+            self.relabels += 1
+        return changed
 
     def truth_of(self, robot: int, local_id: int) -> int | None:
         return self._labels.get(robot, {}).get(int(local_id))

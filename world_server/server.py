@@ -373,6 +373,9 @@ def summary_table(summary: dict) -> str:
         rows.insert(-1, ("rejected by agents", str(summary["agent_messages_rejected"])))
     if summary.get("cycle_drops"):
         rows.insert(-1, ("matches dropped by cycle_check", str(summary["cycle_drops"])))
+    if summary.get("relabels") or summary.get("bad_relabels"):
+        rows.insert(-1, ("measurements re-associated (bad relabels dropped)",
+                         f"{summary['relabels']} ({summary.get('bad_relabels', 0)})"))
     if summary.get("processes"):
         procs = summary["processes"]
         failed = [p["role"] for p in procs if p.get("exit_code") not in (0, None)]

@@ -1,0 +1,150 @@
+"""In-run re-association of a robot's committed detections (``agent.reassociate_every``).
+
+Nearest neighbour commits each detection to a landmark at the step it arrives, from the
+pose estimate of that moment. Where landmarks stand closer together than the range noise
+(MRCLAM run 6: members 0.18-0.36 m apart, range std 0.178 m) those commitments blend
+members and duplicate others, and no later smoothing undoes them. Every few steps this
+module associates every committed detection again, cluster by cluster, from the current
+smoothed trajectory, and rebuilds the local graph with the new associations:
+
+1. the landmarks are grouped into clusters: single linkage at ``radius`` m (own frame);
+2. each cluster's detections are projected from the smoothed poses and split by the
+   Gaussian mixture of :func:`robot_agent.members.split_cluster`, with k = the most
+   detections of the cluster in one step (a sensor reports each landmark at most once a
+   step: a lower bound on the members that needs no truth);
+3. each member keeps the old id most of its detections had (greedy by count), so a map
+   that did not change keeps its ids; the other members get fresh ids;
+4. :meth:`robot_agent.local_sam.LocalSAM.rebuild` solves the new graph in batch and hands
+   it to a fresh ISAM2.
+
+The changed associations come back as ``[step, index, new id]`` rows (``StepReport.
+relabels``), so the world's scorer counts the labels of the map the robot now has.
+``bench/mrclam_reassociate.py`` measured this on run 6, local maps only: every 100 steps
+mean local RMSE 0.272 -> 0.205 m. Pure module (numpy, scipy, gtsam).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .local_sam import LocalSAM
+from .members import project, split_cluster
+
+
+def clusters(xy: np.ndarray, radius: float) -> np.ndarray:
+    """(n,) cluster index of each point of ``xy`` (n, 2) m: single linkage at ``radius``
+    m (the connected components of the pairs closer than that), numbered in order of
+    their lowest point."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    n = xy.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(xy).query_pairs(radius, output_type="ndarray")
+    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(adj, directed=False)
+    # Number by first point explicitly (not an implementation detail of scipy's).
+    first: dict[int, int] = {}
+    for c in lab.tolist():
+        first.setdefault(c, len(first))
+    return np.array([first[c] for c in lab.tolist()], np.int64)
+
+
+@dataclass
+class DetectionLog:
+    """Every step's detections with committed associations, as the local graph holds them.
+
+    Rows ``(step, z (m, 2) [bearing rad, range m], ids (m,) local ids, -1 = not used,
+    range std m: scalar or (m,))``; ``ids`` are updated in place by :func:`reassociate`.
+    Indices into ``z`` are those of the step's measurements (``StepReport.associations``).
+    """
+
+    rows: list[tuple[int, np.ndarray, np.ndarray, float | np.ndarray]] = field(
+        default_factory=list)
+
+    def record(self, step: int, z: np.ndarray, ids: np.ndarray,
+               sigma_range: float | np.ndarray) -> None:
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        if np.any(ids >= 0):
+            self.rows.append((int(step), np.asarray(z, float).reshape(-1, 2).copy(), ids.copy(),
+                              sigma_range))
+
+
+@dataclass(frozen=True)
+class Reassociation:
+    """What one re-association did: ``relabels`` (r, 3) int64 ``[step, index, new id]``
+    for every detection whose id changed, and the landmarks before and after."""
+
+    relabels: np.ndarray
+    landmarks_before: int
+    landmarks_after: int
+
+
+def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]:
+    """Member -> old id, greedy by how many of the member's detections had that id (ties
+    to the lower member, then the lower id); members left over are absent."""
+    pairs: dict[tuple[int, int], int] = defaultdict(int)
+    for j, o in zip(member.tolist(), old.tolist(), strict=True):
+        pairs[(j, o)] += 1
+    out: dict[int, int] = {}
+    taken: set[int] = set()
+    for (j, o), _ in sorted(pairs.items(), key=lambda kv: (-kv[1], kv[0])):
+        if j not in out and o not in taken and len(out) < k:
+            out[j] = o
+            taken.add(o)
+    return out
+
+
+def reassociate(
+    sam: LocalSAM, log: DetectionLog, sigma_bearing: float, radius: float,
+    iterations: int = 10,
+) -> Reassociation:
+    """Associate every detection of ``log`` again and rebuild ``sam`` (module docstring).
+
+    ``sigma_bearing`` rad: the bearing std; range stds come from the log. ``radius`` m:
+    the clusters' linkage distance (``agent.reassociate_radius``). ``iterations``: the
+    rebuild's Levenberg-Marquardt iterations. ``log``'s ids are updated in place.
+    """
+    lids = sam.landmark_ids
+    before = int(lids.shape[0])
+    group = dict(zip(lids.tolist(), clusters(sam.landmark_xy(), radius).tolist(), strict=True))
+    # Every committed detection: (row, index, point, covariance, step, old id), by cluster.
+    by_group: dict[int, list[tuple]] = defaultdict(list)
+    for ri, (k, z, ids, sr) in enumerate(log.rows):
+        pose = sam.pose_at(k)
+        sel = np.nonzero(ids >= 0)[0]
+        srs = np.broadcast_to(np.asarray(sr, float), ids.shape)[sel]
+        p, c = project(np.array([pose.x(), pose.y(), pose.theta()]), z[sel], sigma_bearing, srs)
+        for n, i in enumerate(sel.tolist()):
+            lid = int(ids[i])
+            if lid in group:
+                by_group[group[lid]].append((ri, i, p[n], c[n], k, lid))
+    fresh = sam.next_landmark_id()
+    init: dict[int, np.ndarray] = {}
+    relabels: list[tuple[int, int, int]] = []
+    for g in sorted(by_group):
+        rs = by_group[g]
+        member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
+                                   np.array([r[4] for r in rs]))
+        keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
+        new_id = {}
+        for j in range(mu.shape[0]):
+            if j in keep:
+                new_id[j] = keep[j]
+            else:
+                new_id[j] = fresh
+                fresh += 1
+            init[new_id[j]] = mu[j]
+        for (ri, i, *_), j in zip(rs, member.tolist(), strict=True):
+            step, _, ids, _ = log.rows[ri]
+            if int(ids[i]) != new_id[j]:
+                ids[i] = new_id[j]
+                relabels.append((step, i, new_id[j]))
+    sam.rebuild(log.rows, init, sigma_bearing, iterations=iterations)
+    rl = np.array(relabels, np.int64).reshape(-1, 3)
+    return Reassociation(rl, before, int(sam.landmark_ids.shape[0]))

@@ -1,0 +1,260 @@
+"""In-run re-association (robot_agent/reassociate.py, agent.reassociate_every) and the
+scorer following its relabels: against brute force, truth on synthetic scenes, a batch
+solve, and a scorer fed the final associations from scratch."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from common import config as cfgmod
+from common.messages import (
+    SCHEMA_VERSION,
+    Array,
+    MessageError,
+    Metrics,
+    Odometry,
+    StepReport,
+    decode,
+    encode,
+)
+from robot_agent.local_sam import LocalSAM, landmark_key
+from robot_agent.reassociate import DetectionLog, clusters, reassociate
+from world_server.scoring import Scorer
+
+SB, SR = 0.01, 0.05
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_clusters_are_single_linkage(seed):
+    """The same partition as brute-force single linkage (merge every pair closer than the
+    radius until nothing changes), numbered by first point."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 5, (int(rng.integers(1, 40)), 2))
+    r = 0.6
+    lab = list(range(len(xy)))
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(xy)):
+            for j in range(len(xy)):
+                if np.hypot(*(xy[i] - xy[j])) < r and lab[i] != lab[j]:
+                    lo = min(lab[i], lab[j])
+                    lab = [lo if v in (lab[i], lab[j]) else v for v in lab]
+                    changed = True
+    got = clusters(xy, r)
+    assert all((got[i] == got[j]) == (lab[i] == lab[j])
+               for i in range(len(xy)) for j in range(len(xy)))
+    assert got[0] == 0 and all(got[i] <= got[:i].max(initial=-1) + 1 for i in range(len(xy)))
+    assert clusters(np.zeros((0, 2)), r).shape == (0,)
+
+
+# Two pairs of landmarks 0.3 m apart (6 range sigmas) and one alone.
+LMS = np.array([[2.0, 0.0], [2.3, 0.1], [-2.0, 0.5], [-2.0, 0.2], [0.0, -2.5]])
+
+
+def _scene(rng, steps: int = 60, blend: float = 0.0):
+    """A robot circling ``LMS``, every landmark seen every step; detections committed to
+    their true id except that a fraction ``blend`` of each pair's are swapped to the
+    other member (nearest neighbour's mistakes). Returns the SAM, the log, the truth of
+    each logged detection and the odometry used."""
+    sam = LocalSAM(1e-3, 1e-3)
+    log = DetectionLog()
+    truth = []
+    pose = gtsam.Pose2()
+    for k in range(steps):
+        odo = None
+        if k:
+            pose = pose.compose(gtsam.Pose2(0.2, 0.0, 0.1))
+            odo = Odometry(dx=0.2 + rng.normal(0, 0.005), dy=rng.normal(0, 0.005),
+                           dtheta=0.1 + rng.normal(0, 0.002), sigma_xy=0.005, sigma_theta=0.002)
+        d = np.array([pose.transformTo(gtsam.Point2(*m)) for m in LMS])
+        z = np.column_stack([np.arctan2(d[:, 1], d[:, 0]), np.hypot(*d.T)])
+        z += rng.normal(0, [SB, SR], z.shape)
+        ids = np.arange(len(LMS))
+        if blend and k:
+            for a, b in ((0, 1), (2, 3)):
+                if rng.random() < blend:
+                    ids[[a, b]] = ids[[b, a]]
+        sam.update(k, odo, z, ids, SB, SR)
+        log.record(k, z, ids, SR)
+        truth.append(np.arange(len(LMS)))
+    return sam, log, truth
+
+
+def _relabelled(log_before: list[np.ndarray], relabels: np.ndarray, steps: list[int]):
+    out = [ids.copy() for ids in log_before]
+    row = {s: i for i, s in enumerate(steps)}
+    for s, i, new in relabels.tolist():
+        out[row[s]][i] = new
+    return out
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_right_map_is_left_alone(seed):
+    """Right associations: nothing is relabelled, every id is kept, and the rebuilt map is
+    the batch optimum of the same graph (Levenberg-Marquardt as the oracle)."""
+    sam, log, _ = _scene(np.random.default_rng(seed))
+    oracle = gtsam.LevenbergMarquardtOptimizer(sam.graph, sam.estimate).optimize()
+    done = reassociate(sam, log, SB, radius=0.6)
+    assert done.relabels.shape == (0, 3)
+    assert sam.landmark_ids.tolist() == list(range(len(LMS)))
+    for i in range(len(LMS)):
+        np.testing.assert_allclose(sam.estimate.atPoint2(landmark_key(i)),
+                                   oracle.atPoint2(landmark_key(i)), atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_blended_members_are_separated_again(seed):
+    """A quarter of each pair's detections went to the other member: re-association puts
+    every detection back on one id per true landmark (ids kept where most detections
+    were), the relabel rows turn the old log into the new one, and the map is within 3 cm
+    of the truth (the blended map is not)."""
+    sam, log, truth = _scene(np.random.default_rng(10 + seed), blend=0.25)
+    before = [ids.copy() for _, _, ids, _ in log.rows]
+    err_before = np.abs(sam.landmark_xy() - LMS).max()
+    done = reassociate(sam, log, SB, radius=0.6)
+    after = [ids for _, _, ids, _ in log.rows]
+    for ids, t in zip(after, truth, strict=True):
+        np.testing.assert_array_equal(ids, t)  # the ids each landmark had most often
+    steps = [k for k, *_ in log.rows]
+    for a, b in zip(_relabelled(before, done.relabels, steps), after, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert done.relabels.shape[0] == sum(int((b != t).sum()) for b, t in zip(before, truth,
+                                                                             strict=True))
+    assert np.abs(sam.landmark_xy() - LMS).max() < 0.03 < err_before
+
+
+def test_duplicates_merge_and_ids_are_never_reused():
+    """A landmark split over two ids (detections alternating) is one member again: one
+    id goes, and a landmark created afterwards gets a fresh id, not the dropped one."""
+    rng = np.random.default_rng(3)
+    sam, log, _ = _scene(rng, steps=40)
+    # Landmark 4's detections alternate between ids 4 and 5 (a duplicate).
+    for k, (_, z, ids, _) in enumerate(log.rows):
+        if k % 2:
+            ids[4] = 5
+    init = {i: sam.landmark_xy()[min(i, 4)] for i in range(6)}
+    sam.rebuild(log.rows, init, SB)
+    assert sam.landmark_ids.tolist() == [0, 1, 2, 3, 4, 5]
+    done = reassociate(sam, log, SB, radius=0.6)
+    assert done.landmarks_before == 6 and done.landmarks_after == 5
+    kept = sam.landmark_ids.tolist()
+    assert len(kept) == 5 and {0, 1, 2, 3} <= set(kept)
+    assert sam.next_landmark_id() == 6
+    odo = Odometry(dx=0.2, dy=0.0, dtheta=0.1, sigma_xy=0.005, sigma_theta=0.002)
+    sam.update(40, odo, np.array([[0.0, 4.0]]), np.array([sam.next_landmark_id()]), SB, SR)
+    assert sam.landmark_ids.tolist()[-1] == 6
+
+
+def _report(step: int, assoc, relabels=None) -> StepReport:
+    return StepReport(
+        v=SCHEMA_VERSION, robot=0, step=step, metrics=Metrics(),
+        associations=Array.of(np.asarray(assoc, np.int64), "<i8"),
+        local_ids=Array.of(np.zeros(0, np.int64), "<i8"), local_xy=Array.of(np.zeros((0, 2))),
+        neighborhood=[],
+        relabels=None if relabels is None else Array.of(np.asarray(relabels, np.int64), "<i8"),
+    )
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_scorer_after_relabels_equals_a_recount_from_scratch(seed):
+    """Random reports and random relabels (of this and earlier steps): labels and the
+    association scores equal those of a scorer fed only the final associations."""
+    rng = np.random.default_rng(seed)
+    n_steps, n_truth, n_ids = 30, 6, 9
+    truth = [rng.integers(0, n_truth, int(rng.integers(0, 5))) for _ in range(n_steps)]
+    assoc = [np.where(rng.random(t.size) < 0.2, -1, rng.integers(0, n_ids, t.size))
+             for t in truth]
+    final = [a.copy() for a in assoc]
+    live = Scorer(landmarks=np.zeros((n_truth, 2)), known_start=False)
+    for k in range(n_steps):
+        rows = []
+        if k % 7 == 6:
+            for s in range(k + 1):
+                for i in np.nonzero(final[s] >= 0)[0].tolist():
+                    if rng.random() < 0.3:
+                        final[s][i] = int(rng.integers(0, n_ids + 3))
+                        rows.append((s, i, final[s][i]))
+        live.observe(0, truth[k], _report(k, assoc[k], rows if rows else None))
+    fresh = Scorer(landmarks=np.zeros((n_truth, 2)), known_start=False)
+    for k in range(n_steps):
+        fresh.observe(0, truth[k], _report(k, final[k]))
+    assert live._labels[0] == fresh._labels[0]
+    assert live.association_scores() == fresh.association_scores()
+    assert live.bad_relabels == 0
+
+
+def test_scorer_drops_and_counts_relabels_naming_nothing():
+    s = Scorer(landmarks=np.zeros((3, 2)), known_start=False)
+    s.observe(0, np.array([0, 1]), _report(0, [0, -1]))
+    # Unknown step, index past the step's measurements, a discarded measurement, id -1.
+    s.observe(0, np.array([2]), _report(1, [1], [(5, 0, 1), (0, 2, 1), (0, 1, 3), (0, 0, -1),
+                                                 (0, 0, 2)]))
+    assert s.bad_relabels == 4
+    assert s._labels[0] == {2: 0, 1: 2}  # id 0 went to 2; id 0 has no measurement left
+
+
+@pytest.mark.parametrize("bad, why", [
+    (np.zeros((2, 2), np.int64), "expected (r, 3)"),
+    (np.zeros((1, 3)), "expected (r, 3) integers"),
+    (np.array([[9, 0, 1]]), "out of range"),
+    (np.array([[1, -1, 1]]), "out of range"),
+    (np.array([[1, 0, -1]]), "out of range"),
+])
+def test_decode_rejects_malformed_relabels(bad, why):
+    rep = _report(3, [0])
+    data = encode(StepReport(**{**{f: getattr(rep, f) for f in rep.__struct_fields__},
+                                "relabels": Array.of(bad, "<i8" if bad.dtype.kind == "i" else "<f8")}))
+    with pytest.raises(MessageError, match=r"StepReport\.relabels: .*" + why.replace(
+            "(", r"\(").replace(")", r"\)")):
+        decode(data, StepReport)
+    ok = decode(encode(_report(3, [0], [[3, 0, 2], [0, 0, 0]])), StepReport)
+    assert ok.relabels.numpy().tolist() == [[3, 0, 2], [0, 0, 0]]
+
+
+def test_config_ignores_reassociation_in_known_mode():
+    from robot_agent.agent import Agent
+
+    on = cfgmod.parse_set(["agent.reassociate_every=10"])
+    assert Agent(0, cfgmod.load(None, on)).detections is not None
+    known = cfgmod.parse_set(["agent.reassociate_every=10", "association.mode=known"])
+    assert Agent(0, cfgmod.load(None, known)).detections is None
+
+
+# A simulated world dense enough for nearest neighbour to blunder: landmarks 0.3 m
+# apart at least, range std 0.15 m.
+DENSE = ["world.landmarks=60", "world.min_landmark_separation=0.3", "sensing.sigma_range=0.15",
+         "agent.split_same_step=true", "agent.reassociate_every=20",
+         "neighborhood.refresh_every=5", "agent.condense_every=5"]
+
+
+def test_agents_and_scorer_agree_on_every_association_after_relabels():
+    """Five agents, 80 steps, re-associating every 20: the world's scorer, following the
+    reports' relabels, holds exactly the associations each agent's graph now uses, the
+    local maps are exactly the ids those use, and something was relabelled."""
+    from robot_agent.agent import Agent
+    from world_server.world import World
+
+    cfg = cfgmod.load(None, cfgmod.parse_set(DENSE))
+    world = World(cfg)
+    scorer = Scorer(landmarks=np.asarray(world.scenario.landmarks), known_start=False)
+    agents = {r: Agent(r, cfg) for r in range(cfg.robots.count)}
+    relabelled = 0
+    for _ in range(80):
+        ws = world.step()
+        for r, a in agents.items():
+            _, rep = a.step(world.step_input(ws, r, [], False, False))
+            scorer.observe(r, ws.truth_ids[r], decode(encode(rep), StepReport))
+            relabelled += 0 if rep.relabels is None else rep.relabels.shape[0]
+            assert (rep.relabels is not None) == (ws.step > 0 and ws.step % 20 == 0)
+    assert relabelled > 0 and scorer.bad_relabels == 0
+    for r, a in agents.items():
+        assert a.reassociations == 3
+        logged = {k: ids for k, _, ids, _ in a.detections.rows}
+        for k, pairs in enumerate(scorer._pairs_log[r]):
+            np.testing.assert_array_equal(pairs[:, 1], logged.get(k, np.full(len(pairs), -1)))
+        used = set(np.concatenate([ids for ids in logged.values()]).tolist()) - {-1}
+        assert used == set(a.sam.landmark_ids.tolist())
+        assert set(scorer._labels[r]) == used
