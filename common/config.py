@@ -244,6 +244,16 @@ class AssociationConfig:
     match_min_side: float = _k(
         0.5, "m; constellation triangles with a shorter side are not used (no orientation)"
     )
+    match_cluster_radius: float | None = _k(
+        None,
+        "m or null; a match's pairs are chosen cluster by cluster (single linkage at this "
+        "distance), members assigned with a free offset per cluster, ambiguous clusters "
+        "left unpaired (robot_agent/cluster_pairs.py; null = each landmark gated to its "
+        "nearest)",
+    )
+    match_cluster_tolerance: float = _k(
+        0.15, "m; the largest residual RMS of a cluster's accepted member assignment"
+    )
     retry_growth: int = _k(
         2, "landmarks; an unmatched pair in contact is searched again once its maps gained "
         "this many"
@@ -696,6 +706,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         "must be >= 0 m",
     )
     _check(asc.match_min_side >= 0, source, "association.match_min_side", "must be >= 0 m")
+    _check(asc.match_cluster_radius is None or asc.match_cluster_radius > 0, source,
+           "association.match_cluster_radius", "must be null or > 0 m")
+    _check(asc.match_cluster_tolerance > 0, source, "association.match_cluster_tolerance",
+           "must be > 0 m")
     _check(
         asc.match_runner_ratio >= 1, source, "association.match_runner_ratio", "must be >= 1"
     )

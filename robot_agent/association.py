@@ -30,12 +30,13 @@ Pure module (numpy and gtsam only).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
 
+from .cluster_pairs import cluster_pairs
 from .local_sam import LocalSAM, measurement_points
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -362,13 +363,21 @@ class MatchParams:
     refine_iterations: int = 3  # count; fit-then-regate rounds per hypothesis
     distinct_angle: float = 0.05  # rad; hypotheses farther apart than this are different
     distinct_shift: float = 0.6  # m; ... or whose map centroid lands this far apart
+    # m or None; pairs chosen cluster by cluster (robot_agent/cluster_pairs.py) after the
+    # match is accepted (cfg.association.match_cluster_radius), and the residual RMS an
+    # assignment may have (cfg.association.match_cluster_tolerance).
+    cluster_radius: float | None = None
+    cluster_tolerance: float = 0.15
 
     @classmethod
     def from_config(cls, assoc_cfg: object, **overrides: object) -> MatchParams:
         """From ``cfg.association`` (match_min_landmarks, match_tolerance, match_chi2,
         match_runner_ratio, match_max_rms, match_max_chi2, match_min_quality,
-        match_conflict_radius, match_min_side)."""
+        match_conflict_radius, match_min_side, match_cluster_radius, match_cluster_tolerance)."""
         return cls(
+            cluster_radius=None if assoc_cfg.match_cluster_radius is None  # type: ignore[attr-defined]
+            else float(assoc_cfg.match_cluster_radius),  # type: ignore[attr-defined]
+            cluster_tolerance=float(assoc_cfg.match_cluster_tolerance),  # type: ignore[attr-defined]
             min_quality=int(assoc_cfg.match_min_quality),  # type: ignore[attr-defined]
             conflict_radius=float(assoc_cfg.match_conflict_radius),  # type: ignore[attr-defined]
             min_side=float(assoc_cfg.match_min_side),  # type: ignore[attr-defined]
@@ -733,6 +742,26 @@ def _to_match(h: _Hyp, runner: int, hyps: int) -> Match:
     )
 
 
+def _by_clusters(maps: _Maps, h: _Hyp, p: MatchParams, runner: int, hyps: int) -> Match | None:
+    """The accepted hypothesis ``h`` as a Match; with ``p.cluster_radius`` its pairs chosen
+    cluster by cluster (:func:`robot_agent.cluster_pairs.cluster_pairs`), the transform
+    re-fitted to them and the pairs chosen again from that; None when fewer than
+    ``p.min_landmarks`` pairs are left (the frame rests on right pairs only). The match's
+    acceptance statistics (inliers, conflicts, runner-up) stay those of the gate."""
+    if p.cluster_radius is None:
+        return _to_match(h, runner, hyps)
+    theta, t = h.theta, h.t
+    for _ in range(2):
+        pairs = cluster_pairs(maps.a, maps.b @ _rot(theta).T + t, h.pairs, p.cluster_radius,
+                              p.cluster_tolerance)
+        if pairs.shape[0] < p.min_landmarks:
+            return None
+        theta, t = rigid_fit(maps.a[pairs[:, 0]], maps.b[pairs[:, 1]])
+    m = _to_match(h, runner, hyps)
+    return replace(m, pairs=pairs, transform=gtsam.Pose2(float(t[0]), float(t[1]),
+                                                                    float(theta)))
+
+
 def match_maps(
     lm_a: np.ndarray,
     cov_a: np.ndarray,
@@ -781,7 +810,7 @@ def match_maps(
             maps.verify(prior.theta(), np.array([prior.x(), prior.y()]), inflate=p.tolerance / 2)
         )
         if _accept(h, 0, p):
-            return _to_match(h, -1, 1)
+            return _by_clusters(maps, h, p, -1, 1)
         if not search:
             return None
 
@@ -877,7 +906,7 @@ def match_maps(
     runner = max(hyps[1].quality, 0) if len(hyps) > 1 else 0
     if not _accept(best, runner, p):
         return None
-    return _to_match(best, runner, int(len(tried)))
+    return _by_clusters(maps, best, p, runner, int(len(tried)))
 
 
 def match_known(

@@ -14,17 +14,21 @@ there are. This module holds the pieces, each on plain arrays:
   of it in one step (a sensor that reports each landmark at most once per step makes that
   a lower bound on the members; on run 6 it equals the true count on every robot and
   cluster, ``bench/mrclam_member_ceiling.py``);
-- :func:`split_cluster`: the two together, with one member per detection within a step.
+- :func:`split_cluster`: the two together, with one member per detection within a step;
+- :func:`clusters`: landmarks grouped by single linkage (which cluster a landmark is in).
 
-Used by ``bench/mrclam_member_ceiling.py`` and ``bench/mrclam_reassociate.py`` (issue 6);
-not yet by the agents; :func:`point_covariances` also by re-localization. Pure module
-(numpy, gtsam).
+Used by the agents' re-association (``robot_agent/reassociate.py``), member pairing between
+maps (``robot_agent/cluster_pairs.py``) and the MRCLAM benches; :func:`point_covariances`
+also by re-localization. Pure module (numpy, scipy, gtsam).
 """
 
 from __future__ import annotations
 
 import gtsam
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .local_sam import measurement_points
 
@@ -146,3 +150,21 @@ def split_cluster(
             done_i.add(i)
             done_j.add(j)
     return member, mu
+
+
+def clusters(xy: np.ndarray, radius: float) -> np.ndarray:
+    """(n,) cluster index of each point of ``xy`` (n, 2) m: single linkage at ``radius``
+    m (the connected components of the pairs closer than that), numbered in order of
+    their lowest point."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    n = xy.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(xy).query_pairs(radius, output_type="ndarray")
+    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(adj, directed=False)
+    # Number by first point explicitly (not an implementation detail of scipy's).
+    first: dict[int, int] = {}
+    for c in lab.tolist():
+        first.setdefault(c, len(first))
+    return np.array([first[c] for c in lab.tolist()], np.int64)

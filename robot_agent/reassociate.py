@@ -20,7 +20,7 @@ smoothed trajectory, and rebuilds the local graph with the new associations:
 The changed associations come back as ``[step, index, new id]`` rows (``StepReport.
 relabels``), so the world's scorer counts the labels of the map the robot now has.
 ``bench/mrclam_reassociate.py`` measured this on run 6, local maps only: every 100 steps
-mean local RMSE 0.272 -> 0.205 m. Pure module (numpy, scipy, gtsam).
+mean local RMSE 0.272 -> 0.205 m. Pure module (numpy, gtsam).
 """
 
 from __future__ import annotations
@@ -29,30 +29,9 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from .local_sam import LocalSAM
-from .members import project, split_cluster
-
-
-def clusters(xy: np.ndarray, radius: float) -> np.ndarray:
-    """(n,) cluster index of each point of ``xy`` (n, 2) m: single linkage at ``radius``
-    m (the connected components of the pairs closer than that), numbered in order of
-    their lowest point."""
-    xy = np.asarray(xy, float).reshape(-1, 2)
-    n = xy.shape[0]
-    if n == 0:
-        return np.zeros(0, np.int64)
-    pairs = cKDTree(xy).query_pairs(radius, output_type="ndarray")
-    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, lab = connected_components(adj, directed=False)
-    # Number by first point explicitly (not an implementation detail of scipy's).
-    first: dict[int, int] = {}
-    for c in lab.tolist():
-        first.setdefault(c, len(first))
-    return np.array([first[c] for c in lab.tolist()], np.int64)
+from .members import clusters, project, split_cluster
 
 
 @dataclass

@@ -17,6 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (yaml text, key the message must name, extra text the message must hold, caught where)
 BAD = {
+    "zero_match_cluster_radius": (
+        "association: {match_cluster_radius: 0}\n", "association.match_cluster_radius", "> 0",
+        "load",
+    ),
+    "negative_match_cluster_tolerance": (
+        "association: {match_cluster_tolerance: -0.1}\n",
+        "association.match_cluster_tolerance", "> 0", "load",
+    ),
     "zero_reassociate_every": (
         "agent: {reassociate_every: 0}\n", "agent.reassociate_every", ">= 1", "load",
     ),

@@ -5,6 +5,7 @@ solve, and a scorer fed the final associations from scratch."""
 from __future__ import annotations
 
 import gtsam
+import msgspec
 import numpy as np
 import pytest
 
@@ -20,7 +21,8 @@ from common.messages import (
     encode,
 )
 from robot_agent.local_sam import LocalSAM, landmark_key
-from robot_agent.reassociate import DetectionLog, clusters, reassociate
+from robot_agent.members import clusters
+from robot_agent.reassociate import DetectionLog, reassociate
 from world_server.scoring import Scorer
 
 SB, SR = 0.01, 0.05
@@ -132,7 +134,7 @@ def test_duplicates_merge_and_ids_are_never_reused():
     rng = np.random.default_rng(3)
     sam, log, _ = _scene(rng, steps=40)
     # Landmark 4's detections alternate between ids 4 and 5 (a duplicate).
-    for k, (_, z, ids, _) in enumerate(log.rows):
+    for k, (_, _, ids, _) in enumerate(log.rows):
         if k % 2:
             ids[4] = 5
     init = {i: sam.landmark_xy()[min(i, 4)] for i in range(6)}
@@ -205,8 +207,8 @@ def test_scorer_drops_and_counts_relabels_naming_nothing():
 ])
 def test_decode_rejects_malformed_relabels(bad, why):
     rep = _report(3, [0])
-    data = encode(StepReport(**{**{f: getattr(rep, f) for f in rep.__struct_fields__},
-                                "relabels": Array.of(bad, "<i8" if bad.dtype.kind == "i" else "<f8")}))
+    dtype = "<i8" if bad.dtype.kind == "i" else "<f8"
+    data = encode(msgspec.structs.replace(rep, relabels=Array.of(bad, dtype)))
     with pytest.raises(MessageError, match=r"StepReport\.relabels: .*" + why.replace(
             "(", r"\(").replace(")", r"\)")):
         decode(data, StepReport)
