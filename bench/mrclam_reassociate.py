@@ -1,7 +1,7 @@
 """Prototype: in-run re-association of run 6's cluster members, local maps only, vs truth.
 
     python bench/mrclam_reassociate.py [DATASET_DIR] [--every N] [--config mrclam.yaml]
-        [--robots 0,1]
+        [--robots 0,1] [--set SECTION.KEY=VALUE ...]
 
 Each robot runs the unlabeled local SAM of ``Agent.step`` (``LocalAssociator``, no comms)
 over the replay, as ``bench/mrclam_local_association.py``. Every ``--every`` steps its
@@ -74,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="mrclam.yaml")
     ap.add_argument("--every", type=int, default=100, help="steps between re-associations")
     ap.add_argument("--robots", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     args = ap.parse_args(argv)
-    cfg = cfgmod.load(args.config)
+    cfg = cfgmod.load(args.config, cfgmod.parse_set(args.set))
     robots = ([int(x) for x in args.robots.split(",")] if args.robots
               else list(range(cfg.robots.count)))
     a, s = cfg.agent, cfg.sensing

@@ -137,9 +137,15 @@ agent:
   # 0.056 m. From the agents' smoothed trajectories (--poses smoothed) the barcodes give
   # 0.161 m and that rule 0.177 m: the trajectories are the limit of a one-shot fix.
   # Re-associating that way during the run and rebuilding the local graph
-  # (bench/mrclam_reassociate.py, local maps only, not in the agents yet): every 100 steps
-  # mean local RMSE 0.272 -> 0.205 m (robots 1, 2, 4 at 0.085-0.110 m; robot 0 0.55 m, its
-  # trajectory bent by a wrong re-localization), every 50: 0.210 m, every 20: 0.215 m.
+  # (reassociate_every, robot_agent/reassociate.py; bench/mrclam_reassociate.py, local maps
+  # only): every 100 steps mean local RMSE 0.272 -> 0.205 m (robots 1, 2, 4 at 0.085-0.110
+  # m; robot 0 0.55 m, its trajectory bent by a wrong re-localization), every 50: 0.210 m,
+  # every 20: 0.215 m. Full replay (commit e5653ba): local 0.272 -> 0.205 m, neighborhood
+  # 0.298 -> 0.207 m, local association precision 0.644 -> 0.778. Tried against robot 0's
+  # bend in that bench (robots 0 and 3, local RMSE with re-association): relocalize_min_
+  # landmarks 4: 0.738 / 0.155 m, relocalize_margin 60: 0.731 / 0.180 m (0.548 / 0.180 m
+  # here): not kept.
+  reassociate_every: 100
   split_same_step: true
   relocalize_after: 10
   relocalize_margin: 30.0
@@ -163,9 +169,17 @@ association:
   # false, relocalize_after null) and these keys the full replay ends at local 2.495 m,
   # neighborhood 2.405 m (correspondences P / R 0.407 / 0.077), worse than the 0.918 m of
   # the default matching there: those local maps are too wrong to match safely.
+  # Member pairs chosen cluster by cluster once a match is accepted (match_cluster_radius,
+  # robot_agent/cluster_pairs.py): on the re-associated maps of the full replay 24 of the
+  # 69 gated pairs of the final matches were wrong (another member of the same cluster:
+  # each map is ~0.1 m off, as a smooth distortion that moves a cluster together, while
+  # inside a cluster the members' relative positions are within 0.01-0.07 m); paired with
+  # a free offset per cluster, 39 pairs, none wrong. Full replay (commit 832bfeb):
+  # neighborhood 0.207 -> 0.174 m, correspondences P / R 0.611 / 0.320 -> 1.000 / 0.510.
   match_conflict_radius: 0.15  # m
   match_min_side: 1.0          # m
   match_min_quality: 8
+  match_cluster_radius: 0.6    # m; run 6: members <= 0.36 m apart, clusters >= 1.8 m
 neighborhood:
   k: 5                        # the whole team: 5 robots
   # Re-solve with the condense schedule: a refresh between two condenses would only see

@@ -150,18 +150,19 @@ def test_known_association_accuracy(known):
     assert summary["correspondences"]["precision"] == 1.0
 
 
-# Measured with the agents of this writing (mrclam.yaml: relocalization, cluster map
-# matching): neighborhood 0.597 m against a centralized 0.035 m (1.04 m, then 0.918 m with
-# plain nearest neighbour). Run 6's landmarks stand in clusters of two or three 0.18-0.36 m
-# apart, and the agents' greedy nearest-neighbour local association still mixes the
-# members of a cluster (each robot ends with 16-38 local landmarks for 15, local maps off
-# by 0.18-0.95 m, where the same local SAM with the barcodes is within 0.04-0.12 m). The
-# target stands; strict, so the marker must go once the agents reach it.
+# Measured with the agents of this writing (mrclam.yaml: relocalization, re-association
+# every 100 steps, cluster-by-cluster member pairs): neighborhood 0.174 m against a
+# centralized 0.033 m (0.918 m with plain nearest neighbour, 0.298 m before re-association).
+# Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart; robots 1, 2 and 4
+# reach 0.08-0.09 m, robot 0 stays bent by a wrong re-localization (0.44 m) and robot 3's
+# map matches nobody (0.18 m). The target stands; strict, so the marker must go once the
+# agents reach it.
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
-    reason="unlabeled association mixes up run 6's clustered landmarks (robot_agent/"
-    "association.py, relocalize.py): neighborhood 0.298 m against the 2 x centralized "
-    "target; see launch_configs/mrclam.yaml and the replay issue's notes",
+    reason="unlabeled association still mixes up run 6's clustered landmarks (robot_agent/"
+    "relocalize.py, reassociate.py; robot 0 bent by a wrong re-localization, robot 3 "
+    "unmatched): neighborhood 0.174 m against the 2 x centralized target; see "
+    "launch_configs/mrclam.yaml and the replay issue's notes",
 )
 
 
