@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="mrclam.yaml")
     ap.add_argument("--every", type=int, default=100, help="steps between re-associations")
     ap.add_argument("--robots", default=None)
+    ap.add_argument("--min-detections", type=int, default=1)
+    ap.add_argument("--grace", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     args = ap.parse_args(argv)
     cfg = cfgmod.load(args.config, cfgmod.parse_set(args.set))
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                     logs[r].record(ws.step, z, la.ids, s.sigma_range)
                     truths[r].append(ws.truth_ids[r])
                 if every and ws.step > 0 and ws.step % every == 0 and sams[r].landmark_ids.size:
-                    reassociate(sams[r], logs[r], s.sigma_bearing, radius=0.6)
+                    reassociate(sams[r], logs[r], s.sigma_bearing, radius=a.reassociate_radius,
+                                min_detections=args.min_detections, grace=args.grace)
         out[every] = ({r: local_rmse(sams[r], logs[r], truths[r], truth_xy) for r in robots},
                       time.perf_counter() - t0)
     print("| robot | local RMSE, no re-association (landmarks) | every "

@@ -177,6 +177,12 @@ class AgentConfig:
         "and the local graph rebuilt (robot_agent/reassociate.py; null = never, an "
         "association is final; ignored with association.mode known)",
     )
+    reassociate_min_detections: int = _k(
+        1,
+        "count; at re-association a landmark given fewer detections is dropped (its "
+        "detections discarded) unless first seen within the last reassociate_every steps "
+        "(1 = keep all): the copies a wrong association leaves are seen a few times only",
+    )
     reassociate_radius: float = _k(
         0.6, "m; re-association clusters the landmarks by single linkage at this distance"
     )
@@ -653,6 +659,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         a.reassociate_every is None or a.condense_lag is None,
         source, "agent.reassociate_every", "needs agent.condense_lag null: a rebuilt local "
         "graph has no folded part for the lagged condenser to keep",
+    )
+    _check(
+        a.reassociate_min_detections >= 1, source, "agent.reassociate_min_detections",
+        f"must be >= 1, got {a.reassociate_min_detections}",
     )
     _check(
         a.reassociate_radius > 0,

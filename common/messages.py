@@ -182,9 +182,9 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     the robot's own frame. ``neighborhood``: the neighborhood map at its last refresh.
     ``transforms``: for each other robot j in the neighborhood, ``[j, x, y, theta]``, the
     pose of j's frame in this robot's frame. ``relabels``: (r, 3) int64 rows ``[step,
-    measurement index, new local id >= 0]``, measurements of this or earlier steps whose
-    local id changed at this step (``agent.reassociate_every``; a discarded measurement
-    stays discarded), or None.
+    measurement index, new local id]``, measurements of this or earlier steps whose local
+    id changed at this step (``agent.reassociate_every``; -1: now discarded; a discarded
+    measurement is never given an id again), or None.
     """
 
     v: int
@@ -324,9 +324,9 @@ def decode(
             if rl.ndim != 2 or rl.shape[1] != 3 or rl.dtype.kind != "i":
                 raise MessageError("StepReport.relabels: expected (r, 3) integers")
             if rl.size and (int(rl[:, 0].max()) > msg.step or int(rl[:, 0].min()) < 0
-                            or int(rl[:, 1].min()) < 0 or int(rl[:, 2].min()) < 0):
+                            or int(rl[:, 1].min()) < 0 or int(rl[:, 2].min()) < -1):
                 raise MessageError("StepReport.relabels: a row [step, index, id] out of range "
-                                   f"(steps 0..{msg.step}, index >= 0, id >= 0)")
+                                   f"(steps 0..{msg.step}, index >= 0, id >= -1)")
     return msg
 
 

@@ -523,8 +523,10 @@ class Agent:
             si.step, z, ids, self.local_association.range_sigma(z, si.sigma_range))
         if si.step == 0 or si.step % self.reassociate_every or not sam.landmark_ids.size:
             return None
-        done = reassociate(sam, self.detections, si.sigma_bearing,
-                           self.cfg.agent.reassociate_radius)
+        a = self.cfg.agent
+        done = reassociate(sam, self.detections, si.sigma_bearing, a.reassociate_radius,
+                           min_detections=a.reassociate_min_detections,
+                           grace=self.reassociate_every)
         self.reassociations += 1
         return done.relabels
 

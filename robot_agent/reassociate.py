@@ -81,13 +81,17 @@ def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]
 
 def reassociate(
     sam: LocalSAM, log: DetectionLog, sigma_bearing: float, radius: float,
-    iterations: int = 10,
+    iterations: int = 10, min_detections: int = 1, grace: int = 0,
 ) -> Reassociation:
     """Associate every detection of ``log`` again and rebuild ``sam`` (module docstring).
 
     ``sigma_bearing`` rad: the bearing std; range stds come from the log. ``radius`` m:
     the clusters' linkage distance (``agent.reassociate_radius``). ``iterations``: the
-    rebuild's Levenberg-Marquardt iterations. ``log``'s ids are updated in place.
+    rebuild's Levenberg-Marquardt iterations. ``min_detections``: a member given fewer
+    detections is dropped, its detections discarded (id -1; ``agent.
+    reassociate_min_detections``), unless its first detection is within ``grace`` steps
+    of the newest (it has had no time to be seen again). ``log``'s ids are updated in
+    place.
     """
     lids = sam.landmark_ids
     before = int(lids.shape[0])
@@ -103,6 +107,7 @@ def reassociate(
             lid = int(ids[i])
             if lid in group:
                 by_group[group[lid]].append((ri, i, p[n], c[n], k, lid))
+    newest = max((k for k, *_ in log.rows), default=0)
     fresh = sam.next_landmark_id()
     init: dict[int, np.ndarray] = {}
     relabels: list[tuple[int, int, int]] = []
@@ -112,7 +117,13 @@ def reassociate(
                                    np.array([r[4] for r in rs]))
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
         new_id = {}
+        support = np.bincount(member, minlength=mu.shape[0])
+        first = np.full(mu.shape[0], np.iinfo(np.int64).max)
+        np.minimum.at(first, member, np.array([r[4] for r in rs], np.int64))
         for j in range(mu.shape[0]):
+            if support[j] < min_detections and first[j] <= newest - grace:
+                new_id[j] = -1
+                continue
             if j in keep:
                 new_id[j] = keep[j]
             else:

@@ -32,6 +32,10 @@ BAD = {
         "agent: {reassociate_every: 50, condense_lag: 20}\n", "agent.reassociate_every",
         "condense_lag", "load",
     ),
+    "zero_reassociate_min_detections": (
+        "agent: {reassociate_min_detections: 0}\n", "agent.reassociate_min_detections", ">= 1",
+        "load",
+    ),
     "zero_reassociate_radius": (
         "agent: {reassociate_radius: 0}\n", "agent.reassociate_radius", "> 0", "load",
     ),

@@ -150,6 +150,29 @@ def test_duplicates_merge_and_ids_are_never_reused():
     assert sam.landmark_ids.tolist()[-1] == 6
 
 
+def test_rarely_seen_copies_are_dropped_unless_new():
+    """A copy of landmark 4 1.5 m off (a wrong association's leftover: three detections
+    whose range reads 1.5 m long, given their own id) is dropped with min_detections 5:
+    its detections discarded (-1), relabel rows saying so, the map without it. The same
+    copy first seen within the grace steps is kept."""
+    for grace, kept in ((0, False), (50, True)):
+        rng = np.random.default_rng(7)
+        sam, log, _ = _scene(rng, steps=40)
+        copy = (37, 38, 39)  # log rows whose detection of landmark 4 becomes the copy
+        for k in copy:
+            log.rows[k][2][4] = 9
+            log.rows[k][1][4, 1] += 1.5
+        init = {i: sam.landmark_xy()[i] for i in range(5)}
+        init[9] = sam.landmark_xy()[4] + [1.5, 0.0]
+        sam.rebuild(log.rows, init, SB)
+        done = reassociate(sam, log, SB, radius=0.6, min_detections=5, grace=grace)
+        assert (9 in sam.landmark_ids.tolist()) == kept, grace
+        if not kept:
+            assert sorted(done.relabels.tolist()) == [[37, 4, -1], [38, 4, -1], [39, 4, -1]]
+            assert all(log.rows[k][2][4] == -1 for k in copy)
+            assert sam.landmark_ids.tolist() == [0, 1, 2, 3, 4]
+
+
 def _report(step: int, assoc, relabels=None) -> StepReport:
     return StepReport(
         v=SCHEMA_VERSION, robot=0, step=step, metrics=Metrics(),
@@ -177,7 +200,7 @@ def test_scorer_after_relabels_equals_a_recount_from_scratch(seed):
             for s in range(k + 1):
                 for i in np.nonzero(final[s] >= 0)[0].tolist():
                     if rng.random() < 0.3:
-                        final[s][i] = int(rng.integers(0, n_ids + 3))
+                        final[s][i] = int(rng.integers(-1, n_ids + 3))  # -1: discard
                         rows.append((s, i, final[s][i]))
         live.observe(0, truth[k], _report(k, assoc[k], rows if rows else None))
     fresh = Scorer(landmarks=np.zeros((n_truth, 2)), known_start=False)
@@ -191,11 +214,15 @@ def test_scorer_after_relabels_equals_a_recount_from_scratch(seed):
 def test_scorer_drops_and_counts_relabels_naming_nothing():
     s = Scorer(landmarks=np.zeros((3, 2)), known_start=False)
     s.observe(0, np.array([0, 1]), _report(0, [0, -1]))
-    # Unknown step, index past the step's measurements, a discarded measurement, id -1.
-    s.observe(0, np.array([2]), _report(1, [1], [(5, 0, 1), (0, 2, 1), (0, 1, 3), (0, 0, -1),
-                                                 (0, 0, 2)]))
-    assert s.bad_relabels == 4
-    assert s._labels[0] == {2: 0, 1: 2}  # id 0 went to 2; id 0 has no measurement left
+    # Unknown step, index past the step's measurements, a discarded measurement, id -2.
+    s.observe(0, np.array([2]), _report(1, [1], [(5, 0, 1), (0, 2, 1), (0, 1, 3), (0, 0, -2)]))
+    assert s.bad_relabels == 4 and s.relabels == 0
+    assert s._labels[0] == {0: 0, 1: 2}
+    # -1 discards a measurement (id 0 loses its only one, so its label), and a discarded
+    # measurement is never relabelled again.
+    s.observe(0, np.zeros(0, np.int64), _report(2, [], [(0, 0, -1)]))
+    s.observe(0, np.zeros(0, np.int64), _report(3, [], [(0, 0, 2)]))
+    assert s._labels[0] == {1: 2} and s.relabels == 1 and s.bad_relabels == 5
 
 
 @pytest.mark.parametrize("bad, why", [
@@ -203,7 +230,7 @@ def test_scorer_drops_and_counts_relabels_naming_nothing():
     (np.zeros((1, 3)), "expected (r, 3) integers"),
     (np.array([[9, 0, 1]]), "out of range"),
     (np.array([[1, -1, 1]]), "out of range"),
-    (np.array([[1, 0, -1]]), "out of range"),
+    (np.array([[1, 0, -2]]), "out of range"),
 ])
 def test_decode_rejects_malformed_relabels(bad, why):
     rep = _report(3, [0])
@@ -212,8 +239,8 @@ def test_decode_rejects_malformed_relabels(bad, why):
     with pytest.raises(MessageError, match=r"StepReport\.relabels: .*" + why.replace(
             "(", r"\(").replace(")", r"\)")):
         decode(data, StepReport)
-    ok = decode(encode(_report(3, [0], [[3, 0, 2], [0, 0, 0]])), StepReport)
-    assert ok.relabels.numpy().tolist() == [[3, 0, 2], [0, 0, 0]]
+    ok = decode(encode(_report(3, [0], [[3, 0, 2], [0, 0, -1]])), StepReport)
+    assert ok.relabels.numpy().tolist() == [[3, 0, 2], [0, 0, -1]]
 
 
 def test_config_ignores_reassociation_in_known_mode():
