@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
                     truths[r].append(ws.truth_ids[r])
                 if every and ws.step > 0 and ws.step % every == 0 and sams[r].landmark_ids.size:
                     reassociate(sams[r], logs[r], s.sigma_bearing, radius=a.reassociate_radius,
-                                min_detections=args.min_detections, grace=args.grace)
+                                min_detections=args.min_detections, grace=args.grace,
+                                now=ws.step)
         out[every] = ({r: local_rmse(sams[r], logs[r], truths[r], truth_xy) for r in robots},
                       time.perf_counter() - t0)
     print("| robot | local RMSE, no re-association (landmarks) | every "

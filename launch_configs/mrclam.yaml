@@ -148,7 +148,8 @@ agent:
   # A wrong re-localization leaves displaced copies of the clusters it was made on (robot
   # 0: ids seen 1 and 5 times, 1.2-1.5 m off); at re-association a member with fewer than
   # reassociate_min_detections detections is dropped unless first seen within the last
-  # 100 steps. Bench mean local RMSE 0.205 m (1, keep all) -> 0.197 (5) / 0.153 (8) /
+  # 100 steps (its detections are discarded for good; a landmark seen again later starts
+  # over as a new one). Bench mean local RMSE 0.205 m (1, keep all) -> 0.197 (5) / 0.153 (8) /
   # 0.153 (10) / 0.152 (12): robot 0 0.55 -> 0.27 m. Full replay with 10 (commit 434df0c):
   # local 0.205 -> 0.153 m, neighborhood 0.174 -> 0.146 m. Tried and not kept: the
   # odometry into a re-localized pose with the correction's size as its std (the gap's

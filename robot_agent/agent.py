@@ -451,7 +451,9 @@ class Agent:
 
         nb_time = 0.0
         iterations = 0
-        if si.step % cfg.neighborhood.refresh_every == 0 and self.own.size > 0:
+        # After a rebuild at once, too: the last neighborhood names the old ids.
+        refresh = si.step % cfg.neighborhood.refresh_every == 0 or relabels is not None
+        if refresh and self.own.size > 0:
             t2 = time.perf_counter()
             try:
                 self.neighborhood = self._refresh_neighborhood()
@@ -526,7 +528,7 @@ class Agent:
         a = self.cfg.agent
         done = reassociate(sam, self.detections, si.sigma_bearing, a.reassociate_radius,
                            min_detections=a.reassociate_min_detections,
-                           grace=self.reassociate_every)
+                           grace=self.reassociate_every, now=si.step)
         self.reassociations += 1
         return done.relabels
 

@@ -417,9 +417,11 @@ class Match:
     """A verified match of map B into map A.
 
     ``pairs`` (c, 2) int64 row indices ``[row in A, row in B]``; ``transform``: pose of B's
-    frame in A's frame. ``inliers`` = c; ``runner_up``: quality (inliers minus conflicts,
-    at least 0) of the best hypothesis with a different transform (-1: no search was run,
-    e.g. a confirmed prior);
+    frame in A's frame. ``inliers`` = c (with ``MatchParams.cluster_radius`` the pairs are
+    chosen cluster by cluster and may be fewer: ``inliers``, ``rms``, ``chi2`` and
+    ``conflicts`` stay those of the gate that accepted the match); ``runner_up``: quality
+    (inliers minus conflicts, at least 0) of the best hypothesis with a different
+    transform (-1: no search was run, e.g. a confirmed prior);
     ``conflicts``: B landmarks within ``conflict_radius`` of an A landmark that failed the
     gate; ``rms`` m: residual of the rigid fit; ``hypotheses``: hypotheses verified;
     ``chi2``: the mean chi2 (2 dof) of the inliers under the maps' covariances.
@@ -810,8 +812,11 @@ def match_maps(
             maps.verify(prior.theta(), np.array([prior.x(), prior.y()]), inflate=p.tolerance / 2)
         )
         if _accept(h, 0, p):
-            return _by_clusters(maps, h, p, -1, 1)
-        if not search:
+            m = _by_clusters(maps, h, p, -1, 1)
+            # Too few cluster pairs under the prior: search like a failed prior.
+            if m is not None or not search:
+                return m
+        elif not search:
             return None
 
     va, sa = _triangles(maps.a, p)

@@ -17,7 +17,8 @@ translation per cluster:
    next best is clearly worse (``AMBIGUITY_RATIO`` x its RMS + ``AMBIGUITY_SLACK``), else the
    cluster gives no pairs (precision first: a wrong pair pulls two landmarks together in
    every neighborhood, a missing one leaves a duplicate);
-4. clusters of one landmark on both sides keep the gated pair, if the gate gave one.
+4. clusters of one landmark on both sides keep the gated pair, if the gate gave one; one
+   landmark against several gives no pair (with a free offset one point fits any member).
 
 On those same maps it gave 39 pairs, all right. Pure module (numpy, scipy).
 """

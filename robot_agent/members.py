@@ -154,8 +154,8 @@ def split_cluster(
 
 def clusters(xy: np.ndarray, radius: float) -> np.ndarray:
     """(n,) cluster index of each point of ``xy`` (n, 2) m: single linkage at ``radius``
-    m (the connected components of the pairs closer than that), numbered in order of
-    their lowest point."""
+    m (the connected components of the pairs at most that far apart), numbered in order
+    of their lowest point."""
     xy = np.asarray(xy, float).reshape(-1, 2)
     n = xy.shape[0]
     if n == 0:

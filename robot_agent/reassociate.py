@@ -33,6 +33,10 @@ import numpy as np
 from .local_sam import LocalSAM
 from .members import clusters, project, split_cluster
 
+# A cluster whose landmarks span more than this times the linkage radius is a chain, not
+# a cluster of close members: it keeps its associations (see :func:`reassociate`).
+MAX_EXTENT = 2.0
+
 
 @dataclass
 class DetectionLog:
@@ -81,7 +85,7 @@ def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]
 
 def reassociate(
     sam: LocalSAM, log: DetectionLog, sigma_bearing: float, radius: float,
-    iterations: int = 10, min_detections: int = 1, grace: int = 0,
+    iterations: int = 10, min_detections: int = 1, grace: int = 0, now: int | None = None,
 ) -> Reassociation:
     """Associate every detection of ``log`` again and rebuild ``sam`` (module docstring).
 
@@ -90,8 +94,10 @@ def reassociate(
     rebuild's Levenberg-Marquardt iterations. ``min_detections``: a member given fewer
     detections is dropped, its detections discarded (id -1; ``agent.
     reassociate_min_detections``), unless its first detection is within ``grace`` steps
-    of the newest (it has had no time to be seen again). ``log``'s ids are updated in
-    place.
+    of ``now`` (the current step; default the newest logged one): it has had no time to
+    be seen again. A cluster wider than ``MAX_EXTENT`` x ``radius`` (single linkage
+    chains landmarks that are never seen together, so the most seen at once would merge
+    distinct ones) keeps its associations. ``log``'s ids are updated in place.
     """
     lids = sam.landmark_ids
     before = int(lids.shape[0])
@@ -107,12 +113,19 @@ def reassociate(
             lid = int(ids[i])
             if lid in group:
                 by_group[group[lid]].append((ri, i, p[n], c[n], k, lid))
-    newest = max((k for k, *_ in log.rows), default=0)
+    newest = max((k for k, *_ in log.rows), default=0) if now is None else int(now)
+    xy = sam.landmark_xy()
+    row_of = {lid: i for i, lid in enumerate(lids.tolist())}
     fresh = sam.next_landmark_id()
     init: dict[int, np.ndarray] = {}
     relabels: list[tuple[int, int, int]] = []
     for g in sorted(by_group):
         rs = by_group[g]
+        pts = xy[[row_of[lid] for lid in sorted({r[5] for r in rs})]]
+        if np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1)).max() > MAX_EXTENT * radius:
+            for r in rs:
+                init[r[5]] = xy[row_of[r[5]]]
+            continue
         member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
                                    np.array([r[4] for r in rs]))
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])

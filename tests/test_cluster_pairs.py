@@ -11,6 +11,7 @@ import pytest
 
 from robot_agent.association import MatchParams, match_maps, rigid_fit
 from robot_agent.cluster_pairs import _best_assignment, cluster_pairs
+from robot_agent.members import clusters
 
 
 def _clustered_world(rng, n_clusters: int = 6):
@@ -27,10 +28,14 @@ def _clustered_world(rng, n_clusters: int = 6):
 
 
 def _distorted(rng, truth, shift: float, jitter: float):
-    """A map of ``truth``: a smooth distortion (one offset per cluster region, ``shift`` m)
-    plus ``jitter`` m per landmark."""
+    """A map of ``truth`` as run 6's maps are off: a smooth warp, an offset of ``shift``
+    m (std) per cluster (a distortion moves a cluster together) and ``jitter`` m per
+    landmark."""
     warp = rng.normal(0, shift, (2, 2)) / 5.0
-    return truth + truth @ warp.T + rng.normal(0, shift, 2) + rng.normal(0, jitter, truth.shape)
+    cl = clusters(truth, 0.6)
+    per_cluster = rng.normal(0, shift, (int(cl.max()) + 1, 2))[cl]
+    return (truth + truth @ warp.T + rng.normal(0, shift, 2) + per_cluster
+            + rng.normal(0, jitter, truth.shape))
 
 
 @pytest.mark.parametrize("seed", range(20))
@@ -47,11 +52,30 @@ def test_pairs_are_right_where_nearest_neighbour_is_not(seed):
     assert (pairs[:, 0] == pairs[:, 1]).all()
 
 
+def test_nearest_neighbour_pairs_wrong_members_on_such_maps():
+    """The premise of the tests above: on the same maps (B in A's frame, the oracle fit
+    over every true pair), each B landmark's nearest A landmark is another member for a
+    share of them, over 20 seeds."""
+    wrong = total = 0
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        truth = _clustered_world(rng)
+        a = _distorted(rng, truth, 0.1, 0.01)
+        b = _distorted(rng, truth, 0.1, 0.01)
+        th, t = rigid_fit(a, b)
+        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        nn = np.argmin((((b @ rot.T + t)[:, None] - a[None]) ** 2).sum(-1), axis=1)
+        wrong += int((nn != np.arange(len(b))).sum())
+        total += len(b)
+    assert wrong >= 0.05 * total, (wrong, total)
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_ambiguous_clusters_give_no_pairs(seed):
     """B misses three landmarks, so some clusters have a member fewer than in A: whatever
-    is paired is right, and a cluster with two equally good assignments (B's one member
-    midway between A's two) is left unpaired."""
+    is paired is right, and the clusters B saw whole are still paired (at least half of
+    B's landmarks). One landmark against several gives no pair, even sitting exactly on
+    one of them with the gate's pair to it: a free offset fits one point to any member."""
     rng = np.random.default_rng(100 + seed)
     truth = _clustered_world(rng)
     a = _distorted(rng, truth, 0.08, 0.01)
@@ -61,10 +85,10 @@ def test_ambiguous_clusters_give_no_pairs(seed):
     b = _distorted(rng, truth[keep], 0.08, 0.01)
     pairs = cluster_pairs(a, b, np.zeros((0, 2), np.int64), radius=0.6, tolerance=0.15)
     assert (pairs[:, 0] == b_rows[pairs[:, 1]]).all()
-    # An exact mirror: members at +-d about the centre, B sees only one of them.
-    sym_a = np.array([[0.0, 0.0], [0.3, 0.0]])
-    sym_b = np.array([[0.15, 0.0]])
-    assert cluster_pairs(sym_a, sym_b, np.zeros((0, 2), np.int64), 0.6, 0.15).shape == (0, 2)
+    assert pairs.shape[0] >= 0.5 * b.shape[0], (pairs.shape[0], b.shape[0])
+    one_a = np.array([[0.0, 0.0], [0.3, 0.0]])
+    for one_b in (np.array([[0.15, 0.0]]), np.array([[0.0, 0.0]])):
+        assert cluster_pairs(one_a, one_b, np.array([[0, 0]]), 0.6, 0.15).shape == (0, 2)
 
 
 def test_single_landmarks_keep_their_gated_pair():

@@ -41,7 +41,7 @@ def test_clusters_are_single_linkage(seed):
         changed = False
         for i in range(len(xy)):
             for j in range(len(xy)):
-                if np.hypot(*(xy[i] - xy[j])) < r and lab[i] != lab[j]:
+                if np.hypot(*(xy[i] - xy[j])) <= r and lab[i] != lab[j]:
                     lo = min(lab[i], lab[j])
                     lab = [lo if v in (lab[i], lab[j]) else v for v in lab]
                     changed = True
@@ -128,6 +128,31 @@ def test_blended_members_are_separated_again(seed):
     assert np.abs(sam.landmark_xy() - LMS).max() < 0.03 < err_before
 
 
+def test_a_chain_of_landmarks_is_not_merged():
+    """Ten landmarks 0.5 m apart in a line, seen a few at a time (range 1.3 m), every
+    association right: single linkage chains them into one cluster that is never seen
+    whole, so the most-seen-at-once rule would merge distinct landmarks. The chain is
+    wider than MAX_EXTENT x the radius: nothing is relabelled, the ten stay."""
+    rng = np.random.default_rng(0)
+    lms = np.array([[0.5 * i, 1.0] for i in range(10)])
+    sam, log, pose = LocalSAM(1e-3, 1e-3), DetectionLog(), gtsam.Pose2()
+    for k in range(60):
+        odo = None
+        if k:
+            pose = pose.compose(gtsam.Pose2(0.1, 0, 0))
+            odo = Odometry(dx=0.1, dy=0.0, dtheta=0.0, sigma_xy=0.005, sigma_theta=0.002)
+        d = np.array([pose.transformTo(gtsam.Point2(*m)) for m in lms])
+        z = np.column_stack([np.arctan2(d[:, 1], d[:, 0]), np.hypot(*d.T)])
+        z += rng.normal(0, [SB, SR], z.shape)
+        ids = np.where(z[:, 1] > 1.3, -1, np.arange(len(lms)))
+        sam.update(k, odo, z, ids, SB, SR)
+        log.record(k, z, ids, SR)
+    done = reassociate(sam, log, SB, radius=0.6)
+    assert done.relabels.shape == (0, 3)
+    assert sam.landmark_ids.tolist() == list(range(10))
+    assert np.abs(sam.landmark_xy() - lms).max() < 0.05
+
+
 def test_duplicates_merge_and_ids_are_never_reused():
     """A landmark split over two ids (detections alternating) is one member again: one
     id goes, and a landmark created afterwards gets a fresh id, not the dropped one."""
@@ -167,7 +192,10 @@ def test_rarely_seen_copies_are_dropped_unless_new():
         sam.rebuild(log.rows, init, SB)
         done = reassociate(sam, log, SB, radius=0.6, min_detections=5, grace=grace)
         assert (9 in sam.landmark_ids.tolist()) == kept, grace
-        if not kept:
+        if kept:  # nothing discarded, the copy's detections keep their id
+            assert not (done.relabels[:, 2] == -1).any()
+            assert all(log.rows[k][2][4] == 9 for k in copy)
+        else:
             assert sorted(done.relabels.tolist()) == [[37, 4, -1], [38, 4, -1], [39, 4, -1]]
             assert all(log.rows[k][2][4] == -1 for k in copy)
             assert sam.landmark_ids.tolist() == [0, 1, 2, 3, 4]
@@ -287,3 +315,25 @@ def test_agents_and_scorer_agree_on_every_association_after_relabels():
         used = set(np.concatenate([ids for ids in logged.values()]).tolist()) - {-1}
         assert used == set(a.sam.landmark_ids.tolist())
         assert set(scorer._labels[r]) == used
+
+
+def test_the_neighborhood_is_solved_again_after_a_rebuild():
+    """Re-association every 20 steps, neighborhood refresh every 7: at a rebuild the
+    reported neighborhood is solved again, so its own members are ids of the new map."""
+    from robot_agent.agent import Agent
+    from world_server.world import World
+
+    sets = [*DENSE, "neighborhood.refresh_every=7", "agent.condense_every=7"]
+    cfg = cfgmod.load(None, cfgmod.parse_set(sets))
+    world = World(cfg)
+    agents = {r: Agent(r, cfg) for r in range(cfg.robots.count)}
+    checked = 0
+    for _ in range(61):
+        ws = world.step()
+        for r, a in agents.items():
+            _, rep = a.step(world.step_input(ws, r, [], False, False))
+            if rep.relabels is not None:
+                own = {lid for nl in rep.neighborhood for rr, lid in nl.members if rr == r}
+                assert own == set(rep.local_ids.numpy().tolist()), (r, ws.step)
+                checked += 1
+    assert checked == 3 * cfg.robots.count

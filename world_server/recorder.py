@@ -248,8 +248,8 @@ class Recorder:
             },
             # Matches association.cycle_check dropped, over every robot (last reports).
             "cycle_drops": sum(r.metrics.cycle_drops for r in self.last_reports.values()),
-            # Measurements re-associated by the agents (agent.reassociate_every), and relabel
-            # rows that named no reported measurement (dropped).
+            # Relabel rows applied (agent.reassociate_every; a measurement relabelled twice
+            # counts twice), and relabel rows that named no reported measurement (dropped).
             "relabels": self.scorer.relabels,
             "bad_relabels": self.scorer.bad_relabels,
             "dead_robots": sorted(dead_since),

@@ -374,7 +374,7 @@ def summary_table(summary: dict) -> str:
     if summary.get("cycle_drops"):
         rows.insert(-1, ("matches dropped by cycle_check", str(summary["cycle_drops"])))
     if summary.get("relabels") or summary.get("bad_relabels"):
-        rows.insert(-1, ("measurements re-associated (bad relabels dropped)",
+        rows.insert(-1, ("relabels applied (bad ones dropped)",
                          f"{summary['relabels']} ({summary.get('bad_relabels', 0)})"))
     if summary.get("processes"):
         procs = summary["processes"]
