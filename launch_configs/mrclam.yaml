@@ -149,11 +149,16 @@ agent:
   # 0: ids seen 1 and 5 times, 1.2-1.5 m off); at re-association a member with fewer than
   # reassociate_min_detections detections is dropped unless first seen within the last
   # 100 steps (its detections are discarded for good; a landmark seen again later starts
-  # over as a new one). Bench mean local RMSE 0.205 m (1, keep all) -> 0.197 (5) / 0.153 (8) /
-  # 0.153 (10) / 0.152 (12): robot 0 0.55 -> 0.27 m. Full replay with 10 (commit 434df0c):
-  # local 0.205 -> 0.153 m, neighborhood 0.174 -> 0.146 m. Tried and not kept: the
-  # odometry into a re-localized pose with the correction's size as its std (the gap's
-  # drift released): bench 0.434 m, every robot's map falls apart but robot 2's.
+  # over as a new one). Bench mean local RMSE (grace then from the newest detection, before
+  # 75e4cb9) 0.205 m (1, keep all) -> 0.197 (5) / 0.153 (8) / 0.153 (10) / 0.152 (12):
+  # robot 0 0.55 -> 0.27 m. Full replay with 10 (commit 434df0c):
+  # local 0.205 -> 0.153 m, neighborhood 0.174 -> 0.146 m; after the review fixes of
+  # 75e4cb9 (neighborhood re-solved right after a rebuild, a tracked match with too few
+  # cluster pairs searched again): local 0.140 m, neighborhood 0.140 m (every robot fused
+  # with 2-3 others; robot 0, still 0.26 m off, pulls the others' neighborhoods to 0.135
+  # m). Bench with every 50 steps: 0.138 m (not tried in the full replay). Tried and not
+  # kept: the odometry into a re-localized pose with the correction's size as its std (the
+  # gap's drift released): bench 0.434 m, every robot's map falls apart but robot 2's.
   reassociate_every: 100
   reassociate_min_detections: 10
   split_same_step: true

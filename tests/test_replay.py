@@ -151,17 +151,17 @@ def test_known_association_accuracy(known):
 
 
 # Measured with the agents of this writing (mrclam.yaml: relocalization, re-association
-# every 100 steps, cluster-by-cluster member pairs): neighborhood 0.174 m against a
-# centralized 0.033 m (0.918 m with plain nearest neighbour, 0.298 m before re-association).
-# Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart; robots 1, 2 and 4
-# reach 0.08-0.09 m, robot 0 stays bent by a wrong re-localization (0.44 m) and robot 3's
-# map matches nobody (0.18 m). The target stands; strict, so the marker must go once the
-# agents reach it.
+# every 100 steps dropping rarely seen members, cluster-by-cluster member pairs):
+# neighborhood 0.140 m against a centralized 0.033 m (0.918 m with plain nearest neighbour,
+# 0.298 m before re-association). Run 6's landmarks stand in clusters of two or three
+# 0.18-0.36 m apart; robot 0's map stays bent by a wrong re-localization (0.26 m) and pulls
+# the neighborhoods it joins to 0.135 m. The target stands; strict, so the marker must go
+# once the agents reach it.
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
     reason="unlabeled association still mixes up run 6's clustered landmarks (robot_agent/"
-    "relocalize.py, reassociate.py; robot 0 bent by a wrong re-localization, robot 3 "
-    "unmatched): neighborhood 0.174 m against the 2 x centralized target; see "
+    "relocalize.py, reassociate.py; robot 0 bent by a wrong re-localization pulls the "
+    "neighborhoods it joins): neighborhood 0.140 m against the 2 x centralized target; see "
     "launch_configs/mrclam.yaml and the replay issue's notes",
 )
 
