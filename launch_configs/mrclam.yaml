@@ -156,9 +156,10 @@ agent:
   # 75e4cb9 (neighborhood re-solved right after a rebuild, a tracked match with too few
   # cluster pairs searched again): local 0.140 m, neighborhood 0.140 m (every robot fused
   # with 2-3 others; robot 0, still 0.26 m off, pulls the others' neighborhoods to 0.135
-  # m). Bench with every 50 steps: 0.138 m (not tried in the full replay). Tried and not
-  # kept: the odometry into a re-localized pose with the correction's size as its std (the
-  # gap's drift released): bench 0.434 m, every robot's map falls apart but robot 2's.
+  # m). Every 50 steps: bench 0.138 m, full replay local 0.160 m, neighborhood 0.179 m
+  # (correspondences 0.934 / 0.730): not kept. Tried and not kept: the odometry into a
+  # re-localized pose with the correction's size as its std (the gap's drift released):
+  # bench 0.434 m, every robot's map falls apart but robot 2's.
   reassociate_every: 100
   reassociate_min_detections: 10
   split_same_step: true
