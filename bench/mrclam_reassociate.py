@@ -1,4 +1,4 @@
-"""Prototype: in-run re-association of run 6's cluster members, local maps only, vs truth.
+"""In-run re-association of run 6's cluster members, local maps only, vs truth.
 
     python bench/mrclam_reassociate.py [DATASET_DIR] [--every N] [--config mrclam.yaml]
         [--robots 0,1] [--set SECTION.KEY=VALUE ...]
@@ -20,9 +20,10 @@ rebuilt with the new associations:
 
 Only what the agent could do: truth is used for scoring only (each landmark labelled with
 its detections' majority truth, rigid fit, as the scorer). Printed per robot: local RMSE
-with and without re-association, landmarks. A diagnostic for issue 6 (not wired into the
-agents: it would need ``StepReport`` to carry the relabelled measurements to the scorer,
-and new map versions for the neighbours).
+with and without re-association, landmarks. The agents do the same in the run with
+``agent.reassociate_every`` (``robot_agent/reassociate.py``, which this bench calls);
+here it runs on the local maps alone, without comms, to compare settings in 3 minutes
+(``--min-detections``, ``--grace``: ``agent.reassociate_min_detections`` and its grace).
 """
 
 from __future__ import annotations
