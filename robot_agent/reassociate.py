@@ -101,7 +101,9 @@ def reassociate(
     """
     lids = sam.landmark_ids
     before = int(lids.shape[0])
-    group = dict(zip(lids.tolist(), clusters(sam.landmark_xy(), radius).tolist(), strict=True))
+    xy = sam.landmark_xy()
+    row_of = {lid: i for i, lid in enumerate(lids.tolist())}
+    group = dict(zip(lids.tolist(), clusters(xy, radius).tolist(), strict=True))
     # Every committed detection: (row, index, point, covariance, step, old id), by cluster.
     by_group: dict[int, list[tuple]] = defaultdict(list)
     for ri, (k, z, ids, sr) in enumerate(log.rows):
@@ -114,8 +116,6 @@ def reassociate(
             if lid in group:
                 by_group[group[lid]].append((ri, i, p[n], c[n], k, lid))
     newest = max((k for k, *_ in log.rows), default=0) if now is None else int(now)
-    xy = sam.landmark_xy()
-    row_of = {lid: i for i, lid in enumerate(lids.tolist())}
     fresh = sam.next_landmark_id()
     init: dict[int, np.ndarray] = {}
     relabels: list[tuple[int, int, int]] = []

@@ -287,25 +287,36 @@ DENSE = ["world.landmarks=60", "world.min_landmark_separation=0.3", "sensing.sig
          "neighborhood.refresh_every=5", "agent.condense_every=5"]
 
 
+def _agents_alone(sets: list[str], steps: int):
+    """The config of ``sets``, its world and agents, and a generator of ``(world step,
+    robot, report)`` over ``steps`` steps with no messages delivered (local maps only)."""
+    from robot_agent.agent import Agent
+    from world_server.world import World
+
+    cfg = cfgmod.load(None, cfgmod.parse_set(sets))
+    world = World(cfg)
+    agents = {r: Agent(r, cfg) for r in range(cfg.robots.count)}
+
+    def run():
+        for _ in range(steps):
+            ws = world.step()
+            for r, a in agents.items():
+                yield ws, r, a.step(world.step_input(ws, r, [], False, False))[1]
+
+    return cfg, world, agents, run()
+
+
 def test_agents_and_scorer_agree_on_every_association_after_relabels():
     """Five agents, 80 steps, re-associating every 20: the world's scorer, following the
     reports' relabels, holds exactly the associations each agent's graph now uses, the
     local maps are exactly the ids those use, and something was relabelled."""
-    from robot_agent.agent import Agent
-    from world_server.world import World
-
-    cfg = cfgmod.load(None, cfgmod.parse_set(DENSE))
-    world = World(cfg)
+    _, world, agents, steps = _agents_alone(DENSE, 80)
     scorer = Scorer(landmarks=np.asarray(world.scenario.landmarks), known_start=False)
-    agents = {r: Agent(r, cfg) for r in range(cfg.robots.count)}
     relabelled = 0
-    for _ in range(80):
-        ws = world.step()
-        for r, a in agents.items():
-            _, rep = a.step(world.step_input(ws, r, [], False, False))
-            scorer.observe(r, ws.truth_ids[r], decode(encode(rep), StepReport))
-            relabelled += 0 if rep.relabels is None else rep.relabels.shape[0]
-            assert (rep.relabels is not None) == (ws.step > 0 and ws.step % 20 == 0)
+    for ws, r, rep in steps:
+        scorer.observe(r, ws.truth_ids[r], decode(encode(rep), StepReport))
+        relabelled += 0 if rep.relabels is None else rep.relabels.shape[0]
+        assert (rep.relabels is not None) == (ws.step > 0 and ws.step % 20 == 0)
     assert relabelled > 0 and scorer.bad_relabels == 0
     for r, a in agents.items():
         assert a.reassociations == 3
@@ -320,20 +331,12 @@ def test_agents_and_scorer_agree_on_every_association_after_relabels():
 def test_the_neighborhood_is_solved_again_after_a_rebuild():
     """Re-association every 20 steps, neighborhood refresh every 7: at a rebuild the
     reported neighborhood is solved again, so its own members are ids of the new map."""
-    from robot_agent.agent import Agent
-    from world_server.world import World
-
     sets = [*DENSE, "neighborhood.refresh_every=7", "agent.condense_every=7"]
-    cfg = cfgmod.load(None, cfgmod.parse_set(sets))
-    world = World(cfg)
-    agents = {r: Agent(r, cfg) for r in range(cfg.robots.count)}
+    cfg, _, _, steps = _agents_alone(sets, 61)
     checked = 0
-    for _ in range(61):
-        ws = world.step()
-        for r, a in agents.items():
-            _, rep = a.step(world.step_input(ws, r, [], False, False))
-            if rep.relabels is not None:
-                own = {lid for nl in rep.neighborhood for rr, lid in nl.members if rr == r}
-                assert own == set(rep.local_ids.numpy().tolist()), (r, ws.step)
-                checked += 1
+    for ws, r, rep in steps:
+        if rep.relabels is not None:
+            own = {lid for nl in rep.neighborhood for rr, lid in nl.members if rr == r}
+            assert own == set(rep.local_ids.numpy().tolist()), (r, ws.step)
+            checked += 1
     assert checked == 3 * cfg.robots.count
