@@ -9,6 +9,10 @@ robot-steps per second. Times are wall clock, measured by the agents with perf_c
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import csv
 import sys

@@ -13,6 +13,10 @@ fit), so the cheaper schedule can be checked to reach the same optimum.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 import time

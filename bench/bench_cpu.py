@@ -13,6 +13,10 @@ BLAS workers add CPU that is not work.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import sys

@@ -9,6 +9,10 @@ then prints the ten largest Python-side costs, so it shows where optimisation pa
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import cProfile
 import pstats

@@ -17,6 +17,10 @@ compute k+1 (the server's pipelined loop), so on a multi-core machine they can b
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import subprocess

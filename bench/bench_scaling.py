@@ -12,6 +12,10 @@ team, and the peak resident memory of the whole process tree (psutil, sampled).
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import math

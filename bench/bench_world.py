@@ -13,6 +13,10 @@ Target: under 5 s total on one core. Timing uses the wall clock; the world never
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 import time

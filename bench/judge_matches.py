@@ -16,6 +16,10 @@ have refused. Costs a run of N steps.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import csv
 import sys

@@ -23,6 +23,10 @@ takes a few seconds.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 from pathlib import Path
 

@@ -18,6 +18,10 @@ Levenberg-Marquardt; the landmark RMSE is after a least-squares rigid 2D fit to 
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import time
 from pathlib import Path

@@ -14,6 +14,10 @@ ids are used for scoring only. About 20-40 s for the 1890 steps of run 6.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 import time

@@ -16,6 +16,10 @@ lies in A's truth fit). Printed: matches accepted, right, wrong, refused.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import pickle
 import sys

@@ -28,6 +28,10 @@ here it runs on the local maps alone, without comms, to compare settings in 3 mi
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 import time

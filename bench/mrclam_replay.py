@@ -13,6 +13,10 @@ bytes delivered, wall and CPU time. The run folders stay in OUT for ``ddfsim vie
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import json
 import subprocess

@@ -19,6 +19,10 @@ steps. How the breaks of the exploration-bound runs were traced (README).
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 from pathlib import Path

@@ -13,6 +13,10 @@ alignment shows as a match with every pair "bad". Costs a run of UNTIL steps.
 
 from __future__ import annotations
 
+import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+
+# isort: split
+
 import argparse
 import sys
 import tempfile
