@@ -789,7 +789,8 @@ def match_maps(
     the prior fails (None): for a transform known otherwise (composed through a third
     map), where a search could only find a chance alignment that contradicts it.
     ``known_transform``: frames are known (e.g.
-    ``known_start``): only gate under it; always returns a Match (possibly with no
+    ``known_start``): only gate under it (with ``params.cluster_radius``, then choose
+    the pairs cluster by cluster under it); always returns a Match (possibly with no
     pairs), transform unchanged.
 
     Returns None unless the best hypothesis has ``min_landmarks`` inliers, a quality
@@ -800,10 +801,16 @@ def match_maps(
     p = params
     maps = _Maps(lm_a, cov_a, lm_b, cov_b, p)
     if known_transform is not None:
-        h = maps.verify(
-            known_transform.theta(), np.array([known_transform.x(), known_transform.y()])
-        )
-        return Match(h.pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1,
+        theta = known_transform.theta()
+        t = np.array([known_transform.x(), known_transform.y()])
+        h = maps.verify(theta, t)
+        pairs = h.pairs
+        if p.cluster_radius is not None:
+            # Known frames do not make the members' pairs any less ambiguous: choose them
+            # cluster by cluster as after a search (the frame stays the known one).
+            pairs = cluster_pairs(maps.a, maps.b @ _rot(theta).T + t, h.pairs,
+                                  p.cluster_radius, p.cluster_tolerance)
+        return Match(pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1,
                      h.d2sum / h.n if h.n else 0.0)
     if maps.a.shape[0] < p.min_landmarks or maps.b.shape[0] < p.min_landmarks:
         return None

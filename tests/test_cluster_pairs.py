@@ -145,3 +145,30 @@ def test_match_maps_with_clusters_pairs_members_right():
         assert abs(np.angle(np.exp(1j * (m.transform.theta() - o_th)))) < 0.01, seed
         assert np.hypot(m.transform.x() - o_t[0], m.transform.y() - o_t[1]) < 0.05, seed
     assert accepted >= 10 and plain_wrong >= 1, (accepted, plain_wrong)
+
+
+def test_known_frames_pair_members_cluster_by_cluster():
+    """With the frame known (``known_transform``: agent.known_start), match_maps chooses
+    the pairs cluster by cluster when a cluster radius is set, exactly as cluster_pairs
+    under that frame (so every pair is right on these warped maps, where the gate alone
+    pairs wrong members on some seeds), and keeps the gated pairs without one; the frame
+    stays the known one either way."""
+    import gtsam
+
+    gate_wrong = 0
+    for seed in range(20):
+        rng = np.random.default_rng(500 + seed)
+        truth = _clustered_world(rng, 8)
+        a = _distorted(rng, truth, 0.1, 0.01)
+        b = _distorted(rng, truth, 0.1, 0.01)
+        cov = np.tile(np.eye(2) * 0.05**2, (truth.shape[0], 1, 1))
+        p = MatchParams(min_landmarks=4, min_quality=4, conflict_radius=0.15, min_side=1.0)
+        known = gtsam.Pose2()
+        gated = match_maps(a, cov, b, cov, p, np.random.default_rng(0), known_transform=known)
+        gate_wrong += int((gated.pairs[:, 0] != gated.pairs[:, 1]).any())
+        pc = replace(p, cluster_radius=0.6, cluster_tolerance=0.15)
+        m = match_maps(a, cov, b, cov, pc, np.random.default_rng(0), known_transform=known)
+        np.testing.assert_array_equal(m.pairs, cluster_pairs(a, b, gated.pairs, 0.6, 0.15))
+        assert (m.pairs[:, 0] == m.pairs[:, 1]).all(), seed
+        assert m.transform.equals(known, 0.0) and gated.transform.equals(known, 0.0)
+    assert gate_wrong >= 1, gate_wrong
