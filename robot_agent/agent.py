@@ -98,15 +98,20 @@ def frames_disagree(t1: gtsam.Pose2, t2: gtsam.Pose2, points: np.ndarray) -> boo
 
 @dataclass
 class _MatchEntry:
-    """The last match attempt of two maps: versions and sizes it used, and its result."""
+    """The last match attempt of two maps: versions and landmarks it used, and its result."""
 
     key: tuple[int, int]  # (version of map a, version of map b)
-    sizes: tuple[int, int]  # landmarks of map a and b then
+    ids: tuple[np.ndarray, np.ndarray]  # landmark ids of map a and b then
     step: int  # the step of the attempt
     match: Match | None
     failures: int = 0  # full searches in a row that found no match
     # The maps' ids and means when ``match`` was verified (association.track_shift).
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def _new_landmarks(before: np.ndarray, now: np.ndarray) -> int:
+    """How many of the landmark ids ``now`` are not among ``before``."""
+    return int(np.count_nonzero(~np.isin(now, before)))
 
 
 class Agent:
@@ -166,7 +171,6 @@ class Agent:
         key = (int(a.robot), int(b.robot))
         entry = table.get(key)
         versions = (int(a.version), int(b.version))
-        sizes = (a.size, b.size)
         if entry is not None and entry.key == versions:
             return entry.match
         if prior is None and self._unchanged(entry, a, b):
@@ -184,7 +188,10 @@ class Agent:
             # the full searches failed (pairs in range whose maps do not overlap, re-tried
             # at every new landmark) and they were most of the agents' time.
             failures = entry.failures
-            grown = (sizes[0] - entry.sizes[0]) + (sizes[1] - entry.sizes[1])
+            # Growth counts the landmarks neither map had at the attempt, not the change in
+            # size: a re-associated map (agent.reassociate_every) has fresh ids and may be
+            # smaller, and is a new map to match all the same.
+            grown = _new_landmarks(entry.ids[0], a.ids) + _new_landmarks(entry.ids[1], b.ids)
             asc = self.cfg.association
             backoff = 2 ** min(failures - 1, 4)
             wait = asc.retry_every * backoff
@@ -230,7 +237,8 @@ class Agent:
         if m is not None and self.cfg.association.track_shift is not None:
             verified = (a.ids, b.ids, a.mean, b.mean)
         table[key] = _MatchEntry(
-            versions, sizes, self.last_step, m, 0 if m is not None else failures + 1, verified
+            versions, (a.ids, b.ids), self.last_step, m, 0 if m is not None else failures + 1,
+            verified,
         )
         return m
 
@@ -388,7 +396,7 @@ class Agent:
         for r in sorted(dropped):
             e = self._matches[(self.robot, r)]
             self._matches[(self.robot, r)] = _MatchEntry(
-                e.key, e.sizes, self.last_step, None, e.failures + 1
+                e.key, e.ids, self.last_step, None, e.failures + 1
             )
             self.cycle_drops += 1
         return [r for r in chosen if r not in dropped]

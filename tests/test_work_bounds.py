@@ -129,3 +129,33 @@ def test_track_shift_reuses_a_match_only_while_nothing_changed(monkeypatch, shif
     agent.last_step = 23
     agent._match(a(23, moved=0.06, ids=15), b, None)  # unchanged, but retry_every passed
     assert len(calls) == 4
+
+
+def test_a_failed_pair_is_searched_again_after_its_map_is_re_associated(monkeypatch):
+    """A pair whose search failed is searched again, while in contact, once its maps hold
+    ``retry_growth`` landmarks they did not have at the attempt. A re-associated map
+    (agent.reassociate_every) has fresh ids and may be smaller: it is retried at once (the
+    size alone would have said it shrank, and it waited out the backoff); a map that only
+    lost landmarks is not."""
+    cfg = cfgmod.load(None, {"association.retry_every": 10, "association.retry_growth": 2})
+    agent = agent_mod.Agent(0, cfg)
+    calls = []
+    orig = agent_mod.match_maps
+    monkeypatch.setattr(agent_mod, "match_maps",
+                        lambda *a, **k: calls.append(1) or orig(*a, **k))
+    rng = np.random.default_rng(4)
+    b = _map(1, 5, np.arange(12), rng.uniform(0, 20, (12, 2)))
+    mine = rng.uniform(40, 60, (12, 2))  # no overlap with b: every search fails
+    agent._contacts = {1}
+    agent.last_step = 10
+    assert agent._match(_map(0, 10, np.arange(12), mine), b, None) is None
+    assert len(calls) == 1
+    agent.last_step = 11
+    # Two landmarks fewer, none new: no retry before the wait.
+    assert agent._match(_map(0, 11, np.arange(10), mine[:10]), b, None) is None
+    assert len(calls) == 1
+    agent.last_step = 12
+    # Re-associated: 11 landmarks, three with fresh ids (12, 13, 14): retried now.
+    ids = np.r_[np.arange(8), [12, 13, 14]]
+    assert agent._match(_map(0, 12, ids, mine[:11]), b, None) is None
+    assert len(calls) == 2
