@@ -9,7 +9,7 @@ robot-steps per second. Times are wall clock, measured by the agents with perf_c
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

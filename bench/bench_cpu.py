@@ -7,13 +7,14 @@ Runs the config in one process (world, agents, scoring) and prints wall seconds,
 process's CPU seconds and the landmark RMSEs. On a shared machine the wall time moves with
 the other jobs, the CPU time much less, so an A/B of two commits compares CPU: run this
 file from each checkout (``git worktree add /tmp/base COMMIT``, then ``cd /tmp/base &&
-python bench/bench_cpu.py``). Set ``OPENBLAS_NUM_THREADS=1`` as ``ddfsim`` does, or idle
-BLAS workers add CPU that is not work.
+python bench/bench_cpu.py``). It runs one BLAS thread, as ``ddfsim`` does (idle BLAS
+workers add CPU that is not work); for a checkout older than d8eb274 set
+``OPENBLAS_NUM_THREADS=1`` by hand.
 """
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

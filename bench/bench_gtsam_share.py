@@ -9,7 +9,7 @@ then prints the ten largest Python-side costs, so it shows where optimisation pa
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

@@ -17,7 +17,7 @@ compute k+1 (the server's pipelined loop), so on a multi-core machine they can b
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

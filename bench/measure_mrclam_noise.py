@@ -23,7 +23,7 @@ takes a few seconds.
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

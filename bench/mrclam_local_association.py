@@ -14,7 +14,7 @@ ids are used for scoring only. About 20-40 s for the 1890 steps of run 6.
 
 from __future__ import annotations
 
-import ddfsim  # noqa: F401  # one BLAS thread, set before numpy loads (ddfsim/__init__.py)
+import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_one_thread.py)
 
 # isort: split
 

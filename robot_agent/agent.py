@@ -109,9 +109,11 @@ class _MatchEntry:
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
-def _new_landmarks(before: np.ndarray, now: np.ndarray) -> int:
-    """How many of the landmark ids ``now`` are not among ``before``."""
-    return int(np.count_nonzero(~np.isin(now, before)))
+def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
+    """How many landmark ids are in only one of ``before`` and ``now`` (gained or lost)."""
+    if before.shape == now.shape and np.array_equal(before, now):
+        return 0
+    return int(np.setxor1d(before, now).size)
 
 
 class Agent:
@@ -188,10 +190,6 @@ class Agent:
             # the full searches failed (pairs in range whose maps do not overlap, re-tried
             # at every new landmark) and they were most of the agents' time.
             failures = entry.failures
-            # Growth counts the landmarks neither map had at the attempt, not the change in
-            # size: a re-associated map (agent.reassociate_every) has fresh ids and may be
-            # smaller, and is a new map to match all the same.
-            grown = _new_landmarks(entry.ids[0], a.ids) + _new_landmarks(entry.ids[1], b.ids)
             asc = self.cfg.association
             backoff = 2 ** min(failures - 1, 4)
             wait = asc.retry_every * backoff
@@ -200,8 +198,13 @@ class Agent:
                 if int(a.robot) == self.robot
                 else bool({int(a.robot), int(b.robot)} & self._contacts)
             )
+            # The maps' change counts the landmarks gained or lost since the attempt, not
+            # the change in size: a re-associated map (agent.reassociate_every) has fresh
+            # ids or merged ones and is often smaller, and is a new map to match all the
+            # same. Without re-association ids only grow, and the two counts are equal.
             if (
-                not (near and grown >= asc.retry_growth * backoff)
+                not (near and _changed_landmarks(entry.ids[0], a.ids)
+                     + _changed_landmarks(entry.ids[1], b.ids) >= asc.retry_growth * backoff)
                 and self.last_step - entry.step < wait
             ):
                 return None

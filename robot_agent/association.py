@@ -418,8 +418,9 @@ class Match:
 
     ``pairs`` (c, 2) int64 row indices ``[row in A, row in B]``; ``transform``: pose of B's
     frame in A's frame. ``inliers`` = c (with ``MatchParams.cluster_radius`` the pairs are
-    chosen cluster by cluster and may be fewer: ``inliers``, ``rms``, ``chi2`` and
-    ``conflicts`` stay those of the gate that accepted the match); ``runner_up``: quality
+    chosen cluster by cluster and may be fewer or more: ``inliers``, ``rms``, ``chi2`` and
+    ``conflicts`` stay those of the gate that accepted the match, except under a known
+    frame, where nothing is accepted and ``inliers`` = c); ``runner_up``: quality
     (inliers minus conflicts, at least 0) of the best hypothesis with a different
     transform (-1: no search was run, e.g. a confirmed prior);
     ``conflicts``: B landmarks within ``conflict_radius`` of an A landmark that failed the
@@ -810,7 +811,9 @@ def match_maps(
             # cluster by cluster as after a search (the frame stays the known one).
             pairs = cluster_pairs(maps.a, maps.b @ _rot(theta).T + t, h.pairs,
                                   p.cluster_radius, p.cluster_tolerance)
-        return Match(pairs, known_transform, h.n, -1, h.conflicts, h.rms, 1,
+        # The agent keeps and ranks a match by its inliers: under a known frame those are
+        # the pairs it carries (the cluster pairs may be more than the gate's).
+        return Match(pairs, known_transform, int(pairs.shape[0]), -1, h.conflicts, h.rms, 1,
                      h.d2sum / h.n if h.n else 0.0)
     if maps.a.shape[0] < p.min_landmarks or maps.b.shape[0] < p.min_landmarks:
         return None

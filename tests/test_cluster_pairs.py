@@ -152,7 +152,8 @@ def test_known_frames_pair_members_cluster_by_cluster():
     the pairs cluster by cluster when a cluster radius is set, exactly as cluster_pairs
     under that frame (so every pair is right on these warped maps, where the gate alone
     pairs wrong members on some seeds), and keeps the gated pairs without one; the frame
-    stays the known one either way."""
+    stays the known one either way, and ``inliers`` counts the pairs the match carries
+    (the agent keeps and ranks matches by it). B is in its own frame, rotated and shifted."""
     import gtsam
 
     gate_wrong = 0
@@ -160,15 +161,21 @@ def test_known_frames_pair_members_cluster_by_cluster():
         rng = np.random.default_rng(500 + seed)
         truth = _clustered_world(rng, 8)
         a = _distorted(rng, truth, 0.1, 0.01)
-        b = _distorted(rng, truth, 0.1, 0.01)
+        th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-5, 5, 2)
+        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        b_in_a = _distorted(rng, truth, 0.1, 0.01)
+        b = (b_in_a - t) @ rot  # B's frame: A = rot b + t
         cov = np.tile(np.eye(2) * 0.05**2, (truth.shape[0], 1, 1))
         p = MatchParams(min_landmarks=4, min_quality=4, conflict_radius=0.15, min_side=1.0)
-        known = gtsam.Pose2()
+        known = gtsam.Pose2(float(t[0]), float(t[1]), float(th))
         gated = match_maps(a, cov, b, cov, p, np.random.default_rng(0), known_transform=known)
         gate_wrong += int((gated.pairs[:, 0] != gated.pairs[:, 1]).any())
         pc = replace(p, cluster_radius=0.6, cluster_tolerance=0.15)
         m = match_maps(a, cov, b, cov, pc, np.random.default_rng(0), known_transform=known)
-        np.testing.assert_array_equal(m.pairs, cluster_pairs(a, b, gated.pairs, 0.6, 0.15))
+        want = cluster_pairs(a, b_in_a, gated.pairs, 0.6, 0.15)
+        np.testing.assert_array_equal(m.pairs, want)
+        assert m.pairs.shape[0] >= 4, seed
         assert (m.pairs[:, 0] == m.pairs[:, 1]).all(), seed
+        assert m.inliers == m.pairs.shape[0] and gated.inliers == gated.pairs.shape[0]
         assert m.transform.equals(known, 0.0) and gated.transform.equals(known, 0.0)
     assert gate_wrong >= 1, gate_wrong

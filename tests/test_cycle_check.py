@@ -46,7 +46,7 @@ def _agent(seed, cycle_check):
     th, t = rigid_fit(own.mean[pairs[:, 0]], cd.mean[pairs[:, 1]])
     wrong = Match(pairs, gtsam.Pose2(float(t[0]), float(t[1]), float(th)), 6, 3, 0, 0.09, 1,
                   1.5)
-    agent._matches[(0, 2)] = agent_mod._MatchEntry((5, 5), (own.size, cd.size), 5, wrong)
+    agent._matches[(0, 2)] = agent_mod._MatchEntry((5, 5), (own.ids, cd.ids), 5, wrong)
     return agent
 
 

@@ -132,30 +132,37 @@ def test_track_shift_reuses_a_match_only_while_nothing_changed(monkeypatch, shif
 
 
 def test_a_failed_pair_is_searched_again_after_its_map_is_re_associated(monkeypatch):
-    """A pair whose search failed is searched again, while in contact, once its maps hold
-    ``retry_growth`` landmarks they did not have at the attempt. A re-associated map
-    (agent.reassociate_every) has fresh ids and may be smaller: it is retried at once (the
-    size alone would have said it shrank, and it waited out the backoff); a map that only
-    lost landmarks is not."""
-    cfg = cfgmod.load(None, {"association.retry_every": 10, "association.retry_growth": 2})
+    """A pair whose search failed is searched again, while in contact, once its maps
+    gained or lost ``retry_growth`` x the backoff landmarks since the attempt. A
+    re-associated map (agent.reassociate_every) has merged ids (fewer landmarks) or fresh
+    ones: it is retried at once, where counting the size alone said it shrank and it waited
+    out the backoff. A new version with the same landmarks is not retried, and the
+    threshold doubles with every failure, on either map's side."""
+    cfg = cfgmod.load(None, {"association.retry_every": 50, "association.retry_growth": 2})
     agent = agent_mod.Agent(0, cfg)
     calls = []
     orig = agent_mod.match_maps
     monkeypatch.setattr(agent_mod, "match_maps",
                         lambda *a, **k: calls.append(1) or orig(*a, **k))
     rng = np.random.default_rng(4)
-    b = _map(1, 5, np.arange(12), rng.uniform(0, 20, (12, 2)))
+    theirs = rng.uniform(0, 20, (20, 2))
+    b = _map(1, 5, np.arange(12), theirs[:12])
     mine = rng.uniform(40, 60, (12, 2))  # no overlap with b: every search fails
     agent._contacts = {1}
-    agent.last_step = 10
-    assert agent._match(_map(0, 10, np.arange(12), mine), b, None) is None
-    assert len(calls) == 1
-    agent.last_step = 11
-    # Two landmarks fewer, none new: no retry before the wait.
-    assert agent._match(_map(0, 11, np.arange(10), mine[:10]), b, None) is None
-    assert len(calls) == 1
-    agent.last_step = 12
-    # Re-associated: 11 landmarks, three with fresh ids (12, 13, 14): retried now.
+    steps = iter(range(10, 100))
+
+    def attempt(a, b):
+        agent.last_step = next(steps)
+        assert agent._match(a, b, None) is None
+        return len(calls)
+
+    assert attempt(_map(0, 10, np.arange(12), mine), b) == 1  # failures 1: threshold 2
+    assert attempt(_map(0, 11, np.arange(12), mine + 0.01), b) == 1  # same ids: no retry
+    assert attempt(_map(0, 12, np.arange(10), mine[:10]), b) == 2  # two merged away: retry
+    # Failures 2: threshold 4. Ids 8, 9 gone and three fresh ones: 5 changed.
     ids = np.r_[np.arange(8), [12, 13, 14]]
-    assert agent._match(_map(0, 12, ids, mine[:11]), b, None) is None
-    assert len(calls) == 2
+    assert attempt(_map(0, 13, ids, mine[:11]), b) == 3
+    mine_now = _map(0, 13, ids, mine[:11])
+    # Failures 3: threshold 8. Map b gains 7 landmarks: not yet; 8: retried.
+    assert attempt(mine_now, _map(1, 6, np.arange(19), theirs[:19])) == 3
+    assert attempt(mine_now, _map(1, 7, np.arange(20), theirs)) == 4
