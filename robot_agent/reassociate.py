@@ -126,13 +126,14 @@ def reassociate(
             for r in rs:
                 init[r[5]] = xy[row_of[r[5]]]
             continue
+        steps = np.array([r[4] for r in rs], np.int64)
         member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
-                                   np.array([r[4] for r in rs]))
+                                   steps)
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
         new_id = {}
         support = np.bincount(member, minlength=mu.shape[0])
         first = np.full(mu.shape[0], np.iinfo(np.int64).max)
-        np.minimum.at(first, member, np.array([r[4] for r in rs], np.int64))
+        np.minimum.at(first, member, steps)
         for j in range(mu.shape[0]):
             if support[j] < min_detections and first[j] <= newest - grace:
                 new_id[j] = -1

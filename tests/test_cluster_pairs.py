@@ -115,6 +115,21 @@ def test_best_assignment_is_the_brute_force_minimum(seed):
     assert all(x[0] <= y[0] for x, y in itertools.pairwise(ranked))
 
 
+def _two_maps(seed: int, shift: float):
+    """A clustered world seen in two warped maps (``shift`` m per cluster, 1 cm jitter): A
+    in the world frame, B in its own, rotated and shifted. Returns ``(a, b, b_in_a, theta,
+    t, cov, params)`` with ``A = rot(theta) b + t`` and a 5 cm covariance per landmark."""
+    rng = np.random.default_rng(seed)
+    truth = _clustered_world(rng, 8)
+    a = _distorted(rng, truth, shift, 0.01)
+    th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-5, 5, 2)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    b_in_a = _distorted(rng, truth, shift, 0.01)
+    cov = np.tile(np.eye(2) * 0.05**2, (truth.shape[0], 1, 1))
+    p = MatchParams(min_landmarks=4, min_quality=4, conflict_radius=0.15, min_side=1.0)
+    return a, (b_in_a - t) @ rot, b_in_a, th, t, cov, p
+
+
 def test_match_maps_with_clusters_pairs_members_right():
     """Through match_maps (search, then cluster pairs, then the re-fit), B in its own
     frame, rotated and shifted, 20 seeds: wherever the plain gated match is accepted, the
@@ -124,14 +139,7 @@ def test_match_maps_with_clusters_pairs_members_right():
     any matcher can do)."""
     accepted = plain_wrong = 0
     for seed in range(20):
-        rng = np.random.default_rng(300 + seed)
-        truth = _clustered_world(rng, 8)
-        a = _distorted(rng, truth, 0.08, 0.01)
-        th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-5, 5, 2)
-        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-        b = (_distorted(rng, truth, 0.08, 0.01) - t) @ rot  # B's frame: world = rot b + t
-        cov = np.tile(np.eye(2) * 0.05**2, (truth.shape[0], 1, 1))
-        p = MatchParams(min_landmarks=4, min_quality=4, conflict_radius=0.15, min_side=1.0)
+        a, b, _, _, _, cov, p = _two_maps(300 + seed, 0.08)
         plain = match_maps(a, cov, b, cov, p, np.random.default_rng(0))
         if plain is None:
             continue
@@ -158,15 +166,7 @@ def test_known_frames_pair_members_cluster_by_cluster():
 
     gate_wrong = 0
     for seed in range(20):
-        rng = np.random.default_rng(500 + seed)
-        truth = _clustered_world(rng, 8)
-        a = _distorted(rng, truth, 0.1, 0.01)
-        th, t = rng.uniform(-np.pi, np.pi), rng.uniform(-5, 5, 2)
-        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-        b_in_a = _distorted(rng, truth, 0.1, 0.01)
-        b = (b_in_a - t) @ rot  # B's frame: A = rot b + t
-        cov = np.tile(np.eye(2) * 0.05**2, (truth.shape[0], 1, 1))
-        p = MatchParams(min_landmarks=4, min_quality=4, conflict_radius=0.15, min_side=1.0)
+        a, b, b_in_a, th, t, cov, p = _two_maps(500 + seed, 0.1)
         known = gtsam.Pose2(float(t[0]), float(t[1]), float(th))
         gated = match_maps(a, cov, b, cov, p, np.random.default_rng(0), known_transform=known)
         gate_wrong += int((gated.pairs[:, 0] != gated.pairs[:, 1]).any())
