@@ -212,6 +212,13 @@ class NeighborhoodConfig:
     k: int = _k(4, "count; at most K robots' condensed maps in a neighborhood (own included)")
     refresh_every: int = _k(1, "steps; re-solve the neighborhood map every this many steps")
     max_iterations: int = _k(20, "count; Levenberg-Marquardt iterations per refresh")
+    outvote: int | None = _k(
+        None,
+        "robots or null; unlabeled association with association.match_cluster_radius: where "
+        "a cluster's landmark merges members of this many robots, a map none of whose "
+        "members there merged is left out of that cluster and the neighborhood re-solved "
+        "(robot_agent/neighborhood.py outvoted; null = off)",
+    )
 
 
 @dataclass(frozen=True)
@@ -701,6 +708,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(n.k >= 1, source, "neighborhood.k", f"must be >= 1, got {n.k}")
     _check(n.refresh_every >= 1, source, "neighborhood.refresh_every", "must be >= 1 step")
     _check(n.max_iterations >= 1, source, "neighborhood.max_iterations", "must be >= 1")
+    _check(n.outvote is None or n.outvote >= 2, source, "neighborhood.outvote",
+           "must be null or >= 2 robots")
+    _check(n.outvote is None or asc.match_cluster_radius is not None, source,
+           "neighborhood.outvote", "needs association.match_cluster_radius (its clusters)")
     _check(
         asc.mode in ("unlabeled", "known"),
         source,

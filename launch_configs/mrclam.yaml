@@ -201,6 +201,7 @@ neighborhood:
   # Re-solve with the condense schedule: a refresh between two condenses would only see
   # the same maps again (or another robot's newer one, arriving at most 10 steps later).
   refresh_every: 10
+  outvote: 2
 replay:
   dt: 0.4                     # s; see the top of this file
   robots_as: drop             # detections of other robots are dropped (counted)

@@ -57,7 +57,12 @@ from robot_agent.association import (
 from robot_agent.cache import MapCache
 from robot_agent.condense import Condensed, LaggedCondenser, condense, to_message
 from robot_agent.local_sam import LocalSAM, pose_key
-from robot_agent.neighborhood import NeighborhoodResult, select_neighbors, solve_neighborhood
+from robot_agent.neighborhood import (
+    NeighborhoodResult,
+    resolve_outvoted,
+    select_neighbors,
+    solve_neighborhood,
+)
 from robot_agent.reassociate import DetectionLog, reassociate
 from robot_agent.relocalize import LocalAssociator
 
@@ -353,15 +358,13 @@ class Agent:
                 if m is not None:
                     links.append(m.link(ra, others[ia].ids, rb, others[ib].ids))
         fixed = {r: gtsam.Pose2() for r in chosen} if self.known_frames else None
-        return solve_neighborhood(
-            own,
-            others,
-            links,
-            k=self.cfg.neighborhood.k,
-            fixed=fixed,
-            initial=self.neighborhood,
-            max_iterations=self.cfg.neighborhood.max_iterations,
-        )
+        kw = {"k": self.cfg.neighborhood.k, "fixed": fixed,
+              "max_iterations": self.cfg.neighborhood.max_iterations}
+        result = solve_neighborhood(own, others, links, initial=self.neighborhood, **kw)
+        vote, radius = self.cfg.neighborhood.outvote, self.cfg.association.match_cluster_radius
+        if vote is None or radius is None or self.known_association:
+            return result  # (known ids merge by truth: nothing to outvote)
+        return resolve_outvoted(result, own, others, links, float(radius), int(vote), **kw)
 
     def _check_cycles(self, chosen: list[int], matches: dict[int, Match]) -> list[int]:
         """Drop from ``chosen`` every robot whose own match is the weakest link of an

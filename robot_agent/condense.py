@@ -105,6 +105,25 @@ class Condensed:
             return np.zeros((0, 2))
         return self.lin_point + (self.covariance @ self.vector).reshape(-1, 2)
 
+    def marginal(self, keep: Sequence[int] | np.ndarray) -> Condensed:
+        """The same Gaussian over only the landmarks whose ids are in ``keep`` (the others
+        marginalized out: the Schur complement of the information form, at the same
+        linearization point, so the kept landmarks' means and covariances are unchanged).
+        Rows stay in this map's order; ``robot`` and ``version`` are kept."""
+        keep_set = {int(i) for i in np.asarray(keep, np.int64).reshape(-1).tolist()}
+        rows = np.array([k for k, i in enumerate(self.ids.tolist()) if i in keep_set], np.int64)
+        if rows.size == self.size:
+            return self
+        k = np.stack([2 * rows, 2 * rows + 1], 1).reshape(-1)
+        d = np.setdiff1d(np.arange(2 * self.size), k)
+        h, eta = self.information, self.vector
+        hkk, hkd, hdd = h[np.ix_(k, k)], h[np.ix_(k, d)], h[np.ix_(d, d)]
+        sol = np.linalg.solve(hdd, np.column_stack([hkd.T, eta[d]])) if d.size else None
+        info = hkk - hkd @ sol[:, :-1] if sol is not None else hkk
+        vec = eta[k] - hkd @ sol[:, -1] if sol is not None else eta[k]
+        return Condensed(self.ids[rows].copy(), self.lin_point[rows].copy(),
+                         0.5 * (info + info.T), vec, self.robot, self.version)
+
 
 def _ordering(keys: Sequence[int]) -> gtsam.Ordering:
     o = gtsam.Ordering()

@@ -47,6 +47,7 @@ from common.messages import NeighborhoodLandmark
 
 from .association import FrameLink
 from .condense import Condensed
+from .members import clusters
 
 MAX_ROBOT_ID = 2**24 - 1
 MAX_LANDMARK_ID = 2**32 - 1
@@ -82,7 +83,8 @@ class NeighborhoodResult:
     frame in the owner's frame. ``correspondences``: merges applied (sum over landmarks of
     members - 1); ``rejected``: correspondences refused (unknown id, or they would merge
     two landmarks of one robot); ``dropped``: robots given but not anchored to the owner's
-    frame by >= 2 shared landmarks (nor fixed). ``iterations``: LM iterations;
+    frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out by the
+    agent's second solve (:func:`outvoted`, ``neighborhood.outvote``). ``iterations``: LM iterations;
     ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
     only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2).
     """
@@ -97,6 +99,7 @@ class NeighborhoodResult:
     correspondences: int = 0
     rejected: int = 0
     dropped: list[int] = field(default_factory=list)
+    outvoted: int = 0
     iterations: int = 0
     time_s: float = 0.0
     optimize_time_s: float = 0.0
@@ -316,6 +319,73 @@ def _optimize(
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, qr)
         initial = opt.error()
         return opt.optimize(), int(opt.iterations()), float(initial), float(opt.error())
+
+
+def outvoted(result: NeighborhoodResult, radius: float, min_robots: int) -> dict[int, list[int]]:
+    """Robot -> local ids of its copies of a cluster that the other maps outvote.
+
+    The landmarks of ``result`` (owner's frame) are clustered by single linkage at
+    ``radius`` m. In a cluster where some landmark merges members of at least
+    ``min_robots`` robots, a robot none of whose members there merged with anyone is
+    outvoted: the agreeing maps paired that cluster member by member, its own version
+    paired with none of them (over-split, or members blended), so its landmarks there are
+    copies of theirs, each off by its own error. A robot with some member there merged
+    keeps every one (the others may not have seen its extra landmarks). Robots and ids
+    ascending.
+    """
+    if result.landmarks == 0:
+        return {}
+    group = clusters(result.xy, radius)
+    out: dict[int, list[int]] = {}
+    for g in range(int(group.max()) + 1):
+        rows = np.nonzero(group == g)[0].tolist()
+        robots_of = [{r for r, _ in result.members[k]} for k in rows]
+        if max(len(rs) for rs in robots_of) < min_robots:
+            continue
+        merged = set().union(*(rs for rs in robots_of if len(rs) > 1))
+        for k, rs in zip(rows, robots_of, strict=True):
+            if len(rs) == 1 and not rs <= merged:
+                (r,) = rs
+                out.setdefault(r, []).append(int(result.members[k][0][1]))
+    return {r: sorted(ids) for r, ids in sorted(out.items())}
+
+
+def resolve_outvoted(
+    first: NeighborhoodResult,
+    own: Condensed,
+    others: Sequence[Condensed],
+    links: Sequence[FrameLink],
+    radius: float,
+    min_robots: int,
+    **solve_kw,
+) -> NeighborhoodResult:
+    """``first`` (the solve of ``own``, ``others``, ``links``), or, where it has outvoted
+    copies (:func:`outvoted` at ``radius`` m, ``min_robots``), the neighborhood solved
+    again without them: their maps marginalized over the rest (:meth:`Condensed.marginal`),
+    the links' pairs that name them removed, warm started from ``first``. Why: each copy
+    is off by its own map's error, and it still pulls its map's frame fit and so the
+    agreeing maps' landmarks. ``solve_kw``: :func:`solve_neighborhood`'s keywords but
+    ``initial``. The result's ``outvoted`` counts the copies left out; its ``time_s`` is
+    both solves'."""
+    drop = outvoted(first, radius, min_robots)
+    if not drop:
+        return first
+
+    def kept(cm: Condensed) -> Condensed:
+        gone = drop.get(int(cm.robot))
+        return cm if not gone else cm.marginal(np.setdiff1d(cm.ids, gone))
+
+    def unnamed(ln: FrameLink) -> FrameLink:
+        pairs = np.asarray(ln.pairs, np.int64).reshape(-1, 2)
+        ok = ~np.isin(pairs[:, 0], drop.get(ln.robot_a, [])) & ~np.isin(
+            pairs[:, 1], drop.get(ln.robot_b, []))
+        return FrameLink(ln.robot_a, ln.robot_b, pairs[ok], ln.transform)
+
+    again = solve_neighborhood(kept(own), [kept(cm) for cm in others],
+                               [unnamed(ln) for ln in links], initial=first, **solve_kw)
+    again.outvoted = sum(len(v) for v in drop.values())
+    again.time_s += first.time_s
+    return again
 
 
 def select_neighbors(

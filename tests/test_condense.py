@@ -101,6 +101,29 @@ def test_covariance_blocks_and_mean():
     assert np.abs(r.T @ b - cm.vector).max() < 1e-8 * max(1.0, np.abs(cm.vector).max())
 
 
+@pytest.mark.parametrize("seed", [0, 3, 5])
+def test_marginal_equals_joint_marginal_of_the_kept_landmarks(seed):
+    """``Condensed.marginal`` over every other landmark (Schur complement) is gtsam's joint
+    marginal information of those landmarks on the whole local graph, with the same
+    information vector (gtsam's marginal factor graph) and the same means."""
+    sam = _random_local_graph(seed)
+    cm = sam.condense(robot=2, version=7)
+    keep = cm.ids[::2]
+    sub = cm.marginal(keep)
+    keys = [landmark_key(int(i)) for i in keep.tolist()]
+    ref = gtsam.Marginals(sam.graph, sam.estimate).jointMarginalInformation(keys).fullMatrix()
+    assert _rel(sub.information, ref) < 1e-8
+    order = gtsam.Ordering()
+    for k in keys:
+        order.push_back(k)
+    _, eta = sam.graph.linearize(sam.estimate).marginal(keys).hessian(order)
+    assert np.abs(sub.vector - eta.reshape(-1)).max() <= 1e-8 * max(1.0, np.abs(eta).max())
+    np.testing.assert_array_equal(sub.ids, keep)
+    np.testing.assert_allclose(sub.mean, cm.mean[::2], atol=1e-9)
+    assert (sub.robot, sub.version) == (2, 7)
+    assert cm.marginal(cm.ids) is cm  # nothing left out: the same map
+
+
 def test_message_round_trip():
     sam = _random_local_graph(8)
     cm = sam.condense(robot=5, version=24)

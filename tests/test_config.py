@@ -17,6 +17,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (yaml text, key the message must name, extra text the message must hold, caught where)
 BAD = {
+    "outvote_of_one_robot": (
+        "association: {match_cluster_radius: 0.6}\nneighborhood: {outvote: 1}\n",
+        "neighborhood.outvote", ">= 2", "load",
+    ),
+    "outvote_without_clusters": (
+        "neighborhood: {outvote: 2}\n", "neighborhood.outvote", "match_cluster_radius", "load",
+    ),
     "zero_match_cluster_radius": (
         "association: {match_cluster_radius: 0}\n", "association.match_cluster_radius", "> 0",
         "load",

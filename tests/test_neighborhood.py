@@ -23,6 +23,8 @@ from robot_agent.neighborhood import (
     MAX_ROBOT_ID,
     nb_landmark_key,
     nb_transform_key,
+    outvoted,
+    resolve_outvoted,
     select_neighbors,
     solve_neighborhood,
 )
@@ -381,3 +383,63 @@ def test_three_robots_unknown_frames_equal_centralized():
     for r, ch in ((1, "b"), (2, "c")):
         t, ref = res.transforms[r], cen.atPose2(gtsam.symbol(ch, 0))
         assert np.hypot(t.x() - ref.x(), t.y() - ref.y()) < 0.01
+
+
+def _outvote_world():
+    """Three robots' maps of one world, robot 1's frame and robot 2's frame moved: a
+    2-member cluster P seen over-split by robot 2 (three copies, none paired), a 3-member
+    cluster Q of which robot 2 paired two members and has one more of its own, a cluster R
+    only robot 2 saw, and four single landmarks every map pairs (the frames' anchors)."""
+    p = [(0.0, 0.0), (0.2, 0.0)]
+    q = [(5.0, 0.0), (5.2, 0.1), (5.0, 0.25)]
+    singles = [(0.0, 5.0), (5.0, 5.0), (10.0, 2.0), (-3.0, -3.0)]
+    r_only = [(8.0, -4.0), (8.2, -4.1)]
+    frames = {0: gtsam.Pose2(), 1: gtsam.Pose2(1.0, -2.0, 0.3), 2: gtsam.Pose2(-1.5, 0.5, -0.2)}
+    world = {0: p + q + singles, 1: p + q + singles}
+    # Robot 2: singles 0-3 (ids 0-3), P as three copies (ids 4-6), Q's first two (7, 8)
+    # and a copy of its third (9), R (10, 11).
+    world[2] = singles + [(-0.02, 0.01), (0.1, -0.03), (0.22, 0.02)] + q[:2] + [(5.03, 0.22)] \
+        + r_only
+    cms = {}
+    for r, pts in world.items():
+        local = frames[r].transformTo(np.asarray(pts, float).T).T
+        cms[r] = _synthetic(r, np.arange(len(pts)), local, version=r)
+    # 0 and 1 pair everything (ids equal); 2 pairs its singles and Q's first two members.
+    two = np.array([[5 + k, k] for k in range(4)] + [[2, 7], [3, 8]], np.int64)
+    links = [
+        FrameLink(0, 1, np.column_stack([np.arange(9)] * 2), frames[0].between(frames[1])),
+        FrameLink(0, 2, two, frames[0].between(frames[2])),
+        FrameLink(1, 2, two, frames[1].between(frames[2])),
+    ]
+    return cms, links
+
+
+def test_outvoted_copies_are_those_of_a_map_that_paired_none_of_a_cluster():
+    cms, links = _outvote_world()
+    res = solve_neighborhood(cms[0], [cms[1], cms[2]], links, k=3)
+    assert res.robots == [0, 1, 2]
+    # P: robot 2's three copies paired with nobody while 0 and 1 agree: outvoted. Q: robot
+    # 2 paired two members, so its third is kept; R: nobody else there, kept.
+    assert outvoted(res, 0.6, 2) == {2: [4, 5, 6]}
+    assert outvoted(res, 0.6, 3) == {}  # P's landmarks merge two robots, not three
+    # The radius says what a cluster is: at 5 cm each agreed landmark is a cluster with the
+    # copies within 5 cm of it (P's 4 and 6, Q's extra 9, which now merged nothing there);
+    # P's middle copy 5, 10 cm from both, is a cluster of its own.
+    assert outvoted(res, 0.05, 2) == {2: [4, 6, 9]}
+
+
+def test_resolve_outvoted_is_the_solve_without_the_copies():
+    """The second solve equals a plain solve of the marginalized maps with the links'
+    pairs that name the copies removed (exactly: same graph), the copies gone and every
+    other member kept; and with nothing outvoted the first result comes back unchanged."""
+    cms, links = _outvote_world()
+    first = solve_neighborhood(cms[0], [cms[1], cms[2]], links, k=3)
+    again = resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 2, k=3)
+    assert again.outvoted == 3 and again.time_s >= first.time_s
+    members = {m for ms in again.members for m in ms}
+    assert members == {m for ms in first.members for m in ms} - {(2, 4), (2, 5), (2, 6)}
+    sub = cms[2].marginal([0, 1, 2, 3, 7, 8, 9, 10, 11])
+    ref = solve_neighborhood(cms[0], [cms[1], sub], links, k=3, initial=first)
+    assert ref.members == again.members
+    np.testing.assert_array_equal(ref.xy, again.xy)
+    assert resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 4, k=3) is first
