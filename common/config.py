@@ -212,6 +212,11 @@ class NeighborhoodConfig:
     k: int = _k(4, "count; at most K robots' condensed maps in a neighborhood (own included)")
     refresh_every: int = _k(1, "steps; re-solve the neighborhood map every this many steps")
     max_iterations: int = _k(20, "count; Levenberg-Marquardt iterations per refresh")
+    chain: bool = _k(
+        False,
+        "unlabeled association: cached maps that match no own map but a chosen neighbour's "
+        "join through that neighbour, up to k (robot_agent/agent.py _chain)",
+    )
     outvote: int | None = _k(
         None,
         "robots or null; unlabeled association with association.match_cluster_radius: where "

@@ -202,6 +202,7 @@ neighborhood:
   # the same maps again (or another robot's newer one, arriving at most 10 steps later).
   refresh_every: 10
   outvote: 2
+  chain: true
 replay:
   dt: 0.4                     # s; see the top of this file
   robots_as: drop             # detections of other robots are dropped (counted)

@@ -331,6 +331,11 @@ class Agent:
                 r in matches and self._matches[(self.robot, r)].key == (now, versions[r]))]
         if self.cfg.association.cycle_check and not (self.known_association or self.known_frames):
             chosen = self._check_cycles(chosen, matches)
+        frame_of = {r: matches[r].transform for r in chosen if r in matches}
+        if self.cfg.neighborhood.chain and not (self.known_association or self.known_frames):
+            chained = self._chain(chosen, frame_of)
+            frame_of.update(chained)
+            chosen = chosen + sorted(chained)
         self._chosen = set(chosen)
         others = [cache.decoded(r) for r in chosen]
         # The same maps (by version) as the last solve give the same links and the same
@@ -352,8 +357,8 @@ class Agent:
             for ib in range(ia + 1, len(chosen)):
                 ra, rb = chosen[ia], chosen[ib]
                 prior = None
-                if ra in matches and rb in matches:
-                    prior = matches[ra].transform.inverse().compose(matches[rb].transform)
+                if ra in frame_of and rb in frame_of:
+                    prior = frame_of[ra].inverse().compose(frame_of[rb])
                 m = self._match(others[ia], others[ib], prior)
                 if m is not None:
                     links.append(m.link(ra, others[ia].ids, rb, others[ib].ids))
@@ -365,6 +370,32 @@ class Agent:
         if vote is None or radius is None or self.known_association:
             return result  # (known ids merge by truth: nothing to outvote)
         return resolve_outvoted(result, own, others, links, float(radius), int(vote), **kw)
+
+    def _chain(self, chosen: list[int], frame_of: dict[int, gtsam.Pose2]) -> dict[int, gtsam.Pose2]:
+        """Cached maps that did not match the own map but match a chosen neighbour's, up to
+        ``neighborhood.k`` in all (``neighborhood.chain``): robot -> its frame in this
+        robot's frame, composed through the first neighbour (in ``chosen`` order) whose
+        map it matches. Searched like any pair (cached by version, the failed ones backed
+        off, within the search budget), robots in ascending order.
+
+        Why: a map too distorted to match this robot's own (MRCLAM run 6: robot 0's,
+        bent by a wrong re-localization, matched two robots of four) still matches a
+        neighbour's, and the more maps agree on a cluster, the more its outvoting
+        (``neighborhood.outvote``) and its fusion have to go on."""
+        room = int(self.cfg.neighborhood.k) - 1 - len(chosen)
+        out: dict[int, gtsam.Pose2] = {}
+        for r in sorted(self.cache.others()):
+            if len(out) >= room:
+                break
+            cm = self.cache.decoded(r)
+            if r in frame_of or r == self.robot or cm is None or cm.size == 0:
+                continue
+            for n in [n for n in chosen if n in frame_of]:
+                m = self._match(self.cache.decoded(n), cm, None)
+                if m is not None:
+                    out[r] = frame_of[n].compose(m.transform)
+                    break
+        return out
 
     def _check_cycles(self, chosen: list[int], matches: dict[int, Match]) -> list[int]:
         """Drop from ``chosen`` every robot whose own match is the weakest link of an

@@ -326,12 +326,17 @@ def outvoted(result: NeighborhoodResult, radius: float, min_robots: int) -> dict
 
     The landmarks of ``result`` (owner's frame) are clustered by single linkage at
     ``radius`` m. In a cluster where some landmark merges members of at least
-    ``min_robots`` robots, a robot none of whose members there merged with anyone is
-    outvoted: the agreeing maps paired that cluster member by member, its own version
-    paired with none of them (over-split, or members blended), so its landmarks there are
-    copies of theirs, each off by its own error. A robot with some member there merged
-    keeps every one (the others may not have seen its extra landmarks). Robots and ids
-    ascending.
+    ``min_robots`` robots, a robot's unmerged landmarks there are outvoted when
+
+    - none of its members there merged with anyone: the agreeing maps paired that
+      cluster member by member, its own version paired with none of them (over-split, or
+      members blended), so its landmarks there are copies of theirs, each off by its own
+      error; or
+    - it has more members there than any other robot: its unmerged ones are the members
+      its map split too many (an extra landmark that only it saw goes too, but where
+      another robot has as many members it stays).
+
+    Robots and ids ascending.
     """
     if result.landmarks == 0:
         return {}
@@ -343,9 +348,16 @@ def outvoted(result: NeighborhoodResult, radius: float, min_robots: int) -> dict
         if max(len(rs) for rs in robots_of) < min_robots:
             continue
         merged = set().union(*(rs for rs in robots_of if len(rs) > 1))
+        count: dict[int, int] = {}
+        for rs in robots_of:
+            for r in rs:
+                count[r] = count.get(r, 0) + 1
         for k, rs in zip(rows, robots_of, strict=True):
-            if len(rs) == 1 and not rs <= merged:
-                (r,) = rs
+            if len(rs) != 1:
+                continue
+            (r,) = rs
+            most_else = max((c for q, c in count.items() if q != r), default=0)
+            if r not in merged or count[r] > most_else:
                 out.setdefault(r, []).append(int(result.members[k][0][1]))
     return {r: sorted(ids) for r, ids in sorted(out.items())}
 

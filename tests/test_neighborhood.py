@@ -388,8 +388,9 @@ def test_three_robots_unknown_frames_equal_centralized():
 def _outvote_world():
     """Three robots' maps of one world, robot 1's frame and robot 2's frame moved: a
     2-member cluster P seen over-split by robot 2 (three copies, none paired), a 3-member
-    cluster Q of which robot 2 paired two members and has one more of its own, a cluster R
-    only robot 2 saw, and four single landmarks every map pairs (the frames' anchors)."""
+    cluster Q of which robot 2 paired two members and has one more of its own (as many as
+    the others), a cluster R only robot 2 saw, and four single landmarks every map pairs
+    (the frames' anchors)."""
     p = [(0.0, 0.0), (0.2, 0.0)]
     q = [(5.0, 0.0), (5.2, 0.1), (5.0, 0.25)]
     singles = [(0.0, 5.0), (5.0, 5.0), (10.0, 2.0), (-3.0, -3.0)]
@@ -422,6 +423,12 @@ def test_outvoted_copies_are_those_of_a_map_that_paired_none_of_a_cluster():
     # 2 paired two members, so its third is kept; R: nobody else there, kept.
     assert outvoted(res, 0.6, 2) == {2: [4, 5, 6]}
     assert outvoted(res, 0.6, 3) == {}  # P's landmarks merge two robots, not three
+    # Robot 2 with one more member of Q than anyone else (two paired, two of its own):
+    # both of its own are outvoted; with as many as another robot, none would be.
+    cms[2] = _synthetic(2, np.append(cms[2].ids, 12), np.vstack(
+        [cms[2].lin_point, gtsam.Pose2(-1.5, 0.5, -0.2).transformTo(np.array([5.1, 0.35]))]))
+    res = solve_neighborhood(cms[0], [cms[1], cms[2]], links, k=3)
+    assert outvoted(res, 0.6, 2) == {2: [4, 5, 6, 9, 12]}
     # The radius says what a cluster is: at 5 cm each agreed landmark is a cluster with the
     # copies within 5 cm of it (P's 4 and 6, Q's extra 9, which now merged nothing there);
     # P's middle copy 5, 10 cm from both, is a cluster of its own.
