@@ -325,40 +325,43 @@ def outvoted(result: NeighborhoodResult, radius: float, min_robots: int) -> dict
     """Robot -> local ids of its copies of a cluster that the other maps outvote.
 
     The landmarks of ``result`` (owner's frame) are clustered by single linkage at
-    ``radius`` m. In a cluster where some landmark merges members of at least
-    ``min_robots`` robots, a robot's unmerged landmarks there are outvoted when
+    ``radius`` m. In a cluster whose largest landmark merges members of n >= ``min_robots``
+    robots, the robots of its n-robot landmarks agree on it, and a landmark there is
+    outvoted when
 
-    - none of its members there merged with anyone: the agreeing maps paired that
-      cluster member by member, its own version paired with none of them (over-split, or
-      members blended), so its landmarks there are copies of theirs, each off by its own
-      error; or
-    - it has more members there than any other robot: its unmerged ones are the members
-      its map split too many (an extra landmark that only it saw goes too, but where
-      another robot has as many members it stays).
+    - none of its robots is one of the agreeing: the copies of a map that paired none of
+      their members (over-split, or members blended), alone or merged with another such
+      map; each is off by its own map's error (MRCLAM run 6: robots 0 and 4 paired each
+      other's versions of a cluster, robots 1, 2 and 3 theirs); or
+    - it is one robot's only, and that robot has more members in the cluster than any
+      other: the members its map split too many (an extra landmark that only it saw goes
+      too, but where another robot has as many members it stays).
 
     Robots and ids ascending.
     """
     if result.landmarks == 0:
         return {}
     group = clusters(result.xy, radius)
-    out: dict[int, list[int]] = {}
+    out: dict[int, set[int]] = {}
     for g in range(int(group.max()) + 1):
         rows = np.nonzero(group == g)[0].tolist()
         robots_of = [{r for r, _ in result.members[k]} for k in rows]
-        if max(len(rs) for rs in robots_of) < min_robots:
+        top = max(len(rs) for rs in robots_of)
+        if top < min_robots:
             continue
-        merged = set().union(*(rs for rs in robots_of if len(rs) > 1))
+        agreeing = set().union(*(rs for rs in robots_of if len(rs) == top))
         count: dict[int, int] = {}
         for rs in robots_of:
             for r in rs:
                 count[r] = count.get(r, 0) + 1
         for k, rs in zip(rows, robots_of, strict=True):
-            if len(rs) != 1:
-                continue
-            (r,) = rs
-            most_else = max((c for q, c in count.items() if q != r), default=0)
-            if r not in merged or count[r] > most_else:
-                out.setdefault(r, []).append(int(result.members[k][0][1]))
+            if not rs & agreeing:
+                for r, lid in result.members[k]:
+                    out.setdefault(r, set()).add(int(lid))
+            elif len(rs) == 1:
+                (r,) = rs
+                if count[r] > max((c for q, c in count.items() if q != r), default=0):
+                    out.setdefault(r, set()).add(int(result.members[k][0][1]))
     return {r: sorted(ids) for r, ids in sorted(out.items())}
 
 

@@ -435,6 +435,22 @@ def test_outvoted_copies_are_those_of_a_map_that_paired_none_of_a_cluster():
     assert outvoted(res, 0.05, 2) == {2: [4, 6, 9]}
 
 
+def test_outvoted_takes_the_larger_coalition():
+    """Robots 0, 1 and 2 pair a 2-member cluster; robots 3 and 4 pair their own versions of
+    it (10 cm off) with each other only: those copies go, merged or not. Every map pairs
+    the four single landmarks."""
+    singles = np.array([(0.0, 5.0), (5.0, 5.0), (10.0, 2.0), (-3.0, -3.0)])
+    cluster = np.array([(0.0, 0.0), (0.2, 0.0)])
+    cms = {r: _synthetic(r, np.arange(6), np.vstack([singles, cluster + (0.1 if r > 2 else 0)]),
+                         version=r) for r in range(5)}
+    every, four = np.column_stack([np.arange(6)] * 2), np.column_stack([np.arange(4)] * 2)
+    links = [FrameLink(0, r, every if r < 3 else four, gtsam.Pose2()) for r in range(1, 5)]
+    links.append(FrameLink(3, 4, every, gtsam.Pose2()))
+    res = solve_neighborhood(cms[0], [cms[r] for r in range(1, 5)], links, k=5)
+    assert sorted(len(ms) for ms in res.members) == [2, 2, 3, 3, 5, 5, 5, 5]
+    assert outvoted(res, 0.6, 2) == {3: [4, 5], 4: [4, 5]}
+
+
 def test_resolve_outvoted_is_the_solve_without_the_copies():
     """The second solve equals a plain solve of the marginalized maps with the links'
     pairs that name the copies removed (exactly: same graph), the copies gone and every
