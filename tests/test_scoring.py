@@ -35,13 +35,15 @@ def _oracle_counts(scorer: Scorer, report: StepReport) -> tuple[int, int, int]:
     return asserted, right, true_pairs
 
 
-def _oracle_first_labels(scorer: Scorer, report: StepReport) -> list[int]:
+def _oracle_majority_labels(scorer: Scorer, report: StepReport) -> list[int]:
+    """Each labelled landmark's truth, one by one: the label most of its labelled members
+    carry, a tie to the one that comes first among them."""
     out = []
     for nl in report.neighborhood:
-        t = next((label for label in (scorer.truth_of(*m) for m in nl.members)
-                  if label is not None), None)
-        if t is not None:
-            out.append(t)
+        labels = [t for t in (scorer.truth_of(*m) for m in nl.members) if t is not None]
+        if labels:
+            best = max(labels.count(t) for t in labels)
+            out.append(next(t for t in labels if labels.count(t) == best))
     return out
 
 
@@ -76,10 +78,10 @@ def test_correspondence_counts_equal_pair_by_pair_definition(seed):
 
 
 @pytest.mark.parametrize("seed", range(100))
-def test_neighborhood_rmse_uses_first_labelled_member(seed):
+def test_neighborhood_rmse_uses_the_members_majority_label(seed):
     scorer, report = _random_case(np.random.default_rng(1000 + seed))
     sc = scorer.score(0, report)
-    truths = _oracle_first_labels(scorer, report)
+    truths = _oracle_majority_labels(scorer, report)
     rows = [nl for nl in report.neighborhood
             if any(scorer.truth_of(*m) is not None for m in nl.members)]
     if not truths:

@@ -116,6 +116,26 @@ class _Members:
     truth: np.ndarray
 
 
+def _landmark_truths(members: _Members) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, truths)``: each neighborhood landmark with a labelled member and its truth,
+    the label most of its labelled members carry (a tie: the first of them in report
+    order). A landmark that merged members of different truths (an association error) is
+    the landmark most of them saw, so it is scored against that one."""
+    lm, truth = members.landmark, members.truth
+    lab = np.nonzero(truth >= 0)[0]  # in report order, so grouped by landmark
+    if lab.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    start = np.concatenate(([0], np.nonzero(lm[lab][1:] != lm[lab][:-1])[0] + 1))
+    t = truth[lab]
+    out = t[start].copy()
+    mixed = np.nonzero(np.minimum.reduceat(t, start) != np.maximum.reduceat(t, start))[0]
+    ends = np.append(start[1:], t.size)
+    for g in mixed.tolist():
+        labs = t[start[g]:ends[g]].tolist()
+        out[g] = max(labs, key=lambda x: (labs.count(x), -labs.index(x)))
+    return lm[lab][start], out
+
+
 @dataclass
 class RobotScore:
     """One robot's scores at one step."""
@@ -223,13 +243,8 @@ class Scorer:
         ids = report.local_ids.numpy()
         xy = report.local_xy.numpy()
         members = self._members(report)
-        # Neighborhood landmarks with a truth: the truth of the first labelled member.
-        lm, truth = members.landmark, members.truth
-        lab = np.nonzero(truth >= 0)[0]  # in report order, so grouped by landmark
-        if lab.size:
-            lab = lab[np.concatenate(([True], lm[lab][1:] != lm[lab][:-1]))]
-        rows = lm[lab]
-        n_truth = truth[lab].tolist()
+        rows, n_truth_a = _landmark_truths(members)
+        n_truth = n_truth_a.tolist()
         nbl = report.neighborhood
         n_xy = [nbl[k].xy for k in rows.tolist()]
         n_cov = [nbl[k].cov for k in rows.tolist()]
