@@ -201,7 +201,17 @@ neighborhood:
   # Re-solve with the condense schedule: a refresh between two condenses would only see
   # the same maps again (or another robot's newer one, arriving at most 10 steps later).
   refresh_every: 10
+  # Outvoting (robot_agent/neighborhood.py outvoted): with the member pairs above, the
+  # maps that agree on a cluster merge it, and a map whose version of it (over-split or
+  # blended members) paired with none of them used to stay in as copies, each off by its
+  # own map's error (robot 4's [12, 12, 10, 10] for [10, 11, 12]). Those copies are now
+  # left out of that cluster and the neighborhood solved again. Full replay (first-labelled
+  # scoring, before ec88a90): neighborhood 0.140 -> 0.091 m (a50fafe), 0.087 m with the
+  # over-split extras, 0.076 m with chaining below and the coalition rule (326b179).
+  # Offline on the final maps the cluster radius (0.3-1.2 m) changes nothing.
   outvote: 2
+  # Chaining (robot_agent/agent.py _chain): robot 0's bent map matched robots 1 and 3 only;
+  # through them it reaches 2 and 4 too: robot 0's neighborhood 0.143 -> 0.064 m.
   chain: true
 replay:
   dt: 0.4                     # s; see the top of this file
