@@ -151,18 +151,17 @@ def test_known_association_accuracy(known):
 
 
 # Measured with the agents of this writing (mrclam.yaml: relocalization, re-association
-# every 100 steps dropping rarely seen members, cluster-by-cluster member pairs):
-# neighborhood 0.140 m against a centralized 0.033 m (0.918 m with plain nearest neighbour,
-# 0.298 m before re-association). Run 6's landmarks stand in clusters of two or three
-# 0.18-0.36 m apart; robot 0's map stays bent by a wrong re-localization (0.26 m) and pulls
-# the neighborhoods it joins to 0.135 m. The target stands; strict, so the marker must go
-# once the agents reach it.
+# every 100 steps dropping rarely seen members, cluster-by-cluster member pairs, outvoted
+# copies left out of the neighborhoods, chained neighbours): neighborhood 0.069 m against a
+# centralized 0.033 m, so 2.07 x (0.140 m before outvoting, 0.918 m with plain nearest
+# neighbour). Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart; what
+# is left is the fused positions of clusters only two maps agree on. The target stands;
+# strict, so the marker must go once the agents reach it.
 UNLABELED_XFAIL = pytest.mark.xfail(
     strict=True,
-    reason="unlabeled association still mixes up run 6's clustered landmarks (robot_agent/"
-    "relocalize.py, reassociate.py; robot 0 bent by a wrong re-localization pulls the "
-    "neighborhoods it joins): neighborhood 0.140 m against the 2 x centralized target; see "
-    "launch_configs/mrclam.yaml and the replay issue's notes",
+    reason="unlabeled association on run 6's clustered landmarks: neighborhood 0.069 m "
+    "against the 2 x centralized target of 0.067 m (clusters that only two maps agree on "
+    "stay 0.08-0.12 m off); see launch_configs/mrclam.yaml and the replay issue's notes",
 )
 
 
