@@ -333,7 +333,7 @@ class Agent:
             chosen = self._check_cycles(chosen, matches)
         frame_of = {r: matches[r].transform for r in chosen if r in matches}
         if self.cfg.neighborhood.chain and not (self.known_association or self.known_frames):
-            chained = self._chain(chosen, frame_of)
+            chained = self._chain(chosen, frame_of, set(matches))
             frame_of.update(chained)
             chosen = chosen + sorted(chained)
         self._chosen = set(chosen)
@@ -345,7 +345,9 @@ class Agent:
         if self.neighborhood is not None and signature == self._nb_signature:
             self._nb_reused = True
             return self.neighborhood
-        self._nb_signature = signature
+        # Set once the solve succeeded: a failed one keeps the previous solution, which is
+        # not the solution of these maps.
+        self._nb_signature = None
         self._nb_reused = False
         links: list[FrameLink] = [
             matches[r].link(self.robot, own.ids, r, cm.ids)
@@ -367,16 +369,22 @@ class Agent:
               "max_iterations": self.cfg.neighborhood.max_iterations}
         result = solve_neighborhood(own, others, links, initial=self.neighborhood, **kw)
         vote, radius = self.cfg.neighborhood.outvote, self.cfg.association.match_cluster_radius
-        if vote is None or radius is None or self.known_association:
-            return result  # (known ids merge by truth: nothing to outvote)
-        return resolve_outvoted(result, own, others, links, float(radius), int(vote), **kw)
+        if vote is not None and radius is not None and not self.known_association:
+            # (Known ids merge by truth: nothing to outvote.)
+            result = resolve_outvoted(result, own, others, links, float(radius), int(vote), **kw)
+        self._nb_signature = signature
+        return result
 
-    def _chain(self, chosen: list[int], frame_of: dict[int, gtsam.Pose2]) -> dict[int, gtsam.Pose2]:
+    def _chain(
+        self, chosen: list[int], frame_of: dict[int, gtsam.Pose2], matched: set[int]
+    ) -> dict[int, gtsam.Pose2]:
         """Cached maps that did not match the own map but match a chosen neighbour's, up to
         ``neighborhood.k`` in all (``neighborhood.chain``): robot -> its frame in this
         robot's frame, composed through the first neighbour (in ``chosen`` order) whose
         map it matches. Searched like any pair (cached by version, the failed ones backed
-        off, within the search budget), robots in ascending order.
+        off, within the search budget), robots in ascending order. Robots in ``matched``
+        (an own match this refresh, even one the selection, the staleness rule or the
+        cycle check left out) are never chained: their own match stands for them.
 
         Why: a map too distorted to match this robot's own (MRCLAM run 6: robot 0's,
         bent by a wrong re-localization, matched two robots of four) still matches a
@@ -388,7 +396,7 @@ class Agent:
             if len(out) >= room:
                 break
             cm = self.cache.decoded(r)
-            if r in frame_of or r == self.robot or cm is None or cm.size == 0:
+            if r in frame_of or r in matched or r == self.robot or cm is None or cm.size == 0:
                 continue
             for n in [n for n in chosen if n in frame_of]:
                 m = self._match(self.cache.decoded(n), cm, None)

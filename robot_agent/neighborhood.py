@@ -381,7 +381,7 @@ def resolve_outvoted(
     is off by its own map's error, and it still pulls its map's frame fit and so the
     agreeing maps' landmarks. ``solve_kw``: :func:`solve_neighborhood`'s keywords but
     ``initial``. The result's ``outvoted`` counts the copies left out; its ``time_s`` is
-    both solves'."""
+    both solves'. Where gtsam cannot solve the neighborhood without them, ``first``."""
     drop = outvoted(first, radius, min_robots)
     if not drop:
         return first
@@ -396,8 +396,11 @@ def resolve_outvoted(
             pairs[:, 1], drop.get(ln.robot_b, []))
         return FrameLink(ln.robot_a, ln.robot_b, pairs[ok], ln.transform)
 
-    again = solve_neighborhood(kept(own), [kept(cm) for cm in others],
-                               [unnamed(ln) for ln in links], initial=first, **solve_kw)
+    try:
+        again = solve_neighborhood(kept(own), [kept(cm) for cm in others],
+                                   [unnamed(ln) for ln in links], initial=first, **solve_kw)
+    except (np.linalg.LinAlgError, RuntimeError, ValueError):
+        return first  # gtsam could not solve it without them: the copies stay
     again.outvoted = sum(len(v) for v in drop.values())
     again.time_s += first.time_s
     return again

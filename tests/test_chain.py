@@ -11,6 +11,7 @@ from test_cycle_check import _map
 
 import robot_agent.agent as agent_mod
 from common import config as cfgmod
+from robot_agent.association import Match, rigid_fit
 from robot_agent.condense import to_message
 
 POSES = {0: (1.0, 2.0, 0.3), 1: (20.0, 5.0, -1.0), 2: (40.0, 30.0, 2.0)}
@@ -56,3 +57,36 @@ def test_without_chain_or_room_the_map_stays_out(seed):
     assert agent._refresh_neighborhood().robots == [0, 1]
     agent, _ = _agent(seed, chain=True, k=2)  # room for one other map only
     assert agent._refresh_neighborhood().robots == [0, 1]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_robot_the_cycle_check_dropped_is_not_chained_back(seed):
+    """Robots 1 and 3 overlap the own map and robot 2's; robot 2 does not overlap the own
+    map, but a planted chance match says it does. The cycle check drops robot 2 (and with
+    it the pair 3-2); a robot with an own match, even a dropped one, is never chained, so
+    neither robot 2 nor the chance match's pairs come back through neighbour 3."""
+    cfg = cfgmod.load(None, {"association.cycle_check": True, "neighborhood.k": 5,
+                             "neighborhood.chain": True})
+    rng = np.random.default_rng(seed)
+    world = separated_points(rng, 200, 45.0, 1.5)
+    xs = world[:, 0]
+    poses = {**POSES, 3: (15.0, 25.0, 0.7)}
+    parts = {0: world[xs < 17], 1: world[(xs > 11) & (xs < 34)], 3: world[(xs > 10) & (xs < 36)],
+             2: world[xs > 28]}
+    maps = {r: _map(r, parts[r], poses[r]) for r in parts}
+    agent = agent_mod.Agent(0, cfg)
+    agent.last_step = 5
+    agent.own = maps[0]
+    agent.cache.set_own(to_message(0, 5, maps[0]))
+    for r in (1, 3, 2):
+        agent.cache.offer(to_message(r, 5, maps[r]), from_contact=r)
+    cd = agent.cache.decoded(2)
+    pairs = np.column_stack((rng.choice(maps[0].size, 6, replace=False),
+                             rng.choice(cd.size, 6, replace=False))).astype(np.int64)
+    th, t = rigid_fit(maps[0].mean[pairs[:, 0]], cd.mean[pairs[:, 1]])
+    wrong = Match(pairs, gtsam.Pose2(float(t[0]), float(t[1]), float(th)), 6, 3, 0, 0.09, 1,
+                  1.5)
+    agent._matches[(0, 2)] = agent_mod._MatchEntry((5, 5), (maps[0].ids, cd.ids), 5, wrong)
+    nb = agent._refresh_neighborhood()
+    assert agent.cycle_drops == 1
+    assert nb.robots == [0, 1, 3]

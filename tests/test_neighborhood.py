@@ -449,6 +449,11 @@ def test_outvoted_takes_the_larger_coalition():
     res = solve_neighborhood(cms[0], [cms[r] for r in range(1, 5)], links, k=5)
     assert sorted(len(ms) for ms in res.members) == [2, 2, 3, 3, 5, 5, 5, 5]
     assert outvoted(res, 0.6, 2) == {3: [4, 5], 4: [4, 5]}
+    # Solved again without them, the link 3-4's pairs that name them are gone as well (not
+    # refused as unknown ids), and the maps of 3 and 4 keep their single landmarks only.
+    again = resolve_outvoted(res, cms[0], [cms[r] for r in range(1, 5)], links, 0.6, 2, k=5)
+    assert again.outvoted == 4 and again.rejected == res.rejected == 0
+    assert sorted(len(ms) for ms in again.members) == [3, 3, 5, 5, 5, 5]
 
 
 def test_resolve_outvoted_is_the_solve_without_the_copies():
