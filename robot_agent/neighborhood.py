@@ -83,8 +83,8 @@ class NeighborhoodResult:
     frame in the owner's frame. ``correspondences``: merges applied (sum over landmarks of
     members - 1); ``rejected``: correspondences refused (unknown id, or they would merge
     two landmarks of one robot); ``dropped``: robots given but not anchored to the owner's
-    frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out by the
-    agent's second solve (:func:`outvoted`, ``neighborhood.outvote``). ``iterations``: LM iterations;
+    frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out by a
+    second solve (:func:`resolve_outvoted`). ``iterations``: LM iterations;
     ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
     only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2).
     """
