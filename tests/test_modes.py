@@ -116,16 +116,24 @@ def test_same_estimates_in_memory_pool_and_processes_mode(tmp_path):
         assert "processes" in res.stdout.split("ddfsim run:")[-1]  # the summary table
 
 
-def test_reassociation_is_the_same_in_memory_and_pool_mode(tmp_path):
-    """With agent.reassociate_every (relabels in the reports, rebuilt maps gossiped) the
-    layout still changes nothing: estimates, metrics and results byte for byte."""
+# Member pairs, outvoting and chaining on the same dense world: in 60 steps they outvote
+# 26 copies and chain 3 maps (measured when added), so the layout is tested with them at work.
+CLUSTERED = ["association.match_cluster_radius=0.6", "neighborhood.outvote=2",
+             "neighborhood.chain=true", "neighborhood.k=4"]
+
+
+@pytest.mark.parametrize("extra", [[], CLUSTERED], ids=["reassociation", "outvote_chain"])
+def test_reassociation_is_the_same_in_memory_and_pool_mode(tmp_path, extra):
+    """With agent.reassociate_every (relabels in the reports, rebuilt maps gossiped), and
+    with the clustered-landmark fusion keys on top, the layout still changes nothing:
+    estimates, metrics and results byte for byte."""
     from test_reassociate import DENSE
 
     runs = {}
     for mode in ("memory", "pool"):
         out = tmp_path / mode
-        res = ddfsim("run", "--mode", mode, "--quiet", "--steps", "60", *set_args(DENSE),
-                     "--out", str(out))
+        res = ddfsim("run", "--mode", mode, "--quiet", "--steps", "60",
+                     *set_args(DENSE + extra), "--out", str(out))
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
         runs[mode] = out
     mem, pool = runs["memory"], runs["pool"]
