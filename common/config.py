@@ -220,9 +220,10 @@ class NeighborhoodConfig:
     outvote: int | None = _k(
         None,
         "robots or null; unlabeled association with association.match_cluster_radius: where "
-        "a cluster's landmark merges members of this many robots, a map none of whose "
-        "members there merged is left out of that cluster and the neighborhood re-solved "
-        "(robot_agent/neighborhood.py outvoted; null = off)",
+        "a cluster's largest landmark merges members of at least this many robots, the "
+        "copies those robots do not share (another map's version of the cluster, a robot's "
+        "extra members) are left out and the neighborhood re-solved (robot_agent/"
+        "neighborhood.py outvoted; null = off)",
     )
 
 

@@ -391,6 +391,7 @@ class Agent:
         neighbour's, and the more maps agree on a cluster, the more its outvoting
         (``neighborhood.outvote``) and its fusion have to go on."""
         room = int(self.cfg.neighborhood.k) - 1 - len(chosen)
+        via = [n for n in chosen if n in frame_of]
         out: dict[int, gtsam.Pose2] = {}
         for r in sorted(self.cache.others()):
             if len(out) >= room:
@@ -398,7 +399,7 @@ class Agent:
             cm = self.cache.decoded(r)
             if r in frame_of or r in matched or r == self.robot or cm is None or cm.size == 0:
                 continue
-            for n in [n for n in chosen if n in frame_of]:
+            for n in via:
                 m = self._match(self.cache.decoded(n), cm, None)
                 if m is not None:
                     out[r] = frame_of[n].compose(m.transform)

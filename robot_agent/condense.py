@@ -115,12 +115,12 @@ class Condensed:
         if rows.size == self.size:
             return self
         k = np.stack([2 * rows, 2 * rows + 1], 1).reshape(-1)
-        d = np.setdiff1d(np.arange(2 * self.size), k)
+        d = np.setdiff1d(np.arange(2 * self.size), k)  # not empty: some row is left out
         h, eta = self.information, self.vector
-        hkk, hkd, hdd = h[np.ix_(k, k)], h[np.ix_(k, d)], h[np.ix_(d, d)]
-        sol = np.linalg.solve(hdd, np.column_stack([hkd.T, eta[d]])) if d.size else None
-        info = hkk - hkd @ sol[:, :-1] if sol is not None else hkk
-        vec = eta[k] - hkd @ sol[:, -1] if sol is not None else eta[k]
+        hkd = h[np.ix_(k, d)]
+        sol = np.linalg.solve(h[np.ix_(d, d)], np.column_stack([hkd.T, eta[d]]))
+        info = h[np.ix_(k, k)] - hkd @ sol[:, :-1]
+        vec = eta[k] - hkd @ sol[:, -1]
         return Condensed(self.ids[rows].copy(), self.lin_point[rows].copy(),
                          0.5 * (info + info.T), vec, self.robot, self.version)
 

@@ -7,11 +7,10 @@ import gtsam
 import numpy as np
 import pytest
 from scene_util import separated_points
-from test_cycle_check import _map
+from test_cycle_check import _map, plant_chance_match
 
 import robot_agent.agent as agent_mod
 from common import config as cfgmod
-from robot_agent.association import Match, rigid_fit
 from robot_agent.condense import to_message
 
 POSES = {0: (1.0, 2.0, 0.3), 1: (20.0, 5.0, -1.0), 2: (40.0, 30.0, 2.0)}
@@ -80,13 +79,7 @@ def test_a_robot_the_cycle_check_dropped_is_not_chained_back(seed):
     agent.cache.set_own(to_message(0, 5, maps[0]))
     for r in (1, 3, 2):
         agent.cache.offer(to_message(r, 5, maps[r]), from_contact=r)
-    cd = agent.cache.decoded(2)
-    pairs = np.column_stack((rng.choice(maps[0].size, 6, replace=False),
-                             rng.choice(cd.size, 6, replace=False))).astype(np.int64)
-    th, t = rigid_fit(maps[0].mean[pairs[:, 0]], cd.mean[pairs[:, 1]])
-    wrong = Match(pairs, gtsam.Pose2(float(t[0]), float(t[1]), float(th)), 6, 3, 0, 0.09, 1,
-                  1.5)
-    agent._matches[(0, 2)] = agent_mod._MatchEntry((5, 5), (maps[0].ids, cd.ids), 5, wrong)
+    plant_chance_match(agent, rng, 2)
     nb = agent._refresh_neighborhood()
     assert agent.cycle_drops == 1
     assert nb.robots == [0, 1, 3]

@@ -40,14 +40,21 @@ def _agent(seed, cycle_check):
     agent.cache.set_own(to_message(0, 5, own))
     for m in (b, c):
         agent.cache.offer(to_message(m.robot, 5, m), from_contact=m.robot)
-    cd = agent.cache.decoded(2)
+    plant_chance_match(agent, rng, 2)
+    return agent
+
+
+def plant_chance_match(agent, rng, r):
+    """Put a chance match of 6 random pairs (all wrong) from ``agent``'s own map (version
+    5) to robot ``r``'s cached map into its match table, as a search at step 5 found it."""
+    own, cd = agent.own, agent.cache.decoded(r)
     pairs = np.column_stack((rng.choice(own.size, 6, replace=False),
                              rng.choice(cd.size, 6, replace=False))).astype(np.int64)
     th, t = rigid_fit(own.mean[pairs[:, 0]], cd.mean[pairs[:, 1]])
     wrong = Match(pairs, gtsam.Pose2(float(t[0]), float(t[1]), float(th)), 6, 3, 0, 0.09, 1,
                   1.5)
-    agent._matches[(0, 2)] = agent_mod._MatchEntry((5, 5), (own.ids, cd.ids), 5, wrong)
-    return agent
+    agent._matches[(agent.robot, r)] = agent_mod._MatchEntry((5, 5), (own.ids, cd.ids), 5,
+                                                              wrong)
 
 
 @pytest.mark.parametrize("seed", range(5))
