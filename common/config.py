@@ -225,6 +225,13 @@ class NeighborhoodConfig:
         "extra members) are left out and the neighborhood re-solved (robot_agent/"
         "neighborhood.py outvoted; null = off)",
     )
+    outvote_centroid: float | None = _k(
+        None,
+        "m or null; with outvote: an outvoted map's copies of a cluster are not dropped but "
+        "kept as their centroid, tied to the centroid of the cluster's agreed landmarks, "
+        "its std widened by this (null = dropped; robot_agent/neighborhood.py "
+        "resolve_outvoted)",
+    )
 
 
 @dataclass(frozen=True)
@@ -718,6 +725,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
            "must be null or >= 2 robots")
     _check(n.outvote is None or asc.match_cluster_radius is not None, source,
            "neighborhood.outvote", "needs association.match_cluster_radius (its clusters)")
+    _check(n.outvote_centroid is None or n.outvote_centroid >= 0, source,
+           "neighborhood.outvote_centroid", "must be null or >= 0 m")
+    _check(n.outvote_centroid is None or n.outvote is not None, source,
+           "neighborhood.outvote_centroid", "needs neighborhood.outvote (what it keeps)")
     _check(
         asc.mode in ("unlabeled", "known"),
         source,

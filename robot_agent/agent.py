@@ -371,7 +371,8 @@ class Agent:
         vote, radius = self.cfg.neighborhood.outvote, self.cfg.association.match_cluster_radius
         if vote is not None and radius is not None and not self.known_association:
             # (Known ids merge by truth: nothing to outvote.)
-            result = resolve_outvoted(result, own, others, links, float(radius), int(vote), **kw)
+            result = resolve_outvoted(result, own, others, links, float(radius), int(vote),
+                                      self.cfg.neighborhood.outvote_centroid, **kw)
         self._nb_signature = signature
         return result
 

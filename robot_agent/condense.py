@@ -125,6 +125,40 @@ class Condensed:
                          0.5 * (info + info.T), vec, self.robot, self.version)
 
 
+    def centroids(
+        self, groups: Sequence[Sequence[int]], new_ids: Sequence[int], inflate: float
+    ) -> Condensed:
+        """The same Gaussian with each group of landmarks (ids) replaced by one landmark at
+        the group's mean, id ``new_ids[g]``, appended after the others (which keep their
+        order): ``y = A x`` is linear, so its covariance is ``A H^-1 A'`` exactly; each
+        centroid's 2x2 covariance is then widened by ``inflate**2`` m^2 (isotropic), for
+        a group whose members need not be the same landmarks as what it is tied to.
+        ``robot`` and ``version`` are kept."""
+        where = self.index
+        rows = [[where[int(i)] for i in g] for g in groups]
+        grouped = {k for g in rows for k in g}
+        rest = [k for k in range(self.size) if k not in grouped]
+        n_out = len(rest) + len(rows)
+        a = np.zeros((2 * n_out, 2 * self.size))
+        for o, k in enumerate(rest):
+            a[2 * o : 2 * o + 2, 2 * k : 2 * k + 2] = np.eye(2)
+        for g, ks in enumerate(rows):
+            o = len(rest) + g
+            for k in ks:
+                a[2 * o : 2 * o + 2, 2 * k : 2 * k + 2] = np.eye(2) / len(ks)
+        cov_x = np.linalg.inv(self.information)
+        cov_y = a @ cov_x @ a.T
+        for g in range(len(rows)):
+            o = len(rest) + g
+            cov_y[2 * o : 2 * o + 2, 2 * o : 2 * o + 2] += float(inflate) ** 2 * np.eye(2)
+        info = np.linalg.inv(0.5 * (cov_y + cov_y.T))
+        info = 0.5 * (info + info.T)
+        vec = info @ (a @ (cov_x @ self.vector))
+        lin = (a @ self.lin_point.reshape(-1)).reshape(-1, 2)
+        ids = np.concatenate([self.ids[rest], np.asarray(new_ids, np.int64)])
+        return Condensed(ids, lin, info, vec, self.robot, self.version)
+
+
 def _ordering(keys: Sequence[int]) -> gtsam.Ordering:
     o = gtsam.Ordering()
     for k in keys:

@@ -17,6 +17,9 @@ Design (exact, and light on Python callbacks):
   ``known_start``: every frame is the world frame), is linear in the landmark variables,
   so it is a built-in ``gtsam.LinearContainerFactor`` over a dense JacobianFactor (exact:
   Point2 retraction is vector addition).
+* A *tie* (:func:`resolve_outvoted` with a centroid std) is one more Point2 ``c`` that
+  some maps' centroid landmarks (:meth:`Condensed.centroids`) stand for, held at the mean
+  of its target landmarks by a stiff linear factor (``TIE_SIGMA``); it is not reported.
 * Levenberg-Marquardt (gtsam) solves it, started from the match transforms or a previous
   solution; landmark marginal covariances (i's frame) come from ``gtsam.Marginals``.
 
@@ -25,7 +28,8 @@ Keys of the neighborhood graph (distinct from the local graph's ``x``/``l``):
 * ``nb_transform_key(j) = gtsam.symbol('t', j)``: T_j;
 * ``nb_landmark_key(r, lid) = gtsam.symbol('m', r * 2**32 + lid)``: the merged landmark
   whose smallest member ``(robot, local id)`` is ``(r, lid)``. Robot ids up to 2**24 - 1
-  (16.7 M), local ids up to 2**32 - 1 (a symbol index has 56 bits).
+  (16.7 M), local ids up to 2**32 - 1 (a symbol index has 56 bits);
+* ``gtsam.symbol('c', t)``: tie t.
 
 Each condensed map holds only its robot's own measurements, so rebuilding from the cache
 never double counts.
@@ -57,6 +61,8 @@ Member = tuple[int, int]  # (robot id, local landmark id)
 # A warm start's frame is used only within this of the match's (m, rad).
 WARM_SHIFT = 0.5
 WARM_ANGLE = 0.1
+# m; how tightly a tie holds a centroid at its targets' mean (a hard constraint in effect).
+TIE_SIGMA = 1e-4
 
 
 def nb_transform_key(robot: int) -> int:
@@ -242,7 +248,9 @@ def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.Cu
         allpts = np.asarray(gtsam.utilities.extractPoint2(v)).reshape(-1, 2)
         if not rows or rows[1] != allpts.shape[0]:
             keys = np.array(v.keys(), dtype=np.uint64)
-            pkeys = np.sort(keys[(keys >> np.uint64(56)) == np.uint64(ord("m"))])
+            # Every Point2 of the graph: landmarks ('m') and tied centroids ('c'), not
+            # the frames ('t').
+            pkeys = np.sort(keys[(keys >> np.uint64(56)) != np.uint64(ord("t"))])
             rows[:] = [np.searchsorted(pkeys, lkeys_arr), allpts.shape[0]]
         pts = allpts[rows[0]]
         dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
@@ -372,6 +380,7 @@ def resolve_outvoted(
     links: Sequence[FrameLink],
     radius: float,
     min_robots: int,
+    centroid_sigma: float | None = None,
     **solve_kw,
 ) -> NeighborhoodResult:
     """``first`` (the solve of ``own``, ``others``, ``links``), or, where it has outvoted
@@ -379,16 +388,54 @@ def resolve_outvoted(
     again without them: their maps marginalized over the rest (:meth:`Condensed.marginal`),
     the links' pairs that name them removed, warm started from ``first``. Why: each copy
     is off by its own map's error, and it still pulls its map's frame fit and so the
-    agreeing maps' landmarks. ``solve_kw``: :func:`solve_neighborhood`'s keywords but
-    ``initial``. The result's ``outvoted`` counts the copies left out; its ``time_s`` is
-    both solves'. Where gtsam cannot solve the neighborhood without them, ``first``."""
+    agreeing maps' landmarks.
+
+    ``centroid_sigma`` (m; None = the copies are dropped): a map's copies of one cluster
+    are kept as their centroid (:meth:`Condensed.centroids`, its std widened by this), tied
+    to the mean of the cluster's landmarks that are not outvoted. Why: a blended or
+    over-split version of a cluster still says where the cluster is (MRCLAM run 6: the two
+    maps that agree on a cluster can both be off by 0.1 m in the same direction while the
+    outvoted versions lie on the other side). The centroid's id is ``MAX_LANDMARK_ID - g``
+    (cluster ``g`` of ``first``).
+
+    ``solve_kw``: :func:`solve_neighborhood`'s keywords but ``initial`` and ``ties``. The
+    result's ``outvoted`` counts the copies left out; its ``time_s`` is both solves'.
+    Where gtsam cannot solve the neighborhood without them, ``first``."""
     drop = outvoted(first, radius, min_robots)
     if not drop:
         return first
+    groups_of: dict[int, dict[int, list[int]]] = {}
+    ties: list[tuple[list[Member], list[Member]]] = []
+    if centroid_sigma is not None:
+        group = clusters(first.xy, radius)
+        gone = {(r, lid) for r, ids in drop.items() for lid in ids}
+        for r, ids in drop.items():
+            for lid in ids:
+                g = int(group[first.row(r, lid)])
+                groups_of.setdefault(r, {}).setdefault(g, []).append(lid)
+        for g in sorted({g for d in groups_of.values() for g in d}):
+            targets = [m for k in np.nonzero(group == g)[0].tolist()
+                       for m in first.members[k] if m not in gone]
+            if not targets:
+                for d in groups_of.values():
+                    d.pop(g, None)
+                continue
+            cms = [(r, MAX_LANDMARK_ID - g) for r, d in sorted(groups_of.items()) if g in d]
+            ties.append((cms, targets))
 
     def kept(cm: Condensed) -> Condensed:
-        gone = drop.get(int(cm.robot))
-        return cm if not gone else cm.marginal(np.setdiff1d(cm.ids, gone))
+        r = int(cm.robot)
+        gone = drop.get(r)
+        if not gone:
+            return cm
+        grp = groups_of.get(r, {})
+        grouped = {lid for ids in grp.values() for lid in ids}
+        out = cm.marginal(np.setdiff1d(cm.ids, [x for x in gone if x not in grouped]))
+        if grp:
+            gs = sorted(grp)
+            out = out.centroids([grp[g] for g in gs], [MAX_LANDMARK_ID - g for g in gs],
+                                float(centroid_sigma))
+        return out
 
     def unnamed(ln: FrameLink) -> FrameLink:
         pairs = np.asarray(ln.pairs, np.int64).reshape(-1, 2)
@@ -398,7 +445,8 @@ def resolve_outvoted(
 
     try:
         again = solve_neighborhood(kept(own), [kept(cm) for cm in others],
-                                   [unnamed(ln) for ln in links], initial=first, **solve_kw)
+                                   [unnamed(ln) for ln in links], initial=first, ties=ties,
+                                   **solve_kw)
     except (np.linalg.LinAlgError, RuntimeError, ValueError):
         return first  # gtsam could not solve it without them: the copies stay
     again.outvoted = sum(len(v) for v in drop.values())
@@ -439,6 +487,7 @@ def solve_neighborhood(
     covariances: bool = True,
     covariance_method: str = "dense",
     params: gtsam.LevenbergMarquardtParams | None = None,
+    ties: Sequence[tuple[Sequence[Member], Sequence[Member]]] = (),
 ) -> NeighborhoodResult:
     """Fuse ``own`` (the owner's condensed map) with ``others`` in the owner's frame.
 
@@ -456,6 +505,9 @@ def solve_neighborhood(
     dense information once: the neighborhood information is dense anyway, and this
     measured 10x faster than ``gtsam.Marginals`` at 150 landmarks) or ``"marginals"``
     (``gtsam.Marginals.marginalCovariance`` per landmark; the tests hold both equal).
+    ``ties``: ``(centroid members, target members)``: the given maps' centroid landmarks
+    (:meth:`Condensed.centroids`) are not landmarks of the result; each tie's are one
+    variable held (``TIE_SIGMA``) at the mean of the target members' landmarks.
     """
     t_start = time.perf_counter()
     owner = int(own.robot)
@@ -540,10 +592,13 @@ def solve_neighborhood(
                     warm.add(r)
 
     # --- variables ------------------------------------------------------------------------
+    tied = {(int(r), int(lid)) for cms, _ in ties for r, lid in cms}
     root_members: dict[Member, list[Member]] = {}
     for r in robots:
         for lid in maps[r].ids.tolist():
             m = (r, int(lid))
+            if m in tied:
+                continue
             root = groups.find(m) if m in groups.parent else m
             root_members.setdefault(root, []).append(m)
     member_lists = sorted((sorted(ms) for ms in root_members.values()), key=lambda ms: ms[0])
@@ -571,6 +626,32 @@ def solve_neighborhood(
     for r in robots:
         if r != owner and r not in fixed:
             values.insert(nb_transform_key(r), frames[r])
+    # Ties: one Point2 per tie, the centroid members' key, held at the mean of its
+    # targets' landmarks by a linear factor (exact: linear in the Point2 variables).
+    tie_factors: list[gtsam.LinearContainerFactor] = []
+    tie_keys: list[int] = []
+    for t, (cms, targets) in enumerate(ties):
+        tkeys = sorted({key_of[(int(r), int(lid))] for r, lid in targets
+                        if (int(r), int(lid)) in key_of})
+        cms = [(int(r), int(lid)) for r, lid in cms if int(r) in anchored]
+        if not tkeys or not cms:
+            continue
+        ckey = gtsam.symbol("c", t)
+        at = np.array([values.atPoint2(k) for k in tkeys])
+        values.insert(ckey, gtsam.Point2(*at.mean(axis=0)))
+        for m in cms:
+            key_of[m] = ckey
+        # (mean of targets - c) / TIE_SIGMA = 0; at the insertion point it is 0, so b = 0.
+        a = np.hstack([np.eye(2) / len(tkeys)] * len(tkeys) + [-np.eye(2)]) / TIE_SIGMA
+        lin = gtsam.Values()
+        for k in [*tkeys, ckey]:
+            lin.insert(k, values.atPoint2(k))
+        tie_factors.append(gtsam.LinearContainerFactor(
+            _jacobian_factor([*tkeys, ckey], a, np.zeros(2)), lin))
+        tie_keys.append(ckey)
+    untied = sorted(m for m in tied if m[0] in anchored and m not in key_of)
+    if untied:
+        raise ValueError(f"centroid members {untied} have no tie with targets in the solve")
 
     if values.size() == 0:
         return NeighborhoodResult(
@@ -601,6 +682,9 @@ def solve_neighborhood(
         else:
             graph.add(_transform_factor(cm, nb_transform_key(r), keys))
 
+    for f in tie_factors:
+        graph.add(f)
+
     # --- optimize ---------------------------------------------------------------------------
     t_opt = time.perf_counter()
     result, iterations, init_err, final_err = _optimize(
@@ -622,7 +706,8 @@ def solve_neighborhood(
                 graph,
                 result,
                 lkeys,
-                [nb_transform_key(r) for r in robots if r != owner and r not in fixed],
+                [nb_transform_key(r) for r in robots if r != owner and r not in fixed]
+                + tie_keys,
             )
     transforms = {
         r: (fixed[r] if r in fixed else result.atPose2(nb_transform_key(r)))

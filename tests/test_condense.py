@@ -124,6 +124,38 @@ def test_marginal_equals_joint_marginal_of_the_kept_landmarks(seed):
     assert cm.marginal(cm.ids) is cm  # nothing left out: the same map
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+def test_centroids_are_the_group_means_of_the_joint_marginal(seed):
+    """``Condensed.centroids``: each group becomes one landmark whose mean is the group's
+    mean and whose covariance is ``(1/n^2)`` times the sum of the group's joint marginal
+    blocks (gtsam's joint marginal covariance on the whole local graph) plus ``inflate^2``;
+    the other landmarks keep their means and covariances; centroid and kept landmark stay
+    correlated as in the joint."""
+    sam = _random_local_graph(seed)
+    cm = sam.condense(robot=2, version=7)
+    assert cm.size >= 5
+    g0, g1 = cm.ids[[0, 2]].tolist(), cm.ids[[1, 3, 4]].tolist()
+    inflate = 0.03
+    out = cm.centroids([g0, g1], [900, 901], inflate)
+    rest = [i for i in cm.ids.tolist() if i not in g0 + g1]
+    np.testing.assert_array_equal(out.ids, rest + [900, 901])
+    assert (out.robot, out.version) == (2, 7)
+    cov_out = np.linalg.inv(out.information)
+    keys = [landmark_key(int(i)) for i in cm.ids.tolist()]
+    joint = gtsam.Marginals(sam.graph, sam.estimate).jointMarginalCovariance(keys).fullMatrix()
+    row = {int(i): k for k, i in enumerate(cm.ids.tolist())}
+    a = np.zeros((2 * out.size, 2 * cm.size))  # the oracle's own averaging matrix
+    for o, grp in enumerate([[i] for i in rest] + [g0, g1]):
+        for i in grp:
+            a[2 * o:2 * o + 2, 2 * row[i]:2 * row[i] + 2] = np.eye(2) / len(grp)
+    ref = a @ joint @ a.T
+    for o in (out.size - 2, out.size - 1):
+        ref[2 * o:2 * o + 2, 2 * o:2 * o + 2] += inflate**2 * np.eye(2)
+    assert _rel(cov_out, ref) < 1e-8
+    np.testing.assert_allclose(out.mean, (a @ cm.mean.reshape(-1)).reshape(-1, 2), atol=1e-9)
+    np.testing.assert_allclose(out.mean[:len(rest)], cm.mean[[row[i] for i in rest]], atol=1e-9)
+
+
 def test_message_round_trip():
     sam = _random_local_graph(8)
     cm = sam.condense(robot=5, version=24)

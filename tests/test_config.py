@@ -24,6 +24,14 @@ BAD = {
     "outvote_without_clusters": (
         "neighborhood: {outvote: 2}\n", "neighborhood.outvote", "match_cluster_radius", "load",
     ),
+    "negative_outvote_centroid": (
+        "association: {match_cluster_radius: 0.6}\nneighborhood: {outvote: 2, "
+        "outvote_centroid: -0.1}\n", "neighborhood.outvote_centroid", ">= 0", "load",
+    ),
+    "outvote_centroid_without_outvote": (
+        "neighborhood: {outvote_centroid: 0.0}\n", "neighborhood.outvote_centroid",
+        "needs neighborhood.outvote", "load",
+    ),
     "zero_match_cluster_radius": (
         "association: {match_cluster_radius: 0}\n", "association.match_cluster_radius", "> 0",
         "load",

@@ -119,6 +119,7 @@ def test_same_estimates_in_memory_pool_and_processes_mode(tmp_path):
 # Member pairs, outvoting and chaining on the same dense world: in 60 steps they outvote
 # 26 copies and chain 3 maps (measured when added), so the layout is tested with them at work.
 CLUSTERED = ["association.match_cluster_radius=0.6", "neighborhood.outvote=2",
+             "neighborhood.outvote_centroid=0.0",
              "neighborhood.chain=true", "neighborhood.k=4"]
 
 

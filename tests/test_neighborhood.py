@@ -471,3 +471,75 @@ def test_resolve_outvoted_is_the_solve_without_the_copies():
     assert ref.members == again.members
     np.testing.assert_array_equal(ref.xy, again.xy)
     assert resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 4, k=3) is first
+
+
+def _random_gaussian_map(rng, robot, xy, sigma=0.03) -> Condensed:
+    """A condensed map with a random dense information (correlated landmarks) around
+    ``xy`` (its own frame), its mean off the linearization point."""
+    n = len(xy)
+    m = rng.normal(size=(2 * n, 2 * n))
+    h = (m @ m.T / (2 * n) + np.eye(2 * n)) / sigma**2
+    return Condensed(np.arange(n, dtype=np.int64), np.asarray(xy, float)
+                     + rng.normal(0, 0.01, (n, 2)), h, rng.normal(0, 1.0 / sigma, 2 * n),
+                     robot, 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tied_centroid_equals_the_linear_least_squares_with_the_mean_substituted(seed):
+    """Frames fixed, every factor is linear, so the fused map is a least-squares problem:
+    robot 2's centroid landmark replaced by the mean of the two landmarks it is tied to
+    (substitution, the exact constraint) gives the oracle, solved with numpy. The tie is
+    not a landmark of the result."""
+    rng = np.random.default_rng(seed)
+    world = rng.uniform(0, 6, (6, 2))
+    cms = {r: _random_gaussian_map(rng, r, world) for r in (0, 1)}
+    # Robot 2 saw landmarks 0-3; its "landmark 4" is one point near the mean of 4 and 5.
+    cms[2] = _random_gaussian_map(rng, 2, np.vstack([world[:4], world[4:6].mean(0)]))
+    every = np.column_stack([np.arange(6)] * 2)
+    links = [FrameLink(0, 1, every, gtsam.Pose2()),
+             FrameLink(0, 2, every[:4], gtsam.Pose2()), FrameLink(1, 2, every[:4], gtsam.Pose2())]
+    fixed = {1: gtsam.Pose2(), 2: gtsam.Pose2()}
+    res = solve_neighborhood(cms[0], [cms[1], cms[2]], links, k=3, fixed=fixed,
+                             ties=[([(2, 4)], [(0, 4), (0, 5)])])
+    assert res.landmarks == 6 and all((2, 4) not in ms for ms in res.members)
+    # The oracle: unknowns z (6 landmarks x 2); map r says R_r (S_r z - x0_r) = b_r.
+    rows, rhs = [], []
+    for r, cm in cms.items():
+        s = np.zeros((2 * cm.size, 12))
+        for k in range(cm.size):
+            src = [k] if not (r == 2 and k == 4) else [4, 5]
+            for j in src:
+                s[2 * k:2 * k + 2, 2 * j:2 * j + 2] = np.eye(2) / len(src)
+        rr, b = cm.sqrt_information
+        rows.append(rr @ s)
+        rhs.append(b + rr @ cm.lin_point.reshape(-1))
+    z = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0].reshape(6, 2)
+    order = [ms[0][1] for ms in res.members]  # each landmark's robot-0 id
+    np.testing.assert_allclose(res.xy, z[order], atol=1e-5)
+
+
+def test_outvoted_copies_kept_as_their_centroid():
+    """``resolve_outvoted(..., centroid_sigma)``: robot 2's outvoted copies of cluster P
+    (10 cm off in x) are kept as one centroid tied to the mean of P's agreed landmarks:
+    the same members are reported as when they are dropped, P moves toward robot 2's
+    version by less than its offset, and with the tie widened to 1 km the result is the
+    dropped one. It is the plain solve of robot 2's map with the copies made a centroid."""
+    cms, links = _outvote_world()
+    shifted = cms[2].lin_point.copy()
+    shifted[4:7] += gtsam.Pose2(-1.5, 0.5, -0.2).rotation().unrotate(gtsam.Point2(0.1, 0.0))
+    cms[2] = Condensed(cms[2].ids, shifted, cms[2].information, cms[2].vector, 2, 2)
+    first = solve_neighborhood(cms[0], [cms[1], cms[2]], links, k=3)
+    dropped = resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 2, k=3)
+    tied = resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 2, 0.0, k=3)
+    wide = resolve_outvoted(first, cms[0], [cms[1], cms[2]], links, 0.6, 2, 1e3, k=3)
+    assert tied.members == dropped.members == wide.members and tied.outvoted == 3
+    p_rows = [dropped.row(0, 0), dropped.row(0, 1)]
+    np.testing.assert_allclose(dropped.xy[p_rows], [(0.0, 0.0), (0.2, 0.0)], atol=1e-9)
+    moved = tied.xy[p_rows] - dropped.xy[p_rows]
+    assert np.all((moved[:, 0] > 0.01) & (moved[:, 0] < 0.1)), moved
+    np.testing.assert_allclose(wide.xy, dropped.xy, atol=1e-6)
+    # P is cluster 0 of the first solve's clusters: the centroid's id is MAX_LANDMARK_ID.
+    sub = cms[2].centroids([[4, 5, 6]], [MAX_LANDMARK_ID], 0.0)
+    ref = solve_neighborhood(cms[0], [cms[1], sub], links, k=3, initial=first,
+                             ties=[([(2, MAX_LANDMARK_ID)], [(0, 0), (1, 0), (0, 1), (1, 1)])])
+    np.testing.assert_allclose(ref.xy, tied.xy, atol=1e-12)
