@@ -210,6 +210,17 @@ neighborhood:
   # over-split extras, 0.076 m with chaining below and the coalition rule (326b179).
   # Offline on the final maps the cluster radius (0.3-1.2 m) changes nothing.
   outvote: 2
+  # The outvoted copies of a cluster kept as their centroid, tied to the mean of the
+  # cluster's agreed landmarks (robot_agent/neighborhood.py resolve_outvoted): run 6's
+  # cluster [0, 1, 2] (truth ids) is agreed on by robots 1 and 2 only, both 0.1 m off the
+  # same way in their own local maps (with known association as well), while robots 0
+  # and 4's outvoted versions lie on the other side; their centroids pull it back. Full
+  # replay: neighborhood 0.069 m (copies dropped) -> 0.060 m with 0.0 (robots 0.070 /
+  # 0.072 / 0.048 / 0.052 / 0.056 m, NEES 1.35), 0.065 m with 0.02 m; offline on the
+  # final maps 0.068 m with 0.05 and 0.069 m with 0.1. 0.0: the copies' centroid has its
+  # own map's covariance already; widening it for copies that are not the same members
+  # as the agreed ones only lost here.
+  outvote_centroid: 0.0       # m
   # Chaining (robot_agent/agent.py _chain): robot 0's bent map matched robots 1 and 3 only;
   # through them it reaches 2 and 4 too: robot 0's neighborhood 0.143 -> 0.064 m.
   chain: true

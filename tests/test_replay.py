@@ -150,25 +150,14 @@ def test_known_association_accuracy(known):
     assert summary["correspondences"]["precision"] == 1.0
 
 
-# Measured with the agents of this writing (mrclam.yaml: relocalization, re-association
-# every 100 steps dropping rarely seen members, cluster-by-cluster member pairs, outvoted
-# copies left out of the neighborhoods, chained neighbours): neighborhood 0.069 m against a
-# centralized 0.033 m, so 2.07 x (0.140 m before outvoting, 0.918 m with plain nearest
-# neighbour). Run 6's landmarks stand in clusters of two or three 0.18-0.36 m apart; what
-# is left is the fused positions of clusters only two maps agree on. The target stands;
-# strict, so the marker must go once the agents reach it.
-UNLABELED_XFAIL = pytest.mark.xfail(
-    strict=True,
-    reason="unlabeled association on run 6's clustered landmarks: neighborhood 0.069 m "
-    "against the 2 x centralized target of 0.067 m (clusters that only two maps agree on "
-    "stay 0.08-0.12 m off); see launch_configs/mrclam.yaml and the replay issue's notes",
-)
-
-
 @needs_data
 @pytest.mark.slow
-@UNLABELED_XFAIL
 def test_unlabeled_association_accuracy(unlabeled):
+    """Measured with the agents of this writing (mrclam.yaml: relocalization,
+    re-association every 100 steps dropping rarely seen members, cluster-by-cluster member
+    pairs, outvoted copies kept as their centroids, chained neighbours): neighborhood
+    0.060 m against a centralized 0.033 m, so 1.79 x (0.069 m with the outvoted copies
+    dropped, 0.140 m before outvoting, 0.918 m with plain nearest neighbour)."""
     summary, _, _ = unlabeled
     rm = summary["landmark_rmse_m"]
     assert rm["centralized"] <= 0.08, rm
