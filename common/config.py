@@ -229,7 +229,7 @@ class NeighborhoodConfig:
         None,
         "m or null; with outvote: an outvoted map's copies of a cluster are not dropped but "
         "kept as their centroid, tied to the centroid of the cluster's agreed landmarks, "
-        "its std widened by this (null = dropped; robot_agent/neighborhood.py "
+        "this added in quadrature to its std (null = dropped; robot_agent/neighborhood.py "
         "resolve_outvoted)",
     )
 

@@ -219,7 +219,8 @@ neighborhood:
   # 0.072 / 0.048 / 0.052 / 0.056 m, NEES 1.35), 0.065 m with 0.02 m; offline on the
   # final maps 0.068 m with 0.05 and 0.069 m with 0.1. 0.0: the copies' centroid has its
   # own map's covariance already; widening it for copies that are not the same members
-  # as the agreed ones only lost here.
+  # as the agreed ones only lost here. The price, on noise-free maps: a map that saw one
+  # of two landmarks 0.2 m apart pulls them 1.5 cm at 0.0 (0.3 cm at 0.05 m).
   outvote_centroid: 0.0       # m
   # Chaining (robot_agent/agent.py _chain): robot 0's bent map matched robots 1 and 3 only;
   # through them it reaches 2 and 4 too: robot 0's neighborhood 0.143 -> 0.064 m.

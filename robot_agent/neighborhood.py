@@ -251,7 +251,10 @@ def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.Cu
             # Every Point2 of the graph: landmarks ('m') and tied centroids ('c'), not
             # the frames ('t').
             pkeys = np.sort(keys[(keys >> np.uint64(56)) != np.uint64(ord("t"))])
-            rows[:] = [np.searchsorted(pkeys, lkeys_arr), allpts.shape[0]]
+            at = np.minimum(np.searchsorted(pkeys, lkeys_arr), max(pkeys.size - 1, 0))
+            if pkeys.size != allpts.shape[0] or not np.array_equal(pkeys[at], lkeys_arr):
+                raise RuntimeError("neighborhood factor: its points are not the Point2 values")
+            rows[:] = [at, allpts.shape[0]]
         pts = allpts[rows[0]]
         dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
         q = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
@@ -391,15 +394,18 @@ def resolve_outvoted(
     agreeing maps' landmarks.
 
     ``centroid_sigma`` (m; None = the copies are dropped): a map's copies of one cluster
-    are kept as their centroid (:meth:`Condensed.centroids`, its std widened by this), tied
-    to the mean of the cluster's landmarks that are not outvoted. Why: a blended or
-    over-split version of a cluster still says where the cluster is (MRCLAM run 6: the two
-    maps that agree on a cluster can both be off by 0.1 m in the same direction while the
-    outvoted versions lie on the other side). The centroid's id is ``MAX_LANDMARK_ID - g``
-    (cluster ``g`` of ``first``).
+    are kept as their centroid (:meth:`Condensed.centroids`, this added in quadrature to
+    its std), tied to the mean of the cluster's landmarks that are not outvoted. Why: a
+    blended or over-split version of a cluster still says where the cluster is (MRCLAM
+    run 6: the two maps that agree on a cluster can both be off by 0.1 m in the same
+    direction while the outvoted versions lie on the other side). The price: a map whose
+    copies cover only some of the cluster's landmarks pulls the cluster toward its part
+    (noise-free, one of two landmarks 0.2 m apart seen: 1.5 cm at 0; the std weakens the
+    pull). The centroid's id is ``MAX_LANDMARK_ID - g`` (cluster ``g`` of ``first``).
 
     ``solve_kw``: :func:`solve_neighborhood`'s keywords but ``initial`` and ``ties``. The
-    result's ``outvoted`` counts the copies left out; its ``time_s`` is both solves'.
+    result's ``outvoted`` counts the outvoted copies (left out, or kept only as their
+    centroids); its ``time_s`` is both solves'.
     Where gtsam cannot solve the neighborhood without them, ``first``."""
     drop = outvoted(first, radius, min_robots)
     if not drop:
@@ -507,7 +513,10 @@ def solve_neighborhood(
     (``gtsam.Marginals.marginalCovariance`` per landmark; the tests hold both equal).
     ``ties``: ``(centroid members, target members)``: the given maps' centroid landmarks
     (:meth:`Condensed.centroids`) are not landmarks of the result; each tie's are one
-    variable held (``TIE_SIGMA``) at the mean of the target members' landmarks.
+    variable held (``TIE_SIGMA``) at the mean of the target members' landmarks (each
+    landmark once, however many of its members are named). A centroid with no target in
+    the solve (none of the targets' robots anchored) is a variable of its own: in effect
+    marginalized out.
     """
     t_start = time.perf_counter()
     owner = int(own.robot)
@@ -649,9 +658,15 @@ def solve_neighborhood(
         tie_factors.append(gtsam.LinearContainerFactor(
             _jacobian_factor([*tkeys, ckey], a, np.zeros(2)), lin))
         tie_keys.append(ckey)
-    untied = sorted(m for m in tied if m[0] in anchored and m not in key_of)
-    if untied:
-        raise ValueError(f"centroid members {untied} have no tie with targets in the solve")
+    # A centroid whose tie has no target here (its targets' robots not anchored) keeps a
+    # variable of its own, in its map's factor only: the same as marginalizing it out.
+    for m in sorted(m for m in tied if m[0] in anchored and m not in key_of):
+        ckey = gtsam.symbol("c", len(ties) + len(tie_keys))
+        cm = maps[m[0]]
+        guess = frames[m[0]].transformFrom(cm.lin_point[cm.index[m[1]]])
+        values.insert(ckey, gtsam.Point2(float(guess[0]), float(guess[1])))
+        key_of[m] = ckey
+        tie_keys.append(ckey)
 
     if values.size() == 0:
         return NeighborhoodResult(

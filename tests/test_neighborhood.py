@@ -543,3 +543,84 @@ def test_outvoted_copies_kept_as_their_centroid():
     ref = solve_neighborhood(cms[0], [cms[1], sub], links, k=3, initial=first,
                              ties=[([(2, MAX_LANDMARK_ID)], [(0, 0), (1, 0), (0, 1), (1, 1)])])
     np.testing.assert_allclose(ref.xy, tied.xy, atol=1e-12)
+
+
+def test_ties_with_unknown_frames_equal_a_scipy_least_squares_oracle():
+    """Frames unknown, the owner's map and robot 3's each hold one centroid of landmarks 4
+    and 5, both tied to robot 1's (the targets name two members of each landmark: the
+    mean is over landmarks). The oracle: scipy's nonlinear least squares over the
+    landmarks and frames with each centroid replaced by the mean (substitution). Dense
+    covariances equal gtsam.Marginals' with the tie in the graph."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(5)
+    world = rng.uniform(0, 6, (6, 2))
+    frames = {0: gtsam.Pose2(), 1: gtsam.Pose2(0.5, -1.0, 0.3), 2: gtsam.Pose2(-1.0, 0.4, -0.5),
+              3: gtsam.Pose2(0.2, 0.8, 1.1)}
+    c = MAX_LANDMARK_ID
+    cms, src = {}, {}
+    for r, f in frames.items():
+        full = r in (1, 2)
+        pts = world if full else np.vstack([world[:4], world[4:6].mean(0)])
+        cm = _random_gaussian_map(rng, r, f.transformTo(pts.T).T)
+        ids = np.arange(6) if full else np.array([0, 1, 2, 3, c])
+        cms[r] = Condensed(ids, cm.lin_point, cm.information, cm.vector, r, 0)
+        src[r] = [[k] for k in range(6)] if full else [[0], [1], [2], [3], [4, 5]]
+    every, four = np.column_stack([np.arange(6)] * 2), np.column_stack([np.arange(4)] * 2)
+    links = [FrameLink(0, 1, four, frames[1]), FrameLink(0, 2, four, frames[2]),
+             FrameLink(0, 3, four, frames[3]), FrameLink(1, 2, every, frames[1].between(frames[2]))]
+    ties = [([(0, c), (3, c)], [(1, 4), (2, 4), (1, 5)])]
+    kw = {"k": 4, "ties": ties}
+    res = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links, **kw)
+    assert res.robots == [0, 1, 2, 3] and res.landmarks == 6
+    assert all(m[1] != c for ms in res.members for m in ms)
+
+    def residuals(v):
+        z = v[:12].reshape(6, 2)
+        out = []
+        for r, cm in cms.items():
+            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[12 + 3 * (r - 1):15 + 3 * (r - 1)]
+            pts = np.array([z[s].mean(0) for s in src[r]])
+            rot = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])  # Rot^T
+            q = (pts - (x, y)) @ rot.T
+            rr, b = cm.sqrt_information
+            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
+        return np.concatenate(out)
+
+    v0 = np.concatenate([world.reshape(-1)] + [[f.x(), f.y(), f.theta()]
+                                                for r, f in frames.items() if r])
+    sol = least_squares(residuals, v0, xtol=1e-14, ftol=1e-14, gtol=1e-14).x
+    order = [next(lid for r, lid in ms if r == 1) for ms in res.members]
+    np.testing.assert_allclose(res.xy, sol[:12].reshape(6, 2)[order], atol=1e-5)
+    for r in (1, 2, 3):
+        t = res.transforms[r]
+        np.testing.assert_allclose([t.x(), t.y(), t.theta()], sol[9 + 3 * r:12 + 3 * r],
+                                   atol=1e-5)
+    marg = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links,
+                              covariance_method="marginals", **kw)
+    np.testing.assert_allclose(res.cov, marg.cov, rtol=1e-6, atol=1e-12)
+
+
+def test_a_centroid_whose_targets_are_not_in_the_solve_is_marginalized_out():
+    """Robots 0 and 5 (outvoted) held robots 1-3 in the neighborhood only through their
+    copies' pairs: without them 1-4 are not anchored, so the tie has no target. Its
+    centroids then are free variables of their own maps (marginalized out, in effect):
+    the result is the dropped one, not the first solve given back."""
+    singles = np.array([(0.0, 5.0), (5.0, 5.0), (10.0, 2.0), (-3.0, -3.0)])
+    cluster = np.array([(0.0, 0.0), (0.2, 0.0)])
+    cms = {r: _synthetic(r, np.arange(6), np.vstack(
+        [singles, cluster + (0.1 if r in (0, 4) else 0)]), version=r) for r in range(6)}
+    every, four = np.column_stack([np.arange(6)] * 2), np.column_stack([np.arange(4)] * 2)
+    links = [FrameLink(0, 4, np.array([[0, 0], [4, 4], [5, 5]]), gtsam.Pose2()),
+             FrameLink(0, 5, four, gtsam.Pose2())]
+    links += [FrameLink(4, q, four, gtsam.Pose2()) for q in (1, 2, 3)]
+    links += [FrameLink(a, b, every, gtsam.Pose2()) for a, b in ((1, 2), (1, 3), (2, 3))]
+    others = [cms[r] for r in range(1, 6)]
+    first = solve_neighborhood(cms[0], others, links, k=6)
+    assert outvoted(first, 0.6, 2) == {0: [1, 2, 3, 4, 5], 4: [4, 5], 5: [1, 2, 3, 4, 5]}
+    dropped = resolve_outvoted(first, cms[0], others, links, 0.6, 2, k=6)
+    tied = resolve_outvoted(first, cms[0], others, links, 0.6, 2, 0.0, k=6)
+    assert tied is not first and tied.outvoted == dropped.outvoted == 12
+    assert tied.robots == dropped.robots == [0] and tied.members == dropped.members
+    np.testing.assert_allclose(tied.xy, dropped.xy, atol=1e-9)
+    np.testing.assert_allclose(tied.cov, dropped.cov, rtol=1e-9)
