@@ -124,7 +124,6 @@ class Condensed:
         return Condensed(self.ids[rows].copy(), self.lin_point[rows].copy(),
                          0.5 * (info + info.T), vec, self.robot, self.version)
 
-
     def centroids(
         self, groups: Sequence[Sequence[int]], new_ids: Sequence[int], inflate: float
     ) -> Condensed:

@@ -89,10 +89,11 @@ class NeighborhoodResult:
     frame in the owner's frame. ``correspondences``: merges applied (sum over landmarks of
     members - 1); ``rejected``: correspondences refused (unknown id, or they would merge
     two landmarks of one robot); ``dropped``: robots given but not anchored to the owner's
-    frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out by a
-    second solve (:func:`resolve_outvoted`). ``iterations``: LM iterations;
-    ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
-    only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2).
+    frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out, or kept
+    only as their centroids, by a second solve (:func:`resolve_outvoted`). ``iterations``:
+    LM iterations; ``time_s``: the whole solve (build, optimize, covariances),
+    ``optimize_time_s`` LM only, wall seconds measured with perf_counter. Errors: gtsam
+    graph error (0.5 chi2).
     """
 
     owner: int
@@ -601,7 +602,9 @@ def solve_neighborhood(
                     warm.add(r)
 
     # --- variables ------------------------------------------------------------------------
-    tied = {(int(r), int(lid)) for cms, _ in ties for r, lid in cms}
+    ties = [([(int(r), int(lid)) for r, lid in cms], [(int(r), int(lid)) for r, lid in tg])
+            for cms, tg in ties]
+    tied = {m for cms, _ in ties for m in cms}
     root_members: dict[Member, list[Member]] = {}
     for r in robots:
         for lid in maps[r].ids.tolist():
@@ -640,9 +643,8 @@ def solve_neighborhood(
     tie_factors: list[gtsam.LinearContainerFactor] = []
     tie_keys: list[int] = []
     for t, (cms, targets) in enumerate(ties):
-        tkeys = sorted({key_of[(int(r), int(lid))] for r, lid in targets
-                        if (int(r), int(lid)) in key_of})
-        cms = [(int(r), int(lid)) for r, lid in cms if int(r) in anchored]
+        tkeys = sorted({key_of[m] for m in targets if m in key_of})
+        cms = [m for m in cms if m[0] in anchored]
         if not tkeys or not cms:
             continue
         ckey = gtsam.symbol("c", t)
