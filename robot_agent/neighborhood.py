@@ -3,9 +3,16 @@
 Design (exact, and light on Python callbacks):
 
 * The reference frame is robot i's own frame (fixed). Every *merged* landmark is one
-  Point2 variable in that frame: correspondences between robots' landmarks are applied
-  by merging (union-find), which is the hard constraint ``l_a = T_j l_b`` solved by
-  substitution rather than approximated by a stiff soft factor.
+  point in that frame: correspondences between robots' landmarks are applied by merging
+  (union-find), which is the hard constraint ``l_a = T_j l_b`` solved by substitution
+  rather than approximated by a stiff soft factor.
+* The points are grouped in *landmark blocks*: the landmarks of one set of robots (those
+  only i saw, those i and j share, ...) are one Vector variable ``[x0, y0, x1, y1, ...]``.
+  Every landmark of a block is in every map of its robots, so a map's factor covers the
+  blocks it touches whole. Why: gtsam eliminates variable by variable, and with one Point2
+  per landmark its bookkeeping of 2x2 blocks cost 3x the arithmetic (the same optimum;
+  a 94-landmark neighborhood of 4 maps: 1.1 ms to eliminate in 94 variables, 0.3 ms in 9
+  blocks; its whole LM 4.2 -> 2.1 ms).
 * Each other robot j whose frame is unknown has a Pose2 variable ``T_j`` (pose of j's frame
   in i's frame). Its condensed map, a Gaussian on its landmarks in j's own frame, becomes
   ONE factor on ``(T_j, its landmarks)``: the whitened residual ``r = R (T_j^-1 l - x0)
@@ -16,20 +23,20 @@ Design (exact, and light on Python callbacks):
 * Robot i's own map, and the map of any robot whose frame is known and held fixed (e.g.
   ``known_start``: every frame is the world frame), is linear in the landmark variables,
   so it is a built-in ``gtsam.LinearContainerFactor`` over a dense JacobianFactor (exact:
-  Point2 retraction is vector addition).
-* A *tie* (:func:`resolve_outvoted` with a centroid std) is one more Point2 ``c`` that
+  a Vector's retraction is addition).
+* A *tie* (:func:`resolve_outvoted` with a centroid std) is one more point ``c`` that
   some maps' centroid landmarks (:meth:`Condensed.centroids`) stand for, held at the mean
   of its target landmarks by a stiff linear factor (``TIE_SIGMA``); it is not reported.
 * Levenberg-Marquardt (gtsam) solves it, started from the match transforms or a previous
-  solution; landmark marginal covariances (i's frame) come from ``gtsam.Marginals``.
+  solution; landmark marginal covariances (i's frame) come from the dense information
+  at the solution (or ``gtsam.Marginals``, which the tests hold equal).
 
 Keys of the neighborhood graph (distinct from the local graph's ``x``/``l``):
 
 * ``nb_transform_key(j) = gtsam.symbol('t', j)``: T_j;
-* ``nb_landmark_key(r, lid) = gtsam.symbol('m', r * 2**32 + lid)``: the merged landmark
-  whose smallest member ``(robot, local id)`` is ``(r, lid)``. Robot ids up to 2**24 - 1
-  (16.7 M), local ids up to 2**32 - 1 (a symbol index has 56 bits);
-* ``gtsam.symbol('c', t)``: tie t.
+* ``nb_block_key(b) = gtsam.symbol('b', b)``: landmark block b (blocks in ascending
+  order of their robot sets; in a block, landmarks in the order of ``members``);
+* ``gtsam.symbol('c', t)``: tie t (a 2-vector).
 
 Each condensed map holds only its robot's own measurements, so rebuilding from the cache
 never double counts.
@@ -53,7 +60,6 @@ from .association import FrameLink
 from .condense import Condensed
 from .members import clusters
 
-MAX_ROBOT_ID = 2**24 - 1
 MAX_LANDMARK_ID = 2**32 - 1
 
 Member = tuple[int, int]  # (robot id, local landmark id)
@@ -70,12 +76,9 @@ def nb_transform_key(robot: int) -> int:
     return gtsam.symbol("t", int(robot))
 
 
-def nb_landmark_key(robot: int, local_id: int) -> int:
-    """Neighborhood key of the landmark whose smallest member is ``(robot, local_id)``."""
-    r, lid = int(robot), int(local_id)
-    if not (0 <= r <= MAX_ROBOT_ID and 0 <= lid <= MAX_LANDMARK_ID):
-        raise ValueError(f"member ({r}, {lid}) out of key range")
-    return gtsam.symbol("m", (r << 32) | lid)
+def nb_block_key(index: int) -> int:
+    """Neighborhood key of landmark block ``index`` (a Vector of its landmarks' x, y)."""
+    return gtsam.symbol("b", int(index))
 
 
 @dataclass
@@ -187,22 +190,69 @@ class _Groups:
         return True
 
 
-def _jacobian_factor(keys: Sequence[int], a: np.ndarray, b: np.ndarray) -> gtsam.JacobianFactor:
-    """A dense JacobianFactor ``||A d - b||^2`` over Point2 ``keys`` (unit noise).
+@dataclass(frozen=True)
+class _Layout:
+    """Where one map's landmarks sit among the solve's Vector variables.
+
+    ``keys[j]`` holds exactly the map's landmarks ``cols[j]`` (indices into ``cm.ids``),
+    in the variable's point order ``[x0, y0, x1, y1, ...]``: a landmark block holds the
+    landmarks of one set of robots, each of which is in every one of those maps; a tie's
+    centroid is one point.
+    """
+
+    keys: list[int]
+    cols: list[np.ndarray]
+    # Row of each of the map's landmarks in the concatenation of the variables' points.
+    rows: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        order = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
+        rows = np.empty_like(order)
+        rows[order] = np.arange(order.size)
+        object.__setattr__(self, "rows", rows)
+
+    def points(self, v: gtsam.Values) -> np.ndarray:
+        """(n, 2) the map's landmarks, in its own order, from the variables in ``v``."""
+        return np.concatenate([v.atVector(k) for k in self.keys]).reshape(-1, 2)[self.rows]
+
+    def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """``a`` (m, 2n), columns over the map's landmarks in its order, as (key, columns of
+        that variable) terms."""
+        a3 = a.reshape(a.shape[0], -1, 2)
+        return [(int(k), a3[:, c, :].reshape(a.shape[0], 2 * len(c)))
+                for k, c in zip(self.keys, self.cols, strict=True)]
+
+
+def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
+    """The :class:`_Layout` of a map whose landmark i sits at point ``slots[i][1]`` of
+    variable ``slots[i][0]``."""
+    by_key: dict[int, list[tuple[int, int]]] = {}
+    for i, (key, pos) in enumerate(slots):
+        by_key.setdefault(int(key), []).append((pos, i))
+    keys = sorted(by_key)
+    return _Layout(keys, [np.array([i for _, i in sorted(by_key[k])], dtype=np.int64)
+                          for k in keys])
+
+
+def _jacobian_factor(
+    terms: Sequence[tuple[int, np.ndarray]], b: np.ndarray
+) -> gtsam.JacobianFactor:
+    """A dense JacobianFactor ``||sum_j A_j d_j - b||^2`` over ``(key, A_j)`` terms (unit
+    noise).
 
     The Python wheel's JacobianFactor constructors stop at 3 keys; GaussianConditional
     takes any list of (key, block) terms, and a JacobianFactor copy of it is the plain
     factor (the blocks need not be triangular once it is no longer a conditional).
     """
-    terms = [(int(k), a[:, 2 * i : 2 * i + 2]) for i, k in enumerate(keys)]
-    cond = gtsam.GaussianConditional(terms, len(terms), b, gtsam.noiseModel.Unit.Create(a.shape[0]))
+    cond = gtsam.GaussianConditional(list(terms), len(terms), b,
+                                     gtsam.noiseModel.Unit.Create(b.shape[0]))
     return gtsam.JacobianFactor(cond)
 
 
 def _linear_factor(
-    cm: Condensed, keys: Sequence[int], frame: gtsam.Pose2 | None
+    cm: Condensed, layout: _Layout, frame: gtsam.Pose2 | None
 ) -> gtsam.LinearContainerFactor:
-    """The condensed map as a linear factor on landmark variables in the owner's frame.
+    """The condensed map as a linear factor on its landmarks' variables in the owner's frame.
 
     ``frame``: pose of the map's frame in the owner's frame (None = identity). Substituting
     ``x = frame^-1 l`` is affine in ``l``: ``A = R blockdiag(Rot^T)``, lin point ``frame x0``.
@@ -218,12 +268,12 @@ def _linear_factor(
     else:
         a = r
     values = gtsam.Values()
-    for k, p in zip(keys, lp, strict=True):
-        values.insert(int(k), gtsam.Point2(float(p[0]), float(p[1])))
-    return gtsam.LinearContainerFactor(_jacobian_factor(keys, a, b), values)
+    for k, c in zip(layout.keys, layout.cols, strict=True):
+        values.insert(int(k), np.ascontiguousarray(lp[c].reshape(-1), dtype=float))
+    return gtsam.LinearContainerFactor(_jacobian_factor(layout.blocks(a), b), values)
 
 
-def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.CustomFactor:
+def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.CustomFactor:
     """The condensed map of a robot with unknown frame: a factor on (T_j, its landmarks).
 
     Residual ``R (T^-1 l - x0) - b`` (unit noise). Jacobians: ``d(T^-1 l)/d l = Rot^T``
@@ -234,29 +284,13 @@ def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.Cu
     n = cm.size
     x0 = cm.lin_point.reshape(-1)
     r3 = r.reshape(2 * n, n, 2)
-    lkeys = [int(k) for k in keys]
-    lkeys_arr = np.array(lkeys, dtype=np.uint64)
     tk = int(tkey)
-
-    rows: list[np.ndarray] = []  # where lkeys sit among the Point2 keys of the Values
+    keys = [tk] + [int(k) for k in layout.keys]
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
         t = v.atPose2(tk)
         c, s = np.cos(t.theta()), np.sin(t.theta())
-        # One C++ call for every point (extractPoint2 walks the Values in key order)
-        # instead of n atPoint2 calls: the key set is the same at every evaluation of one
-        # solve, so the rows are found once.
-        allpts = np.asarray(gtsam.utilities.extractPoint2(v)).reshape(-1, 2)
-        if not rows or rows[1] != allpts.shape[0]:
-            keys = np.array(v.keys(), dtype=np.uint64)
-            # Every Point2 of the graph: landmarks ('m') and tied centroids ('c'), not
-            # the frames ('t').
-            pkeys = np.sort(keys[(keys >> np.uint64(56)) != np.uint64(ord("t"))])
-            at = np.minimum(np.searchsorted(pkeys, lkeys_arr), max(pkeys.size - 1, 0))
-            if pkeys.size != allpts.shape[0] or not np.array_equal(pkeys[at], lkeys_arr):
-                raise RuntimeError("neighborhood factor: its points are not the Point2 values")
-            rows[:] = [at, allpts.shape[0]]
-        pts = allpts[rows[0]]
+        pts = layout.points(v)
         dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
         q = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
         e = r @ (q.reshape(-1) - x0) - b
@@ -266,13 +300,13 @@ def _transform_factor(cm: Condensed, tkey: int, keys: Sequence[int]) -> gtsam.Cu
             jt[:, 1] = -r3[:, :, 1].sum(1)
             jt[:, 2] = r3[:, :, 0] @ q[:, 1] - r3[:, :, 1] @ q[:, 0]
             rt = np.array([[c, s], [-s, c]])  # Rot^T
-            jl = r3 @ rt  # (2n, n, 2): block k = R[:, k] @ Rot^T
+            jl = (r3 @ rt).reshape(2 * n, 2 * n)  # block k = R[:, k] @ Rot^T
             jac[0] = jt
-            for i in range(n):
-                jac[i + 1] = jl[:, i, :]
+            for j, (_, blk) in enumerate(layout.blocks(jl)):
+                jac[j + 1] = blk
         return e
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), [tk] + lkeys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), keys, error)
 
 
 def _dense_marginals(
@@ -281,7 +315,8 @@ def _dense_marginals(
     landmark_keys: Sequence[int],
     other_keys: Sequence[int],
 ) -> np.ndarray:
-    """(N, 2, 2) marginal covariances of Point2 ``landmark_keys`` from the dense information.
+    """(N, 2, 2) marginal covariances of the points of Vector ``landmark_keys`` (in the
+    order of those keys, then of each one's points) from the dense information.
 
     gtsam linearizes at ``values`` and gives the whitened dense Jacobian ``A`` (columns:
     landmarks, then ``other_keys``); ``H = A' A`` is factored once (Cholesky) and only the
@@ -292,7 +327,7 @@ def _dense_marginals(
         order.push_back(int(key))
     a, _ = graph.linearize(values).jacobian(order)
     h = a.T @ a
-    n = len(landmark_keys)
+    n = sum(values.atVector(int(k)).shape[0] for k in landmark_keys) // 2
     idx = np.arange(n)
     # LAPACK: Cholesky (dpotrf), then the inverse from it (dpotri, n^3 / 3 + n^3 / 3
     # flops), which measured 2-3x faster than inverting the triangular factor with numpy's
@@ -614,11 +649,10 @@ def solve_neighborhood(
             root = groups.find(m) if m in groups.parent else m
             root_members.setdefault(root, []).append(m)
     member_lists = sorted((sorted(ms) for ms in root_members.values()), key=lambda ms: ms[0])
-    key_of: dict[Member, int] = {}
-    values = gtsam.Values()
+    land_of: dict[Member, int] = {}  # member -> its merged landmark (row of member_lists)
+    guesses = np.zeros((len(member_lists), 2))
     correspondences = 0
-    for ms in member_lists:
-        key = nb_landmark_key(*ms[0])
+    for k, ms in enumerate(member_lists):
         correspondences += len(ms) - 1
         guess = None
         if initial is not None and all(r in warm for r, _ in ms):
@@ -632,42 +666,63 @@ def solve_neighborhood(
             m = next((x for x in ms if x[0] == owner), ms[0])
             cm = maps[m[0]]
             guess = frames[m[0]].transformFrom(cm.lin_point[cm.index[m[1]]])
-        values.insert(key, gtsam.Point2(float(guess[0]), float(guess[1])))
+        guesses[k] = guess
         for m in ms:
-            key_of[m] = key
+            land_of[m] = k
+    # Landmark blocks: the landmarks of one set of robots are one Vector variable, each
+    # landmark two of its coordinates. gtsam eliminates block by block, and with one Point2
+    # per landmark its bookkeeping of 2x2 blocks cost 3x the arithmetic (a 94-landmark
+    # neighborhood of 4 maps: 1.1 ms to eliminate, 0.3 ms in 9 blocks).
+    by_robots: dict[tuple[int, ...], list[int]] = {}
+    for k, ms in enumerate(member_lists):
+        by_robots.setdefault(tuple(sorted({r for r, _ in ms})), []).append(k)
+    block_lands = [np.array(ks, dtype=np.int64) for _, ks in sorted(by_robots.items())]
+    block_keys = [nb_block_key(i) for i in range(len(block_lands))]
+    slot: dict[Member, tuple[int, int]] = {}  # member -> (variable key, point in it)
+    values = gtsam.Values()
+    for key, lands in zip(block_keys, block_lands, strict=True):
+        values.insert(key, np.ascontiguousarray(guesses[lands].reshape(-1)))
+        for pos, k in enumerate(lands.tolist()):
+            for m in member_lists[k]:
+                slot[m] = (key, pos)
     for r in robots:
         if r != owner and r not in fixed:
             values.insert(nb_transform_key(r), frames[r])
-    # Ties: one Point2 per tie, the centroid members' key, held at the mean of its
-    # targets' landmarks by a linear factor (exact: linear in the Point2 variables).
+    # Ties: one point per tie, the centroid members' variable, held at the mean of its
+    # targets' landmarks by a linear factor (exact: linear in the Vector variables).
     tie_factors: list[gtsam.LinearContainerFactor] = []
     tie_keys: list[int] = []
     for t, (cms, targets) in enumerate(ties):
-        tkeys = sorted({key_of[m] for m in targets if m in key_of})
+        tlands = sorted({land_of[m] for m in targets if m in land_of})
         cms = [m for m in cms if m[0] in anchored]
-        if not tkeys or not cms:
+        if not tlands or not cms:
             continue
         ckey = gtsam.symbol("c", t)
-        at = np.array([values.atPoint2(k) for k in tkeys])
-        values.insert(ckey, gtsam.Point2(*at.mean(axis=0)))
+        values.insert(ckey, guesses[tlands].mean(axis=0))
         for m in cms:
-            key_of[m] = ckey
+            slot[m] = (ckey, 0)
         # (mean of targets - c) / TIE_SIGMA = 0; at the insertion point it is 0, so b = 0.
-        a = np.hstack([np.eye(2) / len(tkeys)] * len(tkeys) + [-np.eye(2)]) / TIE_SIGMA
+        terms: dict[int, np.ndarray] = {}
+        for k in tlands:
+            key, pos = slot[member_lists[k][0]]
+            if key not in terms:
+                terms[key] = np.zeros((2, values.atVector(key).shape[0]))
+            terms[key][:, 2 * pos : 2 * pos + 2] = np.eye(2) / (len(tlands) * TIE_SIGMA)
+        terms[ckey] = -np.eye(2) / TIE_SIGMA
         lin = gtsam.Values()
-        for k in [*tkeys, ckey]:
-            lin.insert(k, values.atPoint2(k))
+        for key in terms:
+            lin.insert(key, values.atVector(key))
         tie_factors.append(gtsam.LinearContainerFactor(
-            _jacobian_factor([*tkeys, ckey], a, np.zeros(2)), lin))
+            _jacobian_factor(list(terms.items()), np.zeros(2)), lin))
         tie_keys.append(ckey)
     # A centroid whose tie has no target here (its targets' robots not anchored) keeps a
     # variable of its own, in its map's factor only: the same as marginalizing it out.
-    for m in sorted(m for m in tied if m[0] in anchored and m not in key_of):
+    for m in sorted(m for m in tied if m[0] in anchored and m not in slot):
         ckey = gtsam.symbol("c", len(ties) + len(tie_keys))
         cm = maps[m[0]]
         guess = frames[m[0]].transformFrom(cm.lin_point[cm.index[m[1]]])
-        values.insert(ckey, gtsam.Point2(float(guess[0]), float(guess[1])))
-        key_of[m] = ckey
+        values.insert(ckey, np.asarray(guess, dtype=float).reshape(2))
+        slot[m] = (ckey, 0)
         tie_keys.append(ckey)
 
     if values.size() == 0:
@@ -691,13 +746,13 @@ def solve_neighborhood(
         cm = maps[r]
         if cm.size == 0:
             continue
-        keys = [key_of[(r, int(lid))] for lid in cm.ids.tolist()]
+        layout = _layout([slot[(r, int(lid))] for lid in cm.ids.tolist()])
         if r == owner:
-            graph.add(_linear_factor(cm, keys, None))
+            graph.add(_linear_factor(cm, layout, None))
         elif r in fixed:
-            graph.add(_linear_factor(cm, keys, fixed[r]))
+            graph.add(_linear_factor(cm, layout, fixed[r]))
         else:
-            graph.add(_transform_factor(cm, nb_transform_key(r), keys))
+            graph.add(_transform_factor(cm, nb_transform_key(r), layout))
 
     for f in tie_factors:
         graph.add(f)
@@ -709,20 +764,24 @@ def solve_neighborhood(
     )
     optimize_time = time.perf_counter() - t_opt
 
-    xy = np.array(
-        [result.atPoint2(nb_landmark_key(*ms[0])) for ms in member_lists], dtype=float
-    ).reshape(-1, 2)
+    xy = np.zeros((len(member_lists), 2))
+    for key, lands in zip(block_keys, block_lands, strict=True):
+        xy[lands] = result.atVector(key).reshape(-1, 2)
     cov = None
     if covariances and member_lists:
-        lkeys = [nb_landmark_key(*ms[0]) for ms in member_lists]
         if covariance_method == "marginals":
             marg = gtsam.Marginals(graph, result)
-            cov = np.array([marg.marginalCovariance(key) for key in lkeys]).reshape(-1, 2, 2)
+            cov = np.zeros((len(member_lists), 2, 2))
+            for key, lands in zip(block_keys, block_lands, strict=True):
+                c = np.asarray(marg.marginalCovariance(key))
+                idx = np.arange(len(lands))
+                cov[lands] = c.reshape(len(lands), 2, len(lands), 2)[idx, :, idx, :]
         else:
-            cov = _dense_marginals(
+            cov = np.zeros((len(member_lists), 2, 2))
+            cov[np.concatenate(block_lands)] = _dense_marginals(
                 graph,
                 result,
-                lkeys,
+                block_keys,
                 [nb_transform_key(r) for r in robots if r != owner and r not in fixed]
                 + tie_keys,
             )

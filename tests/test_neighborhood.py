@@ -20,8 +20,7 @@ from robot_agent.condense import Condensed
 from robot_agent.local_sam import LocalSAM
 from robot_agent.neighborhood import (
     MAX_LANDMARK_ID,
-    MAX_ROBOT_ID,
-    nb_landmark_key,
+    nb_block_key,
     nb_transform_key,
     outvoted,
     resolve_outvoted,
@@ -294,49 +293,74 @@ def test_bound_selection_and_chains():
 
 
 def test_keys_distinct_over_range():
-    robots = [0, 1, 9_999, 10_000, MAX_ROBOT_ID]
-    lids = [0, 1, 999_999, 1_000_000, MAX_LANDMARK_ID]
-    keys = {nb_landmark_key(r, i) for r in robots for i in lids}
-    keys |= {nb_transform_key(r) for r in robots}
-    keys |= {gtsam.symbol("x", 400), gtsam.symbol("l", 1_000_000)}
-    assert len(keys) == len(robots) * len(lids) + len(robots) + 2
-    sym = gtsam.Symbol(nb_landmark_key(10_000, 1_000_000))
-    assert chr(sym.chr()) == "m" and sym.index() == (10_000 << 32) | 1_000_000
-    with pytest.raises(ValueError):
-        nb_landmark_key(MAX_ROBOT_ID + 1, 0)
-    with pytest.raises(ValueError):
-        nb_landmark_key(0, MAX_LANDMARK_ID + 1)
+    robots = [0, 1, 9_999, 10_000, 2**24 - 1]
+    blocks = [0, 1, 999_999, 2**40]
+    keys = {nb_block_key(i) for i in blocks} | {nb_transform_key(r) for r in robots}
+    keys |= {gtsam.symbol("x", 400), gtsam.symbol("l", 1_000_000), gtsam.symbol("c", 0)}
+    assert len(keys) == len(blocks) + len(robots) + 3
+    sym = gtsam.Symbol(nb_block_key(2**40))
+    assert chr(sym.chr()) == "b" and sym.index() == 2**40
 
 
-def test_transform_factor_jacobians_numerically():
-    from robot_agent.neighborhood import _transform_factor
+def _map_gaussian_error(cm: Condensed, frame: gtsam.Pose2, pts: np.ndarray) -> float:
+    """The condensed map's negative log density (constant as in its factor) at landmarks
+    ``pts`` (n, 2) in the owner's frame, its frame at ``frame``."""
+    x = np.asarray([frame.transformTo(p) for p in pts]).reshape(-1)
+    r, b = cm.sqrt_information
+    d = x - cm.lin_point.reshape(-1)
+    return 0.5 * d @ cm.information @ d - cm.vector @ d + 0.5 * b @ b
 
-    rng = np.random.default_rng(1)
-    n = 4
+
+# Landmarks 3, 0 of a 5-landmark map in block 0, 4, 1 in block 1, landmark 2 a centroid:
+# the variables hold them out of the map's own order.
+_SLOTS = [(1, 1), (1, 0), (2, 0), (0, 0), (0, 1)]
+
+
+def _blocked_map(rng):
+    from robot_agent.neighborhood import _layout
+
+    n = 5
     a = rng.normal(size=(2 * n, 2 * n))
     cm = Condensed(
         np.arange(n), rng.normal(size=(n, 2)), a.T @ a + np.eye(2 * n), rng.normal(size=2 * n), 1, 0
     )
-    tkey = nb_transform_key(1)
-    lkeys = [nb_landmark_key(1, i) for i in range(n)]
-    f = _transform_factor(cm, tkey, lkeys)
+    keys = [nb_block_key(0), nb_block_key(1), gtsam.symbol("c", 0)]
+    layout = _layout([(keys[k], pos) for k, pos in _SLOTS])
+    return cm, keys, layout
+
+
+def _random_values(rng, keys, tkey=None, frame=None):
     v = gtsam.Values()
-    v.insert(tkey, gtsam.Pose2(0.4, -0.3, 0.8))
-    for k in lkeys:
-        v.insert(k, gtsam.Point2(*rng.normal(size=2)))
-    jf = f.linearize(v)
+    if tkey is not None:
+        v.insert(tkey, frame)
+    for k, dim in zip(keys, (4, 4, 2), strict=True):
+        v.insert(k, rng.normal(size=dim))
+    return v
+
+
+def test_transform_factor_jacobians_numerically():
+    """A map's factor over landmark blocks that hold its landmarks out of its own order
+    (and a centroid): analytic Jacobians against finite differences, and the residual is
+    the condensed Gaussian of the landmarks read back in the map's order."""
+    from robot_agent.neighborhood import _transform_factor
+
+    rng = np.random.default_rng(1)
+    cm, keys, layout = _blocked_map(rng)
+    tkey = nb_transform_key(1)
+    f = _transform_factor(cm, tkey, layout)
+    v = _random_values(rng, keys, tkey, gtsam.Pose2(0.4, -0.3, 0.8))
     order = gtsam.Ordering()
-    for k in [tkey] + lkeys:
+    for k in [tkey] + keys:
         order.push_back(k)
     g = gtsam.GaussianFactorGraph()
-    g.add(jf)
+    g.add(f.linearize(v))
     jac, _ = g.jacobian(order)
     e0 = f.unwhitenedError(v)
     num = np.zeros_like(jac)
     eps = 1e-6
     col = 0
-    for k in [tkey] + lkeys:
-        dim = 3 if k == tkey else 2
+    for k in [tkey] + keys:
+        dim = 3 if k == tkey else v.atVector(k).shape[0]
         for d in range(dim):
             w = gtsam.Values(v)
             delta = np.zeros(dim)
@@ -344,13 +368,30 @@ def test_transform_factor_jacobians_numerically():
             if k == tkey:
                 w.update(k, v.atPose2(k).retract(delta))
             else:
-                w.update(k, v.atPoint2(k) + delta)
+                w.update(k, v.atVector(k) + delta)
             num[:, col] = (f.unwhitenedError(w) - e0) / eps
             col += 1
     assert np.abs(jac - num).max() < 1e-4 * max(1.0, np.abs(num).max())
-    # The residual is the condensed Gaussian: 0.5 ||r||^2 = 0.5 d'Hd - eta'd + const.
+    pts = np.array([v.atVector(keys[k])[2 * pos : 2 * pos + 2] for k, pos in _SLOTS])
+    assert f.error(v) == pytest.approx(_map_gaussian_error(cm, v.atPose2(tkey), pts), rel=1e-9)
     r, b = cm.sqrt_information
     assert np.allclose(r.T @ b, cm.vector)
+
+
+def test_linear_factor_is_the_condensed_gaussian():
+    """The own (or a fixed-frame) map's linear factor over out-of-order blocks equals the
+    condensed Gaussian at any landmark values, with or without a frame."""
+    from robot_agent.neighborhood import _linear_factor
+
+    rng = np.random.default_rng(2)
+    cm, keys, layout = _blocked_map(rng)
+    for frame in (None, gtsam.Pose2(0.4, -0.3, 0.8)):
+        f = _linear_factor(cm, layout, frame)
+        for _ in range(5):
+            v = _random_values(rng, keys)
+            pts = np.array([v.atVector(keys[k])[2 * pos : 2 * pos + 2] for k, pos in _SLOTS])
+            want = _map_gaussian_error(cm, frame or gtsam.Pose2(), pts)
+            assert f.error(v) == pytest.approx(want, rel=1e-9)
 
 
 def test_three_robots_unknown_frames_equal_centralized():

@@ -456,16 +456,42 @@ class CentralizedReference:
         est = estimate if estimate is not None else self.isam.calculateEstimate()
         return {t: np.asarray(est.atPoint2(self.landmark_key(t))) for t in sorted(self._seen)}
 
+    SOLVE_MAX_ITERATIONS = 100
+
     def solve(self) -> gtsam.Values:
-        """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate."""
+        """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate.
+
+        Cholesky first; QR where gtsam finds the normal equations indeterminate or Cholesky
+        did not converge within ``SOLVE_MAX_ITERATIONS``. From the
+        ISAM2 estimate, paper_50 at 400 steps (20,000 poses) solved in 18.0 s with Cholesky
+        against 28.7 s with QR, both in 7 iterations to the same error (170781.5763) and
+        landmark RMSE (0.02449 m)."""
         self.update()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setLinearSolverType("MULTIFRONTAL_QR")
-        params.setMaxIterations(100)
-        params.setRelativeErrorTol(1e-10)
-        params.setAbsoluteErrorTol(1e-10)
         init = self.isam.calculateEstimate() if self.graph.size() else self.values
-        return gtsam.LevenbergMarquardtOptimizer(self.graph, init, params).optimize()
+
+        def batch(solver: str, start: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setLinearSolverType(solver)
+            params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
+            params.setRelativeErrorTol(1e-10)
+            params.setAbsoluteErrorTol(1e-10)
+            opt = gtsam.LevenbergMarquardtOptimizer(self.graph, start, params)
+            opt.optimize()
+            return opt
+
+        try:
+            opt = batch("MULTIFRONTAL_CHOLESKY", init)
+            if opt.iterations() < self.SOLVE_MAX_ITERATIONS:
+                return opt.values()
+            # Not converged: LM takes a failed (indeterminate) Cholesky solve as a reason to
+            # raise lambda, so a system too ill-conditioned for it crawls instead of failing.
+            init = opt.values()
+        except RuntimeError:
+            # gtsam's IndeterminantLinearSystemException: robots tied to the gauge only by
+            # their loose start prior can make the normal equations too ill-conditioned for
+            # Cholesky (the ISAM2 above hits it at paper scale); QR works on the Jacobian.
+            pass
+        return batch("MULTIFRONTAL_QR", init).values()
 
 
 def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> float:
