@@ -116,6 +116,8 @@ class NeighborhoodResult:
     initial_error: float = 0.0
     final_error: float = 0.0
     _row: dict[Member, int] = field(default_factory=dict, repr=False)
+    _report: list[NeighborhoodLandmark] | None = field(
+        default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self._row:
@@ -135,7 +137,13 @@ class NeighborhoodResult:
         return None if k is None else self.xy[k]
 
     def report(self) -> list[NeighborhoodLandmark]:
-        """The StepReport form (``neighborhood`` field)."""
+        """The StepReport form (``neighborhood`` field), built once: a kept solution is
+        reported again at every step until the next solve."""
+        if self._report is None:
+            self._report = self._build_report()
+        return self._report
+
+    def _build_report(self) -> list[NeighborhoodLandmark]:
         cov = self.cov if self.cov is not None else np.zeros((self.landmarks, 2, 2))
         return [
             NeighborhoodLandmark(
@@ -204,12 +212,16 @@ class _Layout:
     cols: list[np.ndarray]
     # Row of each of the map's landmarks in the concatenation of the variables' points.
     rows: np.ndarray = field(init=False, repr=False)
+    # Per variable, its columns among the map's 2n coordinates (x, y of cols[j]).
+    coords: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         order = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
         rows = np.empty_like(order)
         rows[order] = np.arange(order.size)
         object.__setattr__(self, "rows", rows)
+        object.__setattr__(self, "coords", [
+            np.column_stack((2 * c, 2 * c + 1)).reshape(-1) for c in self.cols])
 
     def points(self, v: gtsam.Values) -> np.ndarray:
         """(n, 2) the map's landmarks, in its own order, from the variables in ``v``."""
@@ -218,9 +230,7 @@ class _Layout:
     def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """``a`` (m, 2n), columns over the map's landmarks in its order, as (key, columns of
         that variable) terms."""
-        a3 = a.reshape(a.shape[0], -1, 2)
-        return [(int(k), a3[:, c, :].reshape(a.shape[0], 2 * len(c)))
-                for k, c in zip(self.keys, self.cols, strict=True)]
+        return [(int(k), a[:, c]) for k, c in zip(self.keys, self.coords, strict=True)]
 
 
 def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
@@ -283,7 +293,10 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     r, b = cm.sqrt_information
     n = cm.size
     x0 = cm.lin_point.reshape(-1)
-    r3 = r.reshape(2 * n, n, 2)
+    r2 = r.reshape(2 * n * n, 2)  # row (i, k): R[i, 2k:2k+2], landmark k's two columns
+    rx, ry = np.ascontiguousarray(r[:, 0::2]), np.ascontiguousarray(r[:, 1::2])
+    # d e / d T: the translation columns do not depend on the state.
+    jt_xy = np.column_stack((-rx.sum(1), -ry.sum(1)))
     tk = int(tkey)
     keys = [tk] + [int(k) for k in layout.keys]
 
@@ -296,11 +309,10 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
         e = r @ (q.reshape(-1) - x0) - b
         if jac is not None:
             jt = np.empty((2 * n, 3))
-            jt[:, 0] = -r3[:, :, 0].sum(1)
-            jt[:, 1] = -r3[:, :, 1].sum(1)
-            jt[:, 2] = r3[:, :, 0] @ q[:, 1] - r3[:, :, 1] @ q[:, 0]
+            jt[:, :2] = jt_xy
+            jt[:, 2] = rx @ q[:, 1] - ry @ q[:, 0]
             rt = np.array([[c, s], [-s, c]])  # Rot^T
-            jl = (r3 @ rt).reshape(2 * n, 2 * n)  # block k = R[:, k] @ Rot^T
+            jl = (r2 @ rt).reshape(2 * n, 2 * n)  # block k = R[:, k] @ Rot^T: one GEMM
             jac[0] = jt
             for j, (_, blk) in enumerate(layout.blocks(jl)):
                 jac[j + 1] = blk
