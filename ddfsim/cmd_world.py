@@ -126,7 +126,10 @@ def run(args: argparse.Namespace) -> int:
 
             sinks = replay_sinks(cfg, sink)  # as `ddfsim replay --mode memory`
         cpu0 = time.process_time()
-        recorder = Recorder(cfg, out, world, mode=args.mode, sinks=sinks)
+        # The centralized reference in a child process: its updates overlap the agents'
+        # steps instead of stalling them (world_server/central_process.py).
+        recorder = Recorder(cfg, out, world, mode=args.mode, sinks=sinks,
+                            central_process=True)
         recorder.extra["run_id"] = args.run_id
         server = WorldServer(
             cfg, bus, args.run_id, world, recorder,

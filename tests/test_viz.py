@@ -212,6 +212,12 @@ def test_synthetic_recording_has_every_entity(tmp_path):
     assert rec["world/obstacles"]["components"] >= {"LineStrips2D:strips"}
     assert rec["world/landmarks"]["components"] >= {"Points2D:positions"}
     assert rec["world/robots/0"]["components"] >= {"Points2D:positions", "Arrows2D:vectors"}
+    # Truth styles (colour, size, label) are static; the positions come every step.
+    assert rec["world/robots/0"]["static"]
+    assert rec["world/robots/0"]["components"] >= {"Points2D:colors", "Points2D:labels",
+                                                   "Arrows2D:colors"}
+    assert rec["world/robots/0/trail"]["components"] >= {"LineStrips2D:strips",
+                                                         "LineStrips2D:colors"}
     # The step timeline spans the run.
     assert rec["world/robots/0"]["steps"] == set(range(n_steps))
     assert rec["network/links"]["steps"] == set(range(n_steps))

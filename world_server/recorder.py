@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -25,7 +26,8 @@ import numpy as np
 from common import config as cfgmod
 from common.config import Config
 from common.messages import StepReport
-from world_server.scoring import CentralizedReference, Scorer, landmark_rmse
+from world_server.central_process import InlineCentral, ProcessCentral
+from world_server.scoring import Scorer, landmark_rmse
 
 METRIC_COLUMNS = [
     "step",
@@ -46,6 +48,9 @@ METRIC_COLUMNS = [
     "nees_neighborhood",
     "rmse_centralized_m",
 ]
+
+
+_CENTRAL_COLUMN = METRIC_COLUMNS.index("rmse_centralized_m")
 
 
 class Sink(Protocol):
@@ -82,6 +87,11 @@ class Recorder:
 
     ``centralized_every``: steps between per-step centralized RMSE rows (the final batch
     solve always runs); 0 = only at the end; None (default) = ``cfg.run.centralized_every``.
+    ``central_process``: keep the centralized reference in a child process
+    (:class:`~world_server.central_process.ProcessCentral`), so its updates overlap the
+    agents' steps; a checkpoint step's rows (and the sinks' step) then wait for its RMSE,
+    and the steps after it wait behind it, so metrics.csv stays in step order. The
+    numbers are the same either way.
     """
 
     def __init__(
@@ -92,6 +102,7 @@ class Recorder:
         mode: str,
         centralized_every: int | None = None,
         sinks: list[Sink] | None = None,
+        central_process: bool = False,
     ) -> None:
         self.cfg = cfg
         self.out = Path(out_dir)
@@ -101,12 +112,15 @@ class Recorder:
         scen = world.scenario
         self.truth = np.asarray(scen.landmarks, float)
         self.scorer = Scorer(self.truth, cfg.agent.known_start)
-        self.central = CentralizedReference(
-            scen.starts, cfg.agent.prior_sigma_xy, cfg.agent.prior_sigma_theta,
-            robust_kernel=cfg.agent.robust_kernel, known_start=cfg.agent.known_start,
-        )
         # Centralized RMSE is scored like the agents': rigid fit unless frames are known.
         self._fit = not cfg.agent.known_start
+        self.central = (ProcessCentral if central_process else InlineCentral)(
+            np.asarray(scen.starts, float), cfg.agent.prior_sigma_xy,
+            cfg.agent.prior_sigma_theta, cfg.agent.robust_kernel, cfg.agent.known_start,
+            self.truth, self._fit, (cfg.sensing.sigma_bearing, cfg.sensing.sigma_range),
+        )
+        # Steps scored but not yet written: (step, checkpoint?, rows, sink arguments).
+        self._unwritten: deque[tuple[int, bool, list, tuple]] = deque()
         self.centralized_every = (
             cfg.run.centralized_every if centralized_every is None else int(centralized_every)
         )
@@ -123,23 +137,17 @@ class Recorder:
     def record_step(self, ws, reports: dict[int, StepReport], inbound: dict, live: set) -> None:
         """Score one step's reports and append the metrics rows."""
         cfg = self.cfg
-        for rid in range(cfg.robots.count):
-            self.central.add(
-                rid,
-                ws.step,
-                ws.odometry[rid],
-                ws.measurements[rid],
-                ws.truth_ids[rid],
-                cfg.sensing.sigma_bearing,
-                cfg.sensing.sigma_range,
-            )
-        c_rmse = float("nan")
+        self.central.add_step(ws.step, [
+            (rid, ws.odometry[rid], ws.measurements[rid], ws.truth_ids[rid])
+            for rid in range(cfg.robots.count)
+        ])
         last = ws.step == cfg.run.steps - 1
-        # The reference is only read every centralized_every steps: fold the steps in then,
-        # with two extra relinearizations (per step it cost 0.2 s a step at 50 robots).
-        if self.centralized_every and (ws.step % self.centralized_every == 0 or last):
-            self.central.update(extra_iterations=2)
-            c_rmse = landmark_rmse(self.central.landmarks(), self.truth, fit=self._fit)
+        # The reference is only read every centralized_every steps: it is brought up to
+        # date then (per step it cost 0.2 s a step at 50 robots).
+        checkpoint = bool(self.centralized_every) and (
+            ws.step % self.centralized_every == 0 or last)
+        if checkpoint:
+            self.central.request(ws.step)
         scores = {}
         rows = []
         for rid in sorted(reports):
@@ -168,22 +176,38 @@ class Recorder:
                 _fmt(sc.rmse_local_m),
                 _fmt(sc.rmse_neighborhood_m),
                 _fmt(sc.nees_neighborhood),
-                _fmt(c_rmse),
+                "",  # rmse_centralized_m: filled in at a checkpoint by _write
             ]
             rows.append(row)
-            self._csv.writerow(row)
             if m.neighborhood_time_s > 0:
                 self.neighborhood_times.append(m.neighborhood_time_s)
             self.last_reports[rid] = rep
         self.steps = ws.step + 1
-        for sink in self.sinks:
-            sink.record_step(ws, reports, scores, rows)
+        self._unwritten.append((ws.step, checkpoint, rows, (ws, reports, scores)))
+        self._write(wait=False)
+
+    def _write(self, wait: bool) -> None:
+        """Write the scored steps whose centralized RMSE is known, in step order (with
+        ``wait``, all of them: at the end of the run)."""
+        while self._unwritten:
+            step, checkpoint, rows, sink_args = self._unwritten[0]
+            if checkpoint:
+                c_rmse = self.central.take(step, wait=wait)
+                if c_rmse is None:
+                    return
+                for row in rows:
+                    row[_CENTRAL_COLUMN] = _fmt(c_rmse)
+            self._unwritten.popleft()
+            self._csv.writerows(rows)
+            for sink in self.sinks:
+                sink.record_step(*sink_args, rows)
 
     def finish(self, counters, dead_since: dict[int, int], wall_s: float, setup_s: float) -> dict:
         """Final centralized solve, summary.json and final_estimates.json."""
+        self._write(wait=True)
         self._csv_file.close()
-        est = self.central.solve()
-        central = self.central.landmarks(est)
+        central = self.central.solve()
+        self.central.close()
         c_rmse = landmark_rmse(central, self.truth, fit=self._fit)
         # Centralized error restricted to each robot's final neighborhood landmarks.
         per_robot_c = []
