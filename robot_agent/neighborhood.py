@@ -330,15 +330,16 @@ def _dense_marginals(
     """(N, 2, 2) marginal covariances of the points of Vector ``landmark_keys`` (in the
     order of those keys, then of each one's points) from the dense information.
 
-    gtsam linearizes at ``values`` and gives the whitened dense Jacobian ``A`` (columns:
-    landmarks, then ``other_keys``); ``H = A' A`` is factored once (Cholesky) and only the
-    2x2 diagonal blocks of ``H^-1`` are formed. Same numbers as ``gtsam.Marginals``.
+    gtsam linearizes at ``values`` and gives the dense information ``H = A' A`` (columns:
+    landmarks, then ``other_keys``); it is factored once (Cholesky) and only the 2x2
+    diagonal blocks of ``H^-1`` are formed. Same numbers as ``gtsam.Marginals``.
     """
     order = gtsam.Ordering()
     for key in list(landmark_keys) + list(other_keys):
         order.push_back(int(key))
-    a, _ = graph.linearize(values).jacobian(order)
-    h = a.T @ a
+    # gtsam sums the factors' own Gram matrices (block-sparse; with landmark blocks it took
+    # 0.23 ms where the dense Jacobian and A'A took 0.43 ms at 94 landmarks).
+    h, _ = graph.linearize(values).hessian(order)
     n = sum(values.atVector(int(k)).shape[0] for k in landmark_keys) // 2
     idx = np.arange(n)
     # LAPACK: Cholesky (dpotrf), then the inverse from it (dpotri, n^3 / 3 + n^3 / 3
