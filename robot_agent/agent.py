@@ -43,7 +43,6 @@ from common.messages import (
     Outgoing,
     StepInput,
     StepReport,
-    unpack_upper,
 )
 from common.rng import generator
 from robot_agent.association import (
@@ -55,7 +54,13 @@ from robot_agent.association import (
     match_maps,
 )
 from robot_agent.cache import MapCache
-from robot_agent.condense import Condensed, LaggedCondenser, condense, to_message
+from robot_agent.condense import (
+    Condensed,
+    LaggedCondenser,
+    condense,
+    from_message,
+    to_message,
+)
 from robot_agent.local_sam import LocalSAM, pose_key
 from robot_agent.neighborhood import (
     NeighborhoodResult,
@@ -67,23 +72,22 @@ from robot_agent.reassociate import DetectionLog, reassociate
 from robot_agent.relocalize import LocalAssociator
 
 
-def _implausible(cm: CondensedMap, step: int, robots: int) -> str | None:
-    """Why ``cm`` cannot be a robot's condensed map at ``step``, or None."""
+def _implausible(
+    cm: CondensedMap, step: int, robots: int
+) -> tuple[str | None, Condensed | None]:
+    """Why ``cm`` cannot be a robot's condensed map at ``step`` (or None), and its numpy
+    form when it can (decoded and factored once: the cache keeps it)."""
     if not 0 <= cm.robot < robots:
-        return f"origin robot {cm.robot} not in the team"
+        return f"origin robot {cm.robot} not in the team", None
     if cm.version > step:
-        return f"version {cm.version} is after step {step}"
+        return f"version {cm.version} is after step {step}", None
     ids = cm.landmark_ids.numpy(check=False)
     if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= 2**32):
-        return "landmark id out of range"
-    n = 2 * ids.shape[0]
-    if n:
-        h = unpack_upper(cm.information_upper.numpy(check=False).astype(float), n)
-        try:
-            np.linalg.cholesky(h)
-        except np.linalg.LinAlgError:
-            return "information matrix not positive definite"
-    return None
+        return "landmark id out of range", None
+    decoded = from_message(cm)
+    if decoded.size and decoded.cholesky is None:
+        return "information matrix not positive definite", None
+    return None, decoded
 
 
 # Two frames of one map "disagree" when its centroid lands this far apart under them, or
@@ -154,6 +158,7 @@ class Agent:
         self._searches_left: int | None = None  # full map searches left this refresh
         self._chosen: set[int] = set()  # the robots of the last neighborhood
         self.rejected = 0  # delivered maps dropped as implausible (see _screen)
+        self._screened: list[Condensed] = []  # this step's accepted maps, decoded
         self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
 
@@ -458,6 +463,9 @@ class Agent:
         self.last_step = si.step
         self._contacts = {int(c) for c in si.contacts}
         self.cache.receive_all(self._screen(si.delivered, si.step))
+        for decoded in self._screened:
+            self.cache.prime(decoded)  # the cache keeps those still newest
+        self._screened.clear()
         z = si.measurements.numpy("measurements")
 
         t0 = time.perf_counter()
@@ -601,9 +609,10 @@ class Agent:
                 if cached is not None and cm.version <= cached:
                     keep.append(cm)  # the cache ignores it anyway
                     continue
-                why = _implausible(cm, step, self.cfg.robots.count)
+                why, decoded = _implausible(cm, step, self.cfg.robots.count)
                 if why is None:
                     keep.append(cm)
+                    self._screened.append(decoded)
                 else:
                     self.rejected += 1
             out.append(mm if len(keep) == len(mm.maps) else msgspec.structs.replace(

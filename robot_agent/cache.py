@@ -83,6 +83,17 @@ class MapCache:
             self._decoded[r] = d
         return d
 
+    def prime(self, decoded: Condensed) -> bool:
+        """Keep ``decoded`` as the numpy form of the cached entry of its robot when that
+        entry has its version (a received map its screen already decoded, so it is not
+        decoded twice). Returns whether it was kept."""
+        r = int(decoded.robot)
+        cm = self._maps.get(r)
+        if cm is None or cm.version != decoded.version:
+            return False
+        self._decoded[r] = decoded
+        return True
+
     def known_to(self, contact: int) -> dict[int, int]:
         """Origin -> newest version ``contact`` is known to have (a copy)."""
         return dict(self._known.get(int(contact), {}))

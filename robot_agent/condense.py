@@ -22,6 +22,7 @@ from functools import cached_property
 
 import gtsam
 import numpy as np
+from scipy.linalg import lapack, solve_triangular
 
 from common.messages import Array, CondensedMap, pack_upper, unpack_upper
 
@@ -69,11 +70,11 @@ class Condensed:
         m = h.shape[0]
         if m == 0:
             return np.zeros((0, 0)), np.zeros(0)
-        try:
-            low = np.linalg.cholesky(h)
+        low = self.cholesky
+        if low is not None:
             r = low.T
-            b = np.linalg.solve(low, self.vector)
-        except np.linalg.LinAlgError:
+            b = solve_triangular(low, self.vector, lower=True)
+        else:
             w, v = np.linalg.eigh(h)
             s = np.sqrt(np.clip(w, 0.0, None))
             r = s[:, None] * v.T
@@ -84,10 +85,26 @@ class Condensed:
         return r, b
 
     @cached_property
+    def cholesky(self) -> np.ndarray | None:
+        """Lower-triangular ``L`` with ``L L' = H``, or None when H is not numerically
+        positive definite (computed once: the screen of a received map, its square-root
+        information and its covariance share it)."""
+        try:
+            return np.linalg.cholesky(self.information)
+        except np.linalg.LinAlgError:
+            return None
+
+    @cached_property
     def covariance(self) -> np.ndarray:
         """(2n, 2n) covariance [m^2]: the inverse of the information matrix."""
         if self.size == 0:
             return np.zeros((0, 0))
+        low = self.cholesky
+        if low is not None:
+            # From the Cholesky factor (LAPACK dpotri): half the flops of a general inverse.
+            inv, info = lapack.dpotri(low, lower=1)
+            if info == 0:
+                return np.tril(inv) + np.tril(inv, -1).T  # dpotri writes the lower half
         return np.linalg.inv(self.information)
 
     @cached_property

@@ -125,3 +125,22 @@ def test_receive_order_independent():
     for c in (1, 2, 3):
         assert a.known_to(c) == b.known_to(c)
     assert a.known_to(2)[0] == 9  # our own map relayed back: known to the relay
+
+
+def test_prime_keeps_a_decoded_form_only_for_the_cached_version():
+    """A received map decoded by the agent's screen is kept as the entry's numpy form only
+    if that entry is of its version; either way ``decoded`` equals a fresh decode."""
+    from robot_agent.condense import from_message
+
+    c = MapCache(0)
+    c.offer(_cm(1, 3), from_contact=1)
+    stale = from_message(_cm(1, 2))
+    assert not c.prime(stale)
+    fresh = from_message(_cm(1, 3))
+    assert c.prime(fresh) and c.decoded(1) is fresh
+    assert not c.prime(from_message(_cm(2, 1)))  # no entry of robot 2
+    c.offer(_cm(1, 4), from_contact=1)
+    d = c.decoded(1)
+    assert d is not fresh and d.version == 4
+    ref = from_message(_cm(1, 4))
+    assert np.array_equal(d.ids, ref.ids) and np.array_equal(d.information, ref.information)
