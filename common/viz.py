@@ -423,6 +423,7 @@ class RerunSink:
         if self.focus is None:
             self.focus = list(range(n_robots)) if n_robots <= 5 else [0]
         self._focus = set(self.focus)
+        self._truth_styled.clear()  # a new stream has none of them yet
         bp = default_blueprint(size, n_robots, self.focus)
         self.rec = rec = _open_stream(
             self.app_id, self.recording_id, self.path, self.viewer, self.url, bp,

@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_CONNECT
     server = None
     sink = None
+    recorder = None
     completed = False
     try:
         sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
@@ -149,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"ddfsim world: {exc}", file=sys.stderr)
             return EXIT_JOIN
     finally:
+        if recorder is not None and not completed:
+            recorder.abort()  # keep the steps scored so far (their rows may wait)
         if sink is not None:
             sink.close()
         if server is not None:

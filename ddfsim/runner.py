@@ -49,7 +49,12 @@ def run_memory(
         recorder,
         ServerOptions(wait_for_tokens=False, pump=pool.poll, on_step=on_step),
     )
+    completed = False
     try:
-        return server.run()
+        summary = server.run()
+        completed = True
+        return summary
     finally:
+        if not completed:
+            recorder.abort()  # keep the steps scored so far
         bus.close()

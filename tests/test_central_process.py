@@ -71,3 +71,87 @@ def test_a_lost_child_gives_nan_and_no_landmarks():
         assert proc.solve() == {}
     finally:
         proc.close()
+
+
+def test_a_silent_child_is_given_up_on_not_waited_for_forever(monkeypatch):
+    """A child that stops answering (here: stopped) costs WAIT_S once, then the reference
+    is lost: the next checkpoint and the final solve do not wait again."""
+    import os
+    import signal
+    import time
+
+    cfg = cfgmod.load(None, {"run.steps": 3})
+    world = World(cfg)
+    proc = ProcessCentral(*_args(world, cfg))
+    monkeypatch.setattr(proc, "WAIT_S", 1.0)
+    try:
+        os.kill(proc._proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        for _ in range(2):
+            ws = world.step()
+            proc.add_step(ws.step, [(r, ws.odometry[r], ws.measurements[r], ws.truth_ids[r])
+                                    for r in range(cfg.robots.count)])
+            proc.request(ws.step)
+        assert math.isnan(proc.take(0, wait=True)) and math.isnan(proc.take(1, wait=True))
+        assert proc.solve() == {}
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        os.kill(proc._proc.pid, signal.SIGCONT)
+        proc.close()
+
+
+def test_an_error_in_the_child_is_reported_and_costs_only_the_reference(caplog):
+    """A reference that raises (here: a measurement of an unknown robot) ends the child; the
+    world is told why and gets NaN."""
+    cfg = cfgmod.load(None, {"run.steps": 3})
+    world = World(cfg)
+    proc = ProcessCentral(*_args(world, cfg))
+    try:
+        ws = world.step()
+        proc.add_step(ws.step, [(99, None, ws.measurements[0], ws.truth_ids[0])])
+        proc.request(ws.step)
+        with caplog.at_level("WARNING", logger="ddfsim.world"):
+            assert math.isnan(proc.take(ws.step, wait=True))
+        assert "error in the child: IndexError" in caplog.text
+    finally:
+        proc.close()
+
+
+def test_a_failed_run_keeps_every_scored_row(tmp_path, monkeypatch):
+    """Rows of a checkpoint wait for the child's RMSE; a run that fails while they wait
+    still writes them (the unanswered RMSE left empty), and every step before."""
+    import csv
+    import os
+    import signal
+
+    import pytest
+
+    import ddfsim.runner as runner
+    from world_server.recorder import Recorder
+
+    made = []
+
+    def recorder(*a, **kw):
+        made.append(Recorder(*a, **kw, central_process=True))
+        return made[-1]
+
+    def on_step(k):
+        if k == 9:  # before the checkpoint of step 10 is asked for: it is never answered
+            os.kill(made[0].central._proc.pid, signal.SIGSTOP)
+        if k == 12:
+            raise RuntimeError("stop here")
+
+    monkeypatch.setattr(runner, "Recorder", recorder)
+    cfg = cfgmod.load(None, {"run.steps": 20})
+    try:
+        with pytest.raises(RuntimeError, match="stop here"):
+            runner.run_memory(cfg, tmp_path, on_step=on_step)
+    finally:
+        os.kill(made[0].central._proc.pid, signal.SIGCONT)
+        made[0].central.close()
+    with open(tmp_path / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted({int(r["step"]) for r in rows}) == list(range(13))
+    assert len(rows) == 13 * cfg.robots.count
+    assert {r["rmse_centralized_m"] != "" for r in rows if r["step"] == "0"} == {True}
+    assert {r["rmse_centralized_m"] for r in rows if r["step"] == "10"} == {""}

@@ -8,7 +8,9 @@ stalled the agents: they finish the one step the pipelined loop gives them ahead
 :class:`ProcessCentral` runs the reference in a child process instead; the Recorder
 writes a checkpoint's rows once its RMSE arrives. :class:`InlineCentral` (memory mode,
 where nothing overlaps anyway) computes it at once. Both run the same code on the same
-inputs in the same order, so they give identical numbers.
+inputs in the same order, so they give identical numbers. Where the reference itself fails
+(gtsam raises), inline ends the run, as it always did; in a child it costs only the
+reference (NaN, and a warning with the error).
 
 The child is the world's own (``multiprocessing``, spawn): its pipe carries the world's
 per-step truth and sensing to it, and RMSEs and landmarks back, never a mesh message.
@@ -19,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -74,22 +77,27 @@ class InlineCentral:
 
 
 def _serve(conn, args: tuple) -> None:
-    """The child's loop: the messages of :class:`ProcessCentral`, in order."""
+    """The child's loop: the messages of :class:`ProcessCentral`, in order. An error in
+    the reference is sent back (the world says so and goes on without it)."""
     central = InlineCentral(*args)
     while True:
         try:
             msg = conn.recv()
-        except EOFError:
-            return  # the world is gone
+        except (EOFError, KeyboardInterrupt):
+            return  # the world is gone (or interrupted with it: it cleans up)
         kind = msg[0]
-        if kind == "add":
-            central.add_step(msg[1], msg[2])
-        elif kind == "update":
-            central.request(msg[1])
-            conn.send(("rmse", msg[1], central.take(msg[1])))
-        elif kind == "solve":
-            conn.send(("landmarks", -1, central.solve()))
-        else:
+        try:
+            if kind == "add":
+                central.add_step(msg[1], msg[2])
+            elif kind == "update":
+                central.request(msg[1])
+                conn.send(("rmse", msg[1], central.take(msg[1])))
+            elif kind == "solve":
+                conn.send(("landmarks", -1, central.solve()))
+            else:
+                return
+        except Exception as exc:  # noqa: BLE001 - reported to the world, which goes on
+            conn.send(("error", -1, f"{type(exc).__name__}: {exc}"))
             return
 
 
@@ -97,8 +105,10 @@ class ProcessCentral:
     """:class:`InlineCentral` in a child process (same arguments).
 
     Requests are answered in order; :meth:`take` returns what has arrived. If the child
-    dies, the reference is lost, not the run: every RMSE still to come is NaN and the
-    final landmarks are empty (a warning says why).
+    dies, fails (its error is in the warning) or stays silent for ``WAIT_S`` while waited
+    for, the reference is lost, not the run: every RMSE still to come is NaN and the final
+    landmarks are empty (a warning says why). A full pipe blocks a send: the world then
+    waits for the child, as it did with the reference in its own loop.
     """
 
     # s; how long finish waits for a checkpoint or the final solve before giving up on it.
@@ -144,9 +154,21 @@ class ProcessCentral:
             return False
         if kind == "rmse":
             self._ready[step] = value
-        else:
+        elif kind == "landmarks":
             self._landmarks = value
+        else:
+            self._fail(f"error in the child: {value}")
+            return False
         return True
+
+    def _wait(self, done) -> None:
+        """Receive until ``done()`` or ``WAIT_S`` seconds; a silent child counts as lost."""
+        deadline = time.monotonic() + self.WAIT_S  # a bound on waiting, not logic
+        while not done() and self._failed is None:
+            if time.monotonic() > deadline:
+                self._fail(f"no answer within {self.WAIT_S:.0f} s")
+                return
+            self._receive(1.0)
 
     def add_step(self, step: int, entries: Sequence[Entry]) -> None:
         self._send(("add", step, list(entries)))
@@ -158,25 +180,23 @@ class ProcessCentral:
         while step not in self._ready and self._receive(0.0):
             pass
         if wait:
-            waited = 0.0
-            while step not in self._ready and self._failed is None and waited < self.WAIT_S:
-                self._receive(1.0)
-                waited += 1.0
+            self._wait(lambda: step in self._ready)
         if step not in self._ready and (self._failed is not None or wait):
             return math.nan
         return self._ready.pop(step, None)
 
     def solve(self) -> dict[int, np.ndarray]:
         self._send(("solve",))
-        waited = 0.0
-        while self._landmarks is None and self._failed is None and waited < self.WAIT_S:
-            self._receive(1.0)
-            waited += 1.0
+        self._wait(lambda: self._landmarks is not None)
         return self._landmarks if self._landmarks is not None else {}
 
     def close(self) -> None:
-        self._send(("stop",))
-        self._proc.join(5.0)
+        """Stop the child (idempotent)."""
+        if self._conn.closed:
+            return
+        if self._proc.is_alive():
+            self._send(("stop",))
+            self._proc.join(5.0)
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(5.0)

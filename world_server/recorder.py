@@ -186,14 +186,15 @@ class Recorder:
         self._unwritten.append((ws.step, checkpoint, rows, (ws, reports, scores)))
         self._write(wait=False)
 
-    def _write(self, wait: bool) -> None:
+    def _write(self, wait: bool, blank: bool = False) -> None:
         """Write the scored steps whose centralized RMSE is known, in step order (with
-        ``wait``, all of them: at the end of the run)."""
+        ``wait``, all of them: at the end of the run; with ``blank``, all of them now, an
+        unanswered checkpoint's centralized RMSE left empty)."""
         while self._unwritten:
             step, checkpoint, rows, sink_args = self._unwritten[0]
             if checkpoint:
                 c_rmse = self.central.take(step, wait=wait)
-                if c_rmse is None:
+                if c_rmse is None and not blank:
                     return
                 for row in rows:
                     row[_CENTRAL_COLUMN] = _fmt(c_rmse)
@@ -201,6 +202,15 @@ class Recorder:
             self._csv.writerows(rows)
             for sink in self.sinks:
                 sink.record_step(*sink_args, rows)
+
+    def abort(self) -> None:
+        """A run that ends without :meth:`finish` (an error, an interrupt): write every
+        scored step now, so metrics.csv and the sinks keep them, and stop the reference."""
+        try:
+            self._write(wait=False, blank=True)
+        finally:
+            self._csv_file.close()
+            self.central.close()
 
     def finish(self, counters, dead_since: dict[int, int], wall_s: float, setup_s: float) -> dict:
         """Final centralized solve, summary.json and final_estimates.json."""

@@ -461,8 +461,9 @@ class CentralizedReference:
     def solve(self) -> gtsam.Values:
         """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate.
 
-        Cholesky first; QR where gtsam finds the normal equations indeterminate or Cholesky
-        did not converge within ``SOLVE_MAX_ITERATIONS``. From the
+        Cholesky first; QR where gtsam finds the normal equations indeterminate, or where
+        Cholesky did not converge within ``SOLVE_MAX_ITERATIONS`` or gave up at LM's
+        largest lambda. From the
         ISAM2 estimate, paper_50 at 400 steps (20,000 poses) solved in 18.0 s with Cholesky
         against 28.7 s with QR, both in 7 iterations to the same error (170781.5763) and
         landmark RMSE (0.02449 m)."""
@@ -481,10 +482,12 @@ class CentralizedReference:
 
         try:
             opt = batch("MULTIFRONTAL_CHOLESKY", init)
-            if opt.iterations() < self.SOLVE_MAX_ITERATIONS:
+            upper = gtsam.LevenbergMarquardtParams().getlambdaUpperBound()
+            if opt.iterations() < self.SOLVE_MAX_ITERATIONS and opt.lambda_() < upper:
                 return opt.values()
-            # Not converged: LM takes a failed (indeterminate) Cholesky solve as a reason to
-            # raise lambda, so a system too ill-conditioned for it crawls instead of failing.
+            # Not converged, or given up at the largest lambda: LM takes a failed
+            # (indeterminate) Cholesky solve as a reason to raise lambda, so a system too
+            # ill-conditioned for it crawls or stops instead of failing.
             init = opt.values()
         except RuntimeError:
             # gtsam's IndeterminantLinearSystemException: robots tied to the gauge only by
