@@ -555,7 +555,7 @@ class RerunSink:
             if r not in self._truth_styled:
                 # Colours, sizes and labels never change: logged once, static, so that each
                 # step sends only the positions (a 50-robot step logged 2.5x faster).
-                # These entities are never cleared, which would hide static data too.
+                # These entities are never cleared (a clear may hide static data too).
                 color = self._color(r)
                 rec.log(
                     f"world/robots/{r}",
