@@ -409,7 +409,6 @@ class RerunSink:
         self.rec: rr.RecordingStream | None = None
         self.colors: np.ndarray | None = None
         self._trails: dict[int, deque] = {}
-        self._truth_styled: set[int] = set()  # robots whose static truth styles are logged
         self._shown: set[int] = set()
         self._series: dict[str, tuple[list[int], list[float]]] = {}
         self._buffered_steps = 0
@@ -423,7 +422,6 @@ class RerunSink:
         if self.focus is None:
             self.focus = list(range(n_robots)) if n_robots <= 5 else [0]
         self._focus = set(self.focus)
-        self._truth_styled.clear()  # a new stream has none of them yet
         bp = default_blueprint(size, n_robots, self.focus)
         self.rec = rec = _open_stream(
             self.app_id, self.recording_id, self.path, self.viewer, self.url, bp,
@@ -501,8 +499,25 @@ class RerunSink:
         return (int(c[0]) << 24) | (int(c[1]) << 16) | (int(c[2]) << 8) | alpha
 
     def _log_styles(self, n_robots: int) -> None:
-        """Static series styling, logged once: names and colours per robot."""
+        """Static styling, logged once: each robot's truth colour, size and label (so each
+        step sends only positions: a robot's truth and trail logged 2.5x faster; these
+        entities are never cleared, and a clear may hide static data too), and the metric
+        series' names and colours per robot."""
         rec = self.rec
+        for r in range(n_robots):
+            color = self._color(r)
+            rec.log(
+                f"world/robots/{r}",
+                rr.Points2D.from_fields(colors=[color], radii=_R_ROBOT,
+                                        labels=[f"robot {r}"], show_labels=True),
+                rr.Arrows2D.from_fields(colors=[color], radii=_W_LINE),
+                static=True,
+            )
+            rec.log(
+                f"world/robots/{r}/trail",
+                rr.LineStrips2D.from_fields(colors=[self._color(r, 200)], radii=_W_LINE),
+                static=True,
+            )
         for name in METRIC_SERIES:
             for r in range(n_robots):
                 rec.log(
@@ -552,24 +567,6 @@ class RerunSink:
         size = self._size()
         arrow = _heading(poses, 0.04 * size)
         for r in range(n):
-            if r not in self._truth_styled:
-                # Colours, sizes and labels never change: logged once, static, so that each
-                # step sends only the positions (a 50-robot step logged 2.5x faster).
-                # These entities are never cleared (a clear may hide static data too).
-                color = self._color(r)
-                rec.log(
-                    f"world/robots/{r}",
-                    rr.Points2D.from_fields(colors=[color], radii=_R_ROBOT,
-                                            labels=[f"robot {r}"], show_labels=True),
-                    rr.Arrows2D.from_fields(colors=[color], radii=_W_LINE),
-                    static=True,
-                )
-                rec.log(
-                    f"world/robots/{r}/trail",
-                    rr.LineStrips2D.from_fields(colors=[self._color(r, 200)], radii=_W_LINE),
-                    static=True,
-                )
-                self._truth_styled.add(r)
             rec.log(
                 f"world/robots/{r}",
                 rr.Points2D.from_fields(positions=poses[r : r + 1, :2]),

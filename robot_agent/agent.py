@@ -158,7 +158,6 @@ class Agent:
         self._searches_left: int | None = None  # full map searches left this refresh
         self._chosen: set[int] = set()  # the robots of the last neighborhood
         self.rejected = 0  # delivered maps dropped as implausible (see _screen)
-        self._screened: list[Condensed] = []  # this step's accepted maps, decoded
         self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
 
@@ -462,10 +461,10 @@ class Agent:
             raise ValueError(f"robot {self.robot}: step {si.step} after {self.last_step}")
         self.last_step = si.step
         self._contacts = {int(c) for c in si.contacts}
-        self.cache.receive_all(self._screen(si.delivered, si.step))
-        for decoded in self._screened:
-            self.cache.prime(decoded)  # the cache keeps those still newest
-        self._screened.clear()
+        delivered, decoded = self._screen(si.delivered, si.step)
+        self.cache.receive_all(delivered)
+        for d in decoded:
+            self.cache.prime(d)  # the cache keeps those still newest
         z = si.measurements.numpy("measurements")
 
         t0 = time.perf_counter()
@@ -595,13 +594,18 @@ class Agent:
         self.reassociations += 1
         return done.relabels
 
-    def _screen(self, delivered: list[MapMessage], step: int) -> list[MapMessage]:
+    def _screen(
+        self, delivered: list[MapMessage], step: int
+    ) -> tuple[list[MapMessage], list[Condensed]]:
         """Drop (and count in ``rejected``) delivered maps the cache would take but that
         cannot be a real robot's condensed map: an unknown origin, a version from the
         future (it would shadow that robot's real maps forever), landmark ids outside the
         key range, or an information matrix that is not positive definite (it would break
-        every neighborhood it enters). Decode has already checked types and shapes."""
+        every neighborhood it enters). Decode has already checked types and shapes.
+        Returns the messages kept and the numpy form of each map it checked and kept (decoded
+        and factored by the check, for the cache: :meth:`MapCache.prime`)."""
         out = []
+        screened: list[Condensed] = []
         for mm in delivered:
             keep = []
             for cm in mm.maps:
@@ -612,12 +616,12 @@ class Agent:
                 why, decoded = _implausible(cm, step, self.cfg.robots.count)
                 if why is None:
                     keep.append(cm)
-                    self._screened.append(decoded)
+                    screened.append(decoded)
                 else:
                     self.rejected += 1
             out.append(mm if len(keep) == len(mm.maps) else msgspec.structs.replace(
                 mm, maps=keep))
-        return out
+        return out, screened
 
     def _changed(self, old: Condensed, new: Condensed) -> bool:
         """Whether a fresh condensed map differs enough from the published one to be a new

@@ -682,10 +682,8 @@ def solve_neighborhood(
         guesses[k] = guess
         for m in ms:
             land_of[m] = k
-    # Landmark blocks: the landmarks of one set of robots are one Vector variable, each
-    # landmark two of its coordinates. gtsam eliminates block by block, and with one Point2
-    # per landmark its bookkeeping of 2x2 blocks cost 3x the arithmetic (a 94-landmark
-    # neighborhood of 4 maps: 1.1 ms to eliminate, 0.3 ms in 9 blocks).
+    # Landmark blocks (module docstring): the landmarks of one set of robots are one Vector
+    # variable, each landmark two of its coordinates.
     by_robots: dict[tuple[int, ...], list[int]] = {}
     for k, ms in enumerate(member_lists):
         by_robots.setdefault(tuple(sorted({r for r, _ in ms})), []).append(k)

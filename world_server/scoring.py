@@ -463,10 +463,9 @@ class CentralizedReference:
 
         Cholesky first; QR where gtsam finds the normal equations indeterminate, or where
         Cholesky did not converge within ``SOLVE_MAX_ITERATIONS`` or gave up at LM's
-        largest lambda. From the
-        ISAM2 estimate, paper_50 at 400 steps (20,000 poses) solved in 18.0 s with Cholesky
-        against 28.7 s with QR, both in 7 iterations to the same error (170781.5763) and
-        landmark RMSE (0.02449 m)."""
+        largest lambda. From the ISAM2 estimate, paper_50 at 400 steps (20,000 poses)
+        solved in 18.0 s with Cholesky against 28.7 s with QR, both in 7 iterations to the
+        same error (170781.5763) and landmark RMSE (0.02449 m)."""
         self.update()
         init = self.isam.calculateEstimate() if self.graph.size() else self.values
 
