@@ -352,6 +352,64 @@ def _open_stream(
 # --- the run recording -------------------------------------------------------------------
 
 
+# Steps of estimate and truth rows buffered before they go out as columns (file only).
+ROWS_FLUSH_STEPS = 50
+
+
+class _RowBuffer:
+    """Per-step rows of the high-volume entities, sent as one ``send_columns`` call per
+    entity and archetype instead of one ``log`` call per entity and step.
+
+    Why: a 50-robot run logged about 250 entities a step, and the per-call cost of
+    ``log`` (archetype construction, Arrow conversion, one chunk each) was most of the
+    world's recording time. The recording holds the same components at the same steps.
+    A ``Clear`` logged directly at a later step still wins over these rows (the store
+    orders by step, not by arrival), so rows may go out after it.
+
+    ``add(entity, archetype, **fields)``: one row at the current step (:meth:`at`); each
+    field is a batch (a sequence of instances: points (n, 2), ``[color]``, ``[strip]``).
+    """
+
+    def __init__(self) -> None:
+        self._step = 0
+        self._rows: dict[tuple[str, type], tuple[list[int], dict[str, list]]] = {}
+        self._steps: set[int] = set()
+
+    @property
+    def steps(self) -> int:
+        """Distinct steps buffered."""
+        return len(self._steps)
+
+    def at(self, step: int) -> None:
+        self._step = int(step)
+
+    def add(self, entity: str, archetype: type, **fields: Any) -> None:
+        steps, cols = self._rows.setdefault((entity, archetype), ([], {}))
+        if steps and set(cols) != set(fields):
+            raise ValueError(f"{entity}: rows of {archetype.__name__} with fields "
+                             f"{sorted(fields)}, earlier {sorted(cols)}")
+        steps.append(self._step)
+        self._steps.add(self._step)
+        for name, batch in fields.items():
+            cols.setdefault(name, []).append(batch)
+
+    def flush(self, rec: rr.RecordingStream | None) -> None:
+        if rec is not None:
+            for (entity, archetype), (steps, cols) in self._rows.items():
+                columns = []
+                for name, batches in cols.items():
+                    lengths = [len(b) for b in batches]
+                    if all(isinstance(b, np.ndarray) for b in batches):
+                        data = np.concatenate(batches, axis=0)
+                    else:
+                        data = [x for b in batches for x in b]
+                    columns.extend(archetype.columns(**{name: data}).partition(lengths))
+                rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, sequence=steps)],
+                                 columns=columns)
+        self._rows = {}
+        self._steps = set()
+
+
 class RerunSink:
     """Recorder sink writing the run's Rerun recording (``DIR/recording.rrd``).
 
@@ -412,6 +470,7 @@ class RerunSink:
         self._shown: set[int] = set()
         self._series: dict[str, tuple[list[int], list[float]]] = {}
         self._buffered_steps = 0
+        self._rows = _RowBuffer()
         self.steps_logged = 0
 
     # The recording opens lazily at the first step: by then the robot count is known and
@@ -547,6 +606,7 @@ class RerunSink:
             self._start(n)
         rec = self.rec
         rec.set_time(TIMELINE, sequence=int(ws.step))
+        self._rows.at(int(ws.step))
         self._log_truth(ws, poses)
         for r in range(n):
             rep, sc = reports.get(r), scores.get(r)
@@ -566,19 +626,15 @@ class RerunSink:
         n = poses.shape[0]
         size = self._size()
         arrow = _heading(poses, 0.04 * size)
+        rows = self._rows
         for r in range(n):
-            rec.log(
-                f"world/robots/{r}",
-                rr.Points2D.from_fields(positions=poses[r : r + 1, :2]),
-                rr.Arrows2D.from_fields(origins=poses[r : r + 1, :2], vectors=arrow[r : r + 1]),
-            )
+            rows.add(f"world/robots/{r}", rr.Points2D, positions=poses[r : r + 1, :2])
+            rows.add(f"world/robots/{r}", rr.Arrows2D, origins=poses[r : r + 1, :2],
+                     vectors=arrow[r : r + 1])
             trail = self._trails.setdefault(r, deque(maxlen=self.trail_steps))
             trail.append(poses[r, :2].copy())
             if len(trail) >= 2:
-                rec.log(
-                    f"world/robots/{r}/trail",
-                    rr.LineStrips2D.from_fields(strips=[np.asarray(trail)]),
-                )
+                rows.add(f"world/robots/{r}/trail", rr.LineStrips2D, strips=[np.asarray(trail)])
             if r not in self._focus:
                 continue
             meas = np.asarray(ws.measurements[r], float).reshape(-1, 2)
@@ -602,35 +658,29 @@ class RerunSink:
 
     def _log_estimates(self, r: int, rep: StepReport, sc, reports, scores, detail: bool):
         """Robot r's estimates in the world frame; ``detail``: labels, ellipses, segments."""
-        rec = self.rec
+        rec, rows = self.rec, self._rows
         tf = tuple(sc.transform)
         color = self._color(r)
         if rep.pose is not None:
             p = np.array([se2_compose(tf, rep.pose)])
-            rec.log(
-                f"robots/{r}/pose",
-                rr.Points2D(p[:, :2], colors=[self._color(r, 160)], radii=_R_ROBOT,
-                            labels=[f"robot {r} estimate"], show_labels=False),
-                rr.Arrows2D(origins=p[:, :2], vectors=_heading(p, 0.04 * self._size()),
-                            colors=[self._color(r, 160)], radii=_W_LINE),
-            )
+            c = [self._color(r, 160)]
+            rows.add(f"robots/{r}/pose", rr.Points2D, positions=p[:, :2], colors=c,
+                     radii=[_R_ROBOT], labels=[f"robot {r} estimate"], show_labels=[False])
+            rows.add(f"robots/{r}/pose", rr.Arrows2D, origins=p[:, :2],
+                     vectors=_heading(p, 0.04 * self._size()), colors=c, radii=[_W_LINE])
         ids = rep.local_ids.numpy()
         xy = rep.local_xy.numpy().reshape(-1, 2)
-        labels = [f"{r}:{int(i)}" for i in ids] if detail else None
-        rec.log(
-            f"robots/{r}/local_map",
-            rr.Points2D(se2_apply(tf, xy), colors=[self._color(r, 170)], radii=_R_LOCAL,
-                        labels=labels, show_labels=False if detail else None),
-        )
+        extra = ({"labels": [f"{r}:{int(i)}" for i in ids], "show_labels": [False]}
+                 if detail else {})
+        rows.add(f"robots/{r}/local_map", rr.Points2D, positions=se2_apply(tf, xy),
+                 colors=[self._color(r, 170)], radii=[_R_LOCAL], **extra)
         nb = rep.neighborhood
         if nb:
             nxy = se2_apply(tf, np.array([nl.xy for nl in nb], float))
-            labels = [_members_label(nl.members) for nl in nb] if detail else None
-            rec.log(
-                f"robots/{r}/neighborhood",
-                rr.Points2D(nxy, colors=[color], radii=_R_NEIGH, labels=labels,
-                            show_labels=False if detail else None),
-            )
+            extra = ({"labels": [_members_label(nl.members) for nl in nb],
+                      "show_labels": [False]} if detail else {})
+            rows.add(f"robots/{r}/neighborhood", rr.Points2D, positions=nxy, colors=[color],
+                     radii=[_R_NEIGH], **extra)
             if detail:
                 covs = np.array([nl.cov for nl in nb], float)
                 rec.log(
@@ -698,8 +748,11 @@ class RerunSink:
         self._buffered_steps += 1
         if self.viewer != "none" or self._buffered_steps >= 500:
             self._flush_series()
+        if self.viewer != "none" or self._rows.steps >= ROWS_FLUSH_STEPS:
+            self._rows.flush(self.rec)
 
     def _flush_series(self) -> None:
+        self._rows.flush(self.rec)
         for entity, (steps, values) in self._series.items():
             if steps:
                 self.rec.send_columns(

@@ -234,6 +234,58 @@ def test_synthetic_recording_has_every_entity(tmp_path):
     assert rc.RrdReader(path).blueprints()
 
 
+def _store_rows(path) -> list[tuple]:
+    """Every (entity, step, static, component, value) of a recording, sorted; the
+    recording's own properties (name, start time) left out."""
+    rows = []
+    for ch in rc.RrdReader(path).store().stream():
+        if ch.entity_path.startswith("/__properties"):
+            continue
+        rb = ch.to_record_batch()
+        steps = (rb.column("step").to_pylist() if "step" in rb.schema.names
+                 else [-1] * rb.num_rows)
+        for name in (n for n in rb.schema.names if ":" in n):
+            for i, v in enumerate(rb.column(name).to_pylist()):
+                if v is not None:
+                    rows.append((ch.entity_path, steps[i], ch.is_static, name, repr(v)))
+    return sorted(rows)
+
+
+class _LogEachRow:
+    """The oracle of the row buffer: every row logged at once, one ``log`` call each."""
+
+    def __init__(self, sink: RerunSink) -> None:
+        self.sink, self.steps = sink, 0
+
+    def at(self, step: int) -> None:
+        pass  # record_step has set the time
+
+    def add(self, entity: str, archetype: type, **fields) -> None:
+        self.sink.rec.log(entity, archetype.from_fields(**fields))
+
+    def flush(self, rec) -> None:
+        pass
+
+
+def test_rows_sent_as_columns_equal_one_log_call_per_row(tmp_path):
+    """The buffered estimate and truth rows (several steps per send_columns call, robot 1
+    cleared at step 0) give the recording that logging each row at its step gives."""
+    scen = synthetic_scenario(n_robots=3)
+    dumps = []
+    for name, direct in (("columns", False), ("log", True)):
+        sink = RerunSink(tmp_path / name, None, columns=METRIC_COLUMNS, scenario=scen,
+                         recording_id="same")
+        for args in synthetic_steps(scen, 12):
+            if direct and not isinstance(sink._rows, _LogEachRow):
+                sink._start(len(args[0].poses))
+                sink._rows = _LogEachRow(sink)
+            sink.record_step(*args)
+        sink.finish(synthetic_summary())
+        dumps.append(_store_rows(tmp_path / name / RECORDING_FILE))
+    assert len(dumps[0]) > 1000
+    assert dumps[0] == dumps[1]
+
+
 def test_estimates_are_drawn_through_the_scoring_alignment(tmp_path):
     """Local maps land on the true landmarks after RobotScore.transform (frame -> world)."""
     scen = synthetic_scenario(n_robots=2)
