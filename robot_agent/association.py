@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .cluster_pairs import cluster_pairs
 from .local_sam import LocalSAM, measurement_points
@@ -610,8 +611,24 @@ def _inv2(s: np.ndarray) -> np.ndarray:
     return out
 
 
+def _max_eig2(cov: np.ndarray) -> float:
+    """Largest eigenvalue over a stack (k, 2, 2) of symmetric 2x2 matrices (0 when empty)."""
+    if cov.shape[0] == 0:
+        return 0.0
+    p, q, r = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
+    return float(np.max(0.5 * (p + r) + np.sqrt((0.5 * (p - r)) ** 2 + q * q)))
+
+
 class _Maps:
-    """The two constellations with their covariances, and verification under a transform."""
+    """The two constellations with their covariances, and verification under a transform.
+
+    Nearest neighbours come from a k-d tree over A, searched only as far as a B landmark
+    can still pass the gate: ``d2 < chi2`` needs a distance below ``sqrt(chi2 lmax(S))``,
+    and ``lmax(S) <= lmax(cov_a) + lmax(cov_b) + inflate^2`` over all landmarks. Beyond
+    that bound a B landmark is no inlier whichever A landmark is nearest, so the counts
+    are those of the nearest neighbour over all of A (the brute-force (h, m, n) distances
+    this replaced were most of a search's time).
+    """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
         self.a = np.asarray(a, dtype=float).reshape(-1, 2)
@@ -619,42 +636,60 @@ class _Maps:
         self.cov_a = np.asarray(cov_a, dtype=float).reshape(-1, 2, 2)
         self.cov_b = np.asarray(cov_b, dtype=float).reshape(-1, 2, 2)
         self.p = p
-        self._a2 = (self.a**2).sum(-1)
         # cov_b = [[p, q], [q, r]] in double-angle form: R C R' = hs + hd (c2, -c2) ...
         cbp, self._cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
         self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
+        self._lmax = _max_eig2(self.cov_a) + _max_eig2(self.cov_b)
+        self._tree: cKDTree | None = None
+
+    def _nearest(self, pts: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per point (k, 2): squared distance to its nearest A landmark and that landmark's
+        row, for those within ``reach`` m; beyond it ``inf`` and row 0."""
+        if self._tree is None:
+            self._tree = cKDTree(self.a)
+        d, nn = self._tree.query(pts, distance_upper_bound=reach)
+        far = nn >= self.a.shape[0]
+        nn[far] = 0
+        d2 = d * d
+        d2[far] = np.inf
+        return d2, nn
+
+    def _reach(self, inflate: float, radius: float = 0.0) -> float:
+        """m; how far a gated neighbour (or one within ``radius``) can be, with margin."""
+        gate = np.sqrt(self.p.chi2 * (self._lmax + inflate**2))
+        return float(max(gate, radius) * (1.0 + 1e-9) + 1e-12)
 
     def score(self, th: np.ndarray, t: np.ndarray, inflate: float) -> np.ndarray:
-        """Inlier counts (one-to-one) of many hypotheses at once (h,), chunked in memory.
+        """Inlier counts (one-to-one) of many hypotheses at once (h,).
 
         Same gate as :meth:`verify`; used to rank raw hypotheses before refining the best.
         """
-        n, m = self.a.shape[0], self.b.shape[0]
-        out = np.zeros(th.shape[0], dtype=np.int64)
-        step = max(1, 1_000_000 // max(1, n * m))
-        # R C R' of cov_b in the closed form of __init__ (double angle).
-        a2, cbq, half_sum, half_dif = self._a2, self._cbq, self._hs, self._hd
+        n, m, h = self.a.shape[0], self.b.shape[0], th.shape[0]
+        out = np.zeros(h, dtype=np.int64)
+        if h == 0 or m == 0 or n == 0:
+            return out
+        c, s = np.cos(th), np.sin(th)
+        bx = c[:, None] * self.b[None, :, 0] - s[:, None] * self.b[None, :, 1] + t[:, 0, None]
+        by = s[:, None] * self.b[None, :, 0] + c[:, None] * self.b[None, :, 1] + t[:, 1, None]
+        dist2, nn = self._nearest(np.column_stack((bx.reshape(-1), by.reshape(-1))),
+                                  self._reach(inflate))
+        near = np.isfinite(dist2)
+        hh, mm = np.divmod(np.nonzero(near)[0], m)  # (hypothesis, B landmark) in reach
+        nn = nn[near]
         infl = inflate**2
-        for lo in range(0, th.shape[0], step):
-            thc = th[lo : lo + step]
-            c, s = np.cos(thc), np.sin(thc)
-            bx = c[:, None] * self.b[None, :, 0] - s[:, None] * self.b[None, :, 1]
-            by = s[:, None] * self.b[None, :, 0] + c[:, None] * self.b[None, :, 1]
-            bx += t[lo : lo + step, 0, None]
-            by += t[lo : lo + step, 1, None]
-            bt = np.stack((bx, by), -1)  # (h, m, 2)
-            dd = (bx * bx + by * by)[:, :, None] + a2[None, None, :] - 2.0 * (bt @ self.a.T)
-            nn = np.argmin(dd, axis=2)  # (h, m)
-            c2, s2 = (c * c - s * s)[:, None], (2 * s * c)[:, None]
-            sxx = half_sum + half_dif * c2 - cbq * s2 + self.cov_a[nn, 0, 0] + infl
-            syy = half_sum - half_dif * c2 + cbq * s2 + self.cov_a[nn, 1, 1] + infl
-            sxy = half_dif * s2 + cbq * c2 + self.cov_a[nn, 0, 1]
-            ux = bx - self.a[nn, 0]
-            uy = by - self.a[nn, 1]
-            d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
-            hh, mm = np.nonzero(d2 < self.p.chi2)
-            key = np.unique(hh * n + nn[hh, mm])  # one-to-one: distinct A landmarks
-            out[lo : lo + step] = np.bincount(key // n, minlength=thc.shape[0])
+        c2 = (c * c - s * s)[hh]
+        s2 = (2 * s * c)[hh]
+        hs, hd, cbq = self._hs[mm], self._hd[mm], self._cbq[mm]
+        ca = self.cov_a[nn]
+        sxx = hs + hd * c2 - cbq * s2 + ca[:, 0, 0] + infl
+        syy = hs - hd * c2 + cbq * s2 + ca[:, 1, 1] + infl
+        sxy = hd * s2 + cbq * c2 + ca[:, 0, 1]
+        ux = bx[hh, mm] - self.a[nn, 0]
+        uy = by[hh, mm] - self.a[nn, 1]
+        d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
+        ok = d2 < self.p.chi2
+        key = np.unique(hh[ok] * n + nn[ok])  # one-to-one: distinct A landmarks
+        out[:] = np.bincount(key // n, minlength=h)
         return out
 
     def verify(self, theta: float, t: np.ndarray, inflate: float = 0.0) -> _Hyp:
@@ -666,12 +701,10 @@ class _Maps:
         """
         rot = _rot(theta)
         bt = self.b @ rot.T + t
-        # Squared distances of every pair as |b|^2 + |a|^2 - 2 b.a (one matrix product, no
-        # (m, n, 2) temporary: this is the hot loop of tracking a match every step).
-        dd = (bt * bt).sum(1)[:, None] + self._a2[None, :] - 2.0 * (bt @ self.a.T)  # (m, n)
-        nn = np.argmin(dd, axis=1)
+        reach2, nn = self._nearest(bt, self._reach(inflate, self.p.conflict_radius))
+        near = np.isfinite(reach2)
         nu = bt - self.a[nn]
-        dist2 = (nu * nu).sum(1)  # exact, not from the expansion above
+        dist2 = np.where(near, (nu * nu).sum(1), np.inf)  # exact, as the tree's is not
         # S = cov_a[nn] + R cov_b R' + inflate^2 I, with R C R' of the symmetric 2x2 C in
         # closed form (as in score); then nu' S^-1 nu from the closed-form 2x2 inverse.
         c2, s2 = rot[0, 0] ** 2 - rot[1, 0] ** 2, 2.0 * rot[1, 0] * rot[0, 0]
@@ -682,7 +715,7 @@ class _Maps:
         sxy = self._hd * s2 + self._cbq * c2 + ca[:, 0, 1]
         ux, uy = nu[:, 0], nu[:, 1]
         d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
-        ok = d2 < self.p.chi2
+        ok = near & (d2 < self.p.chi2)
         # One-to-one: among B landmarks gated to the same A landmark keep the smallest d2.
         cand = np.nonzero(ok)[0]
         if cand.size:

@@ -11,6 +11,7 @@ from common.messages import Odometry
 from robot_agent.association import (
     KnownAssociator,
     MatchParams,
+    _Maps,
     associate_local,
     match_known,
     match_maps,
@@ -383,3 +384,71 @@ def test_cluster_keys_still_refuse_chance_alignments():
         _, _, b, cb, _, _ = _clustered_maps(1000 + seed)
         claimed += match_maps(a, ca, b, cb, p, np.random.default_rng(0)) is not None
     assert claimed == 0
+
+
+# --- the gate's nearest neighbours (k-d tree) against brute force -------------------------
+
+
+def _brute_gate(a, cov_a, b, cov_b, theta, t, inflate, chi2):
+    """Oracle: every B landmark's nearest A landmark over all pairs, its Mahalanobis d2
+    with S = cov_a + R cov_b R' + inflate^2 I inverted explicitly, the gate, and the
+    one-to-one rule (an A landmark keeps its smallest d2). Returns (pairs, d2 of every B
+    landmark, its distance^2 to the nearest A landmark)."""
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    bt = b @ rot.T + t
+    dist = ((bt[:, None, :] - a[None, :, :]) ** 2).sum(-1)
+    nn = dist.argmin(1)
+    d2 = np.empty(len(b))
+    for j in range(len(b)):
+        s = cov_a[nn[j]] + rot @ cov_b[j] @ rot.T + inflate**2 * np.eye(2)
+        nu = bt[j] - a[nn[j]]
+        d2[j] = nu @ np.linalg.solve(s, nu)
+    best: dict[int, int] = {}
+    for j in np.nonzero(d2 < chi2)[0]:
+        i = int(nn[j])
+        if i not in best or d2[j] < d2[best[i]]:
+            best[i] = int(j)
+    pairs = sorted((i, j) for i, j in best.items())
+    return sorted(pairs, key=lambda p: p[1]), d2, dist[np.arange(len(b)), nn]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_gate_nearest_neighbours_equal_brute_force(seed):
+    """_Maps.verify and _Maps.score (k-d tree searched only as far as a gate can reach)
+    give the inliers, conflicts and counts of the nearest neighbour over all of A, on
+    partial overlaps with anisotropic covariances up to 0.3 m^2 and wrong hypotheses."""
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(5, 150)), int(rng.integers(5, 150))
+    a = rng.uniform(0, 40, (n, 2))
+    th0 = rng.uniform(-3, 3)
+    r0 = np.array([[np.cos(th0), -np.sin(th0)], [np.sin(th0), np.cos(th0)]])
+    k = min(n, m) // 2
+    b = np.vstack([(a[:k] - 3.0) @ r0 + rng.normal(0, 0.03, (k, 2)),
+                   rng.uniform(0, 40, (m - k, 2))])
+
+    def covs(count, top):
+        g = rng.normal(size=(count, 2, 2)) * np.sqrt(rng.uniform(1e-4, top, (count, 1, 1)))
+        return g @ g.transpose(0, 2, 1) + 1e-6 * np.eye(2)
+
+    cov_a, cov_b = covs(n, 0.05), covs(m, 0.3)
+    p = MatchParams()
+    maps = _Maps(a, cov_a, b, cov_b, p)
+    # The true transform of the overlap (a = R(th0) b + 3), then random ones.
+    hyps = [(th0, np.array([3.0, 3.0]))]
+    hyps += [(rng.uniform(-3, 3), rng.uniform(-5, 5, 2)) for _ in range(30)]
+    counts = maps.score(np.array([h[0] for h in hyps]), np.array([h[1] for h in hyps]), 0.1)
+    for (theta, t), count in zip(hyps, counts, strict=True):
+        for inflate in (0.0, 0.15):
+            pairs, d2, dist2 = _brute_gate(a, cov_a, b, cov_b, theta, t, inflate, p.chi2)
+            h = maps.verify(theta, t, inflate)
+            assert [tuple(x) for x in h.pairs.tolist()] == pairs
+            inlier = np.zeros(m, bool)
+            inlier[[j for _, j in pairs]] = True
+            assert h.conflicts == int(np.sum(~inlier & (dist2 < p.conflict_radius**2)))
+            np.testing.assert_allclose(h.d2sum, d2[inlier].sum(), rtol=1e-9)
+        # score: distinct A landmarks of the gated B landmarks (inflated as given).
+        _, d2, _ = _brute_gate(a, cov_a, b, cov_b, theta, t, 0.1, p.chi2)
+        rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        nn = (((b @ rot.T + t)[:, None, :] - a[None]) ** 2).sum(-1).argmin(1)
+        assert count == len(set(nn[d2 < p.chi2].tolist()))
+    assert counts[0] >= k // 2  # the true transform gates most of the overlap
