@@ -29,6 +29,7 @@ Pure module (numpy and gtsam only).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -611,6 +612,12 @@ def _inv2(s: np.ndarray) -> np.ndarray:
     return out
 
 
+# Point-landmark pairs up to which nearest neighbours are found by brute force (measured:
+# a tree's build and query cost more below about this; 40 x 40 landmarks x 60 hypotheses
+# scored 2.6x faster by the tree, one verification of 40 x 40 1.7x faster by brute force).
+BRUTE_PAIRS = 20_000
+
+
 def _max_eig2(cov: np.ndarray) -> float:
     """Largest eigenvalue over a stack (k, 2, 2) of symmetric 2x2 matrices (0 when empty)."""
     if cov.shape[0] == 0:
@@ -622,12 +629,14 @@ def _max_eig2(cov: np.ndarray) -> float:
 class _Maps:
     """The two constellations with their covariances, and verification under a transform.
 
-    Nearest neighbours come from a k-d tree over A, searched only as far as a B landmark
-    can still pass the gate: ``d2 < chi2`` needs a distance below ``sqrt(chi2 lmax(S))``,
-    and ``lmax(S) <= lmax(cov_a) + lmax(cov_b) + inflate^2`` over all landmarks. Beyond
-    that bound a B landmark is no inlier whichever A landmark is nearest, so the counts
-    are those of the nearest neighbour over all of A (the brute-force (h, m, n) distances
-    this replaced were most of a search's time).
+    Nearest neighbours (a k-d tree over A for many points, see :meth:`_nearest`) are
+    searched only as far as a B landmark can still pass the gate: ``d2 < chi2`` needs a
+    distance below ``sqrt(chi2 lmax(S))``, and ``lmax(S) <= lmax(cov_a) + lmax(cov_b) +
+    inflate^2`` over all landmarks. Beyond that a B landmark is no inlier whichever A
+    landmark is nearest, so the counts are those of the nearest neighbour over all of A.
+    Why: scoring hundreds of hypotheses by brute force grows as (h, m, n); at paper scale
+    the maps are small and it made no difference in the run, but on maps of 120 landmarks
+    the tree scored 300 hypotheses 2.7x faster.
     """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
@@ -640,24 +649,32 @@ class _Maps:
         cbp, self._cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
         self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
         self._lmax = _max_eig2(self.cov_a) + _max_eig2(self.cov_b)
+        self._a2 = (self.a**2).sum(-1)
         self._tree: cKDTree | None = None
 
-    def _nearest(self, pts: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
-        """Per point (k, 2): squared distance to its nearest A landmark and that landmark's
-        row, for those within ``reach`` m; beyond it ``inf`` and row 0."""
+    def _nearest(self, pts: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per point (k, 2): the row of its nearest A landmark, and which points have none
+        within ``reach`` m (their row is 0 and means nothing), or None when every row is
+        the nearest over all of A.
+
+        Few pairs (``BRUTE_PAIRS``): all distances as ``|p|^2 + |a|^2 - 2 p.a`` (one matrix
+        product), cheaper than building and querying a tree for maps of tens of landmarks;
+        more: the k-d tree, searched only as far as ``reach``."""
+        n = self.a.shape[0]
+        if pts.shape[0] * n <= BRUTE_PAIRS:
+            dd = (pts * pts).sum(1)[:, None] + self._a2[None, :] - 2.0 * (pts @ self.a.T)
+            return np.argmin(dd, axis=1), None
         if self._tree is None:
             self._tree = cKDTree(self.a)
-        d, nn = self._tree.query(pts, distance_upper_bound=reach)
-        far = nn >= self.a.shape[0]
+        _, nn = self._tree.query(pts, distance_upper_bound=reach)
+        far = nn >= n
         nn[far] = 0
-        d2 = d * d
-        d2[far] = np.inf
-        return d2, nn
+        return nn, far
 
     def _reach(self, inflate: float, radius: float = 0.0) -> float:
         """m; how far a gated neighbour (or one within ``radius``) can be, with margin."""
-        gate = np.sqrt(self.p.chi2 * (self._lmax + inflate**2))
-        return float(max(gate, radius) * (1.0 + 1e-9) + 1e-12)
+        gate = math.sqrt(self.p.chi2 * (self._lmax + inflate * inflate))
+        return max(gate, radius) * (1.0 + 1e-9) + 1e-12
 
     def score(self, th: np.ndarray, t: np.ndarray, inflate: float) -> np.ndarray:
         """Inlier counts (one-to-one) of many hypotheses at once (h,).
@@ -671,11 +688,13 @@ class _Maps:
         c, s = np.cos(th), np.sin(th)
         bx = c[:, None] * self.b[None, :, 0] - s[:, None] * self.b[None, :, 1] + t[:, 0, None]
         by = s[:, None] * self.b[None, :, 0] + c[:, None] * self.b[None, :, 1] + t[:, 1, None]
-        dist2, nn = self._nearest(np.column_stack((bx.reshape(-1), by.reshape(-1))),
-                                  self._reach(inflate))
-        near = np.isfinite(dist2)
-        hh, mm = np.divmod(np.nonzero(near)[0], m)  # (hypothesis, B landmark) in reach
-        nn = nn[near]
+        nn, far = self._nearest(np.column_stack((bx.reshape(-1), by.reshape(-1))),
+                                self._reach(inflate))
+        if far is None:
+            hh, mm = np.divmod(np.arange(h * m), m)
+        else:
+            hh, mm = np.divmod(np.nonzero(~far)[0], m)  # (hypothesis, B landmark) in reach
+            nn = nn[~far]
         infl = inflate**2
         c2 = (c * c - s * s)[hh]
         s2 = (2 * s * c)[hh]
@@ -701,10 +720,11 @@ class _Maps:
         """
         rot = _rot(theta)
         bt = self.b @ rot.T + t
-        reach2, nn = self._nearest(bt, self._reach(inflate, self.p.conflict_radius))
-        near = np.isfinite(reach2)
+        nn, far = self._nearest(bt, self._reach(inflate, self.p.conflict_radius))
         nu = bt - self.a[nn]
-        dist2 = np.where(near, (nu * nu).sum(1), np.inf)  # exact, as the tree's is not
+        dist2 = (nu * nu).sum(1)  # exact, not from the expansion
+        if far is not None:
+            dist2[far] = np.inf  # no landmark within reach: neither inlier nor conflict
         # S = cov_a[nn] + R cov_b R' + inflate^2 I, with R C R' of the symmetric 2x2 C in
         # closed form (as in score); then nu' S^-1 nu from the closed-form 2x2 inverse.
         c2, s2 = rot[0, 0] ** 2 - rot[1, 0] ** 2, 2.0 * rot[1, 0] * rot[0, 0]
@@ -715,7 +735,9 @@ class _Maps:
         sxy = self._hd * s2 + self._cbq * c2 + ca[:, 0, 1]
         ux, uy = nu[:, 0], nu[:, 1]
         d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
-        ok = near & (d2 < self.p.chi2)
+        ok = d2 < self.p.chi2
+        if far is not None:
+            ok &= ~far
         # One-to-one: among B landmarks gated to the same A landmark keep the smallest d2.
         cand = np.nonzero(ok)[0]
         if cand.size:

@@ -418,7 +418,7 @@ def test_gate_nearest_neighbours_equal_brute_force(seed):
     give the inliers, conflicts and counts of the nearest neighbour over all of A, on
     partial overlaps with anisotropic covariances up to 0.3 m^2 and wrong hypotheses."""
     rng = np.random.default_rng(seed)
-    n, m = int(rng.integers(5, 150)), int(rng.integers(5, 150))
+    n, m = int(rng.integers(5, 300)), int(rng.integers(5, 300))  # both sides of BRUTE_PAIRS
     a = rng.uniform(0, 40, (n, 2))
     th0 = rng.uniform(-3, 3)
     r0 = np.array([[np.cos(th0), -np.sin(th0)], [np.sin(th0), np.cos(th0)]])
