@@ -22,8 +22,8 @@ Design (exact, and light on Python callbacks):
   at most K-1, each with analytic Jacobians computed in numpy (dense 2n x (3 + 2n)).
 * Robot i's own map, and the map of any robot whose frame is known and held fixed (e.g.
   ``known_start``: every frame is the world frame), is linear in the landmark variables,
-  so it is a built-in ``gtsam.LinearContainerFactor`` over a dense JacobianFactor (exact:
-  a Vector's retraction is addition).
+  so it is a built-in ``gtsam.LinearContainerFactor`` over a dense HessianFactor (exact:
+  a Vector's retraction is addition; its A'A is formed once, not at every elimination).
 * A *tie* (:func:`resolve_outvoted` with a centroid std) is one more point ``c`` that
   some maps' centroid landmarks (:meth:`Condensed.centroids`) stand for, held at the mean
   of its target landmarks by a stiff linear factor (``TIE_SIGMA``); it is not reported.
@@ -280,7 +280,11 @@ def _linear_factor(
     values = gtsam.Values()
     for k, c in zip(layout.keys, layout.cols, strict=True):
         values.insert(int(k), np.ascontiguousarray(lp[c].reshape(-1), dtype=float))
-    return gtsam.LinearContainerFactor(_jacobian_factor(layout.blocks(a), b), values)
+    # Held as a HessianFactor (A'A formed once here): the factor is linear, and as a
+    # JacobianFactor every elimination and information matrix of the solve formed A'A of
+    # its dense 2n x 2n block again (the largest cost inside gtsam's Levenberg-Marquardt).
+    hessian = gtsam.HessianFactor(_jacobian_factor(layout.blocks(a), b))
+    return gtsam.LinearContainerFactor(hessian, values)
 
 
 def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.CustomFactor:
