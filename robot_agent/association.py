@@ -528,7 +528,11 @@ def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.
     i = np.repeat(np.arange(n), ju.shape[0])
     j = order[:, ju].reshape(-1)
     l_ = order[:, lu].reshape(-1)
-    tri = np.unique(np.sort(np.column_stack((i, j, l_)), axis=1), axis=0)
+    srt = np.sort(np.column_stack((i, j, l_)), axis=1)
+    # Distinct rows in lexicographic order, as np.unique(axis=0) gives them, from one int64
+    # key per row (n < 2**21): unique over rows sorts structured views and was slower.
+    key = np.unique((srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2])
+    tri = np.column_stack((key // (n * n), (key // n) % n, key % n))
     s_opp = np.column_stack(
         (d[tri[:, 1], tri[:, 2]], d[tri[:, 0], tri[:, 2]], d[tri[:, 0], tri[:, 1]])
     )
@@ -913,7 +917,13 @@ def match_maps(
             np.floor(land / (2 * p.distinct_shift)),
         )
     ).astype(np.int64)
-    _, inv, votes = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    # Cells as one int64 key each (mixed radix over the columns' ranges, so the clusters
+    # come in the lexicographic order np.unique(axis=0) gives, which was slower).
+    lo = cell.min(axis=0)
+    span = cell.max(axis=0) - lo + 1
+    packed = ((cell[:, 0] - lo[0]) * span[1] + (cell[:, 1] - lo[1])) * span[2] + (
+        cell[:, 2] - lo[2])
+    _, inv, votes = np.unique(packed, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     members = np.argsort(inv, kind="stable")  # hypotheses grouped by cluster
     bounds = np.concatenate(([0], np.cumsum(votes)))
