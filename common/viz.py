@@ -428,9 +428,11 @@ class RerunSink:
     up to 5 robots, else robot 0). Every robot's pose, local map and neighborhood points
     are recorded; only focus robots also get labels, covariance ellipses, correspondences
     and measurement rays, which bounds the file of a 50-robot run to tens of MB (a
-    synthetic 50 robots x 100 steps: 8.6 MB). Cost here: about 3 ms per robot and step.
-    Metric series are sent as columns: every step when live, else at the end (or every
-    500 steps).
+    synthetic 50 robots x 100 steps: 8.6 MB). Metric series are sent as columns: every
+    step when live, else at the end (or every 500 steps); so are the truth and estimate
+    points (:class:`_RowBuffer`: every step when live, else every ``ROWS_FLUSH_STEPS``).
+    Cost here (a synthetic 50 robots x 60 steps, file only): 0.48 ms per robot and step,
+    1.38 ms when each row was its own ``log`` call.
     """
 
     def __init__(
