@@ -403,6 +403,10 @@ class _RowBuffer:
                         data = np.concatenate(batches, axis=0)
                     else:
                         data = [x for b in batches for x in b]
+                    if name == "colors":
+                        # 0xRRGGBBAA values as uint32: four plain ints would read as one
+                        # RGBA colour (four rows, one colour each).
+                        data = np.asarray(data, dtype=np.uint32)
                     columns.extend(archetype.columns(**{name: data}).partition(lengths))
                 rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, sequence=steps)],
                                  columns=columns)

@@ -267,22 +267,24 @@ class _LogEachRow:
         pass
 
 
-def test_rows_sent_as_columns_equal_one_log_call_per_row(tmp_path):
+@pytest.mark.parametrize("n_steps", [4, 12])
+def test_rows_sent_as_columns_equal_one_log_call_per_row(tmp_path, n_steps):
     """The buffered estimate and truth rows (several steps per send_columns call, robot 1
-    cleared at step 0) give the recording that logging each row at its step gives."""
+    cleared at step 0) give the recording that logging each row at its step gives; with
+    4 rows a column of 4 colours is not read as one RGBA colour."""
     scen = synthetic_scenario(n_robots=3)
     dumps = []
     for name, direct in (("columns", False), ("log", True)):
         sink = RerunSink(tmp_path / name, None, columns=METRIC_COLUMNS, scenario=scen,
                          recording_id="same")
-        for args in synthetic_steps(scen, 12):
+        for args in synthetic_steps(scen, n_steps):
             if direct and not isinstance(sink._rows, _LogEachRow):
                 sink._start(len(args[0].poses))
                 sink._rows = _LogEachRow(sink)
             sink.record_step(*args)
         sink.finish(synthetic_summary())
         dumps.append(_store_rows(tmp_path / name / RECORDING_FILE))
-    assert len(dumps[0]) > 1000
+    assert len(dumps[0]) > 100 * n_steps
     assert dumps[0] == dumps[1]
 
 
