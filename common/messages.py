@@ -221,26 +221,51 @@ def encode(msg: msgspec.Struct) -> bytes:
     return _encoder.encode(msg)
 
 
+# Values that need no check (msgspec has checked their types); only floats can be
+# non-finite.
+_LEAVES = frozenset({int, bool, str, bytes, type(None)})
+_NUMBERS = frozenset({int, bool, float})
+
+
 def _check_arrays(obj: Any, path: str) -> None:
-    """Walk a decoded message and validate every Array and float on the way."""
-    if isinstance(obj, Array):
-        obj.numpy(path)
+    """Walk a decoded message and validate every Array and float on the way.
+
+    Dispatch is on the exact type, and leaves are skipped before a path is formatted:
+    a message holds dozens of integers (ids, steps, contacts) and the walk of every
+    message twice (world and agent) was 2 % of a paper_50 run."""
+    t = type(obj)
+    if t in _LEAVES:
         return
-    if isinstance(obj, float):
+    if t is float:
         if not math.isfinite(obj):
             raise MessageError(f"{path}: non-finite value")
         return
-    if isinstance(obj, CondensedMap):
+    if t is Array:
+        obj.numpy(path)
+        return
+    if t is CondensedMap:
         return  # every map is checked whole by _check_condensed (arrays once, not twice)
-    if isinstance(obj, list) and obj and isinstance(obj[0], NeighborhoodLandmark):
-        # Reports carry hundreds of these: one vectorized finiteness check.
-        vals = np.array([nl.xy + nl.cov for nl in obj], dtype=float)
-        if not np.all(np.isfinite(vals)):
-            raise MessageError(f"{path}: non-finite landmark position or covariance")
+    if t is list or t is tuple:
+        if not obj:
+            return
+        t0 = type(obj[0])
+        if t0 is NeighborhoodLandmark:
+            # Reports carry hundreds of these: one vectorized finiteness check.
+            vals = np.array([nl.xy + nl.cov for nl in obj], dtype=float)
+            if not np.all(np.isfinite(vals)):
+                raise MessageError(f"{path}: non-finite landmark position or covariance")
+            return
+        if t0 in _NUMBERS and all(type(x) in _NUMBERS for x in obj) and all(
+                math.isfinite(x) for x in obj if type(x) is float):
+            return  # numbers, all finite (else the walk below names the bad one)
+        for i, item in enumerate(obj):
+            _check_arrays(item, f"{path}[{i}]")
         return
     if isinstance(obj, msgspec.Struct):
         for name in obj.__struct_fields__:
-            _check_arrays(getattr(obj, name), f"{path}.{name}" if path else name)
+            value = getattr(obj, name)
+            if type(value) not in _LEAVES:
+                _check_arrays(value, f"{path}.{name}" if path else name)
     elif isinstance(obj, (list, tuple)):
         for i, item in enumerate(obj):
             _check_arrays(item, f"{path}[{i}]")

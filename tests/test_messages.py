@@ -170,3 +170,22 @@ def test_degenerate_shapes_rejected_not_crashing():
     for shape in [(0, 2**63), (0, 2**40), (1, 1, 1, 1, 1), (-1,)]:
         with pytest.raises(MessageError):
             Array(dtype="<f8", shape=shape, data=b"").numpy()
+
+
+@pytest.mark.parametrize("field, value, path", [
+    ("transforms", [(1, 0.5, float("nan"), 0.1)], r"StepReport\.transforms\[0\]\[2\]"),
+    ("pose", (0.0, float("inf"), 0.0), r"StepReport\.pose\[1\]"),
+    ("metrics", Metrics(local_time_s=float("-inf")), r"StepReport\.metrics\.local_time_s"),
+])
+def test_a_non_finite_number_is_named_by_its_path(field, value, path):
+    """The checks skip integers and whole lists of finite numbers at once; a non-finite
+    one is still found and named where it sits."""
+    rep = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
+        associations=Array.of([0], "<i8"), local_ids=Array.of([0], "<i8"),
+        local_xy=Array.of(np.ones((1, 2))), neighborhood=[],
+        transforms=[(1, 0.5, 0.2, 0.1)], pose=(0.0, 1.0, 0.0),
+    )
+    assert decode(encode(rep), StepReport, robot=0) == rep
+    with pytest.raises(MessageError, match=path + ": non-finite value"):
+        decode(encode(msgspec.structs.replace(rep, **{field: value})), StepReport, robot=0)
