@@ -245,7 +245,7 @@ def _check_arrays(obj: Any, path: str) -> None:
         return
     if t is CondensedMap:
         return  # every map is checked whole by _check_condensed (arrays once, not twice)
-    if t is list or t is tuple:
+    if isinstance(obj, (list, tuple)):
         if not obj:
             return
         t0 = type(obj[0])
@@ -266,9 +266,6 @@ def _check_arrays(obj: Any, path: str) -> None:
             value = getattr(obj, name)
             if type(value) not in _LEAVES:
                 _check_arrays(value, f"{path}.{name}" if path else name)
-    elif isinstance(obj, (list, tuple)):
-        for i, item in enumerate(obj):
-            _check_arrays(item, f"{path}[{i}]")
 
 
 def _check_condensed(cm: CondensedMap, path: str) -> None:

@@ -758,7 +758,6 @@ class RerunSink:
             self._rows.flush(self.rec)
 
     def _flush_series(self) -> None:
-        self._rows.flush(self.rec)
         for entity, (steps, values) in self._series.items():
             if steps:
                 self.rec.send_columns(
@@ -769,11 +768,16 @@ class RerunSink:
         self._series = {}
         self._buffered_steps = 0
 
+    def _flush(self) -> None:
+        """Send everything buffered: estimate and truth rows, metric series."""
+        self._rows.flush(self.rec)
+        self._flush_series()
+
     def finish(self, summary: Mapping[str, Any]) -> None:
         """Log the summary as a static text document; flush and close the file."""
         if self.rec is None:
             return
-        self._flush_series()
+        self._flush()
         self.rec.log("summary", rr.TextDocument(summary_markdown(summary),
                                                 media_type=rr.MediaType.MARKDOWN), static=True)
         self.close()
@@ -782,7 +786,7 @@ class RerunSink:
         """Flush and close the recording (idempotent)."""
         if self.rec is None:
             return
-        self._flush_series()
+        self._flush()
         _flush_close(self.rec, self.viewer != "none")
         self.rec = None
 

@@ -517,6 +517,22 @@ _TRIANGLE_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 _TRIANGLE_CACHE_SIZE = 256
 
 
+def _row_keys(rows: np.ndarray) -> np.ndarray:
+    """One int64 key per row of a (k, c) integer array, ordered as the rows are
+    lexicographically (mixed radix over each column's range), so ``np.unique`` over the
+    keys gives the rows ``np.unique(axis=0)`` would, in its order: over rows it sorts
+    structured views and was slower. The ranges here (landmark rows, hypothesis cells)
+    stay far below 2**63 in product."""
+    if rows.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo = rows.min(axis=0)
+    span = rows.max(axis=0) - lo + 1
+    key = np.zeros(rows.shape[0], dtype=np.int64)
+    for j in range(rows.shape[1]):
+        key = key * span[j] + (rows[:, j] - lo[j])
+    return key
+
+
 def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
     n = xy.shape[0]
     if n < 3:
@@ -529,10 +545,7 @@ def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.
     j = order[:, ju].reshape(-1)
     l_ = order[:, lu].reshape(-1)
     srt = np.sort(np.column_stack((i, j, l_)), axis=1)
-    # Distinct rows in lexicographic order, as np.unique(axis=0) gives them, from one int64
-    # key per row (n < 2**21): unique over rows sorts structured views and was slower.
-    key = np.unique((srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2])
-    tri = np.column_stack((key // (n * n), (key // n) % n, key % n))
+    tri = srt[np.unique(_row_keys(srt), return_index=True)[1]]
     s_opp = np.column_stack(
         (d[tri[:, 1], tri[:, 2]], d[tri[:, 0], tri[:, 2]], d[tri[:, 0], tri[:, 1]])
     )
@@ -917,13 +930,7 @@ def match_maps(
             np.floor(land / (2 * p.distinct_shift)),
         )
     ).astype(np.int64)
-    # Cells as one int64 key each (mixed radix over the columns' ranges, so the clusters
-    # come in the lexicographic order np.unique(axis=0) gives, which was slower).
-    lo = cell.min(axis=0)
-    span = cell.max(axis=0) - lo + 1
-    packed = ((cell[:, 0] - lo[0]) * span[1] + (cell[:, 1] - lo[1])) * span[2] + (
-        cell[:, 2] - lo[2])
-    _, inv, votes = np.unique(packed, return_inverse=True, return_counts=True)
+    _, inv, votes = np.unique(_row_keys(cell), return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     members = np.argsort(inv, kind="stable")  # hypotheses grouped by cluster
     bounds = np.concatenate(([0], np.cumsum(votes)))
