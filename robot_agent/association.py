@@ -29,15 +29,14 @@ Pure module (numpy and gtsam only).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
-from scipy.spatial import cKDTree
 
+from . import match_kernels as _kernels
 from .cluster_pairs import cluster_pairs
 from .local_sam import LocalSAM, measurement_points
 
@@ -479,17 +478,11 @@ def rigid_fit(
     ``a``, ``b`` (k, 2) m; ``w`` (k,) weights (default 1). Returns ``(theta rad, t (2,))``.
     Closed form (2-D Procrustes, no reflection).
     """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    w = np.ones(a.shape[0]) if w is None else np.asarray(w, dtype=float)
-    ws = w.sum()
-    ca = (w[:, None] * a).sum(0) / ws
-    cb = (w[:, None] * b).sum(0) / ws
-    a0, b0 = a - ca, b - cb
-    sxx = (w * (b0[:, 0] * a0[:, 0] + b0[:, 1] * a0[:, 1])).sum()
-    sxy = (w * (b0[:, 0] * a0[:, 1] - b0[:, 1] * a0[:, 0])).sum()
-    theta = float(np.arctan2(sxy, sxx))
-    return theta, ca - _rot(theta) @ cb
+    a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+    b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+    w = np.ones(a.shape[0]) if w is None else np.ascontiguousarray(w, dtype=float)
+    theta, tx, ty = _kernels.rigid_fit(a, b, w)
+    return float(theta), np.array([tx, ty])
 
 
 def _triangles(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
@@ -534,66 +527,19 @@ def _row_keys(rows: np.ndarray) -> np.ndarray:
 
 
 def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
-    n = xy.shape[0]
-    if n < 3:
+    if xy.shape[0] < 3:
         return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
-    d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
-    k = min(p.neighbors, n - 1)
-    order = np.argsort(d, axis=1, kind="stable")[:, 1 : k + 1]  # (n, k), self excluded
-    ju, lu = np.triu_indices(k, 1)
-    i = np.repeat(np.arange(n), ju.shape[0])
-    j = order[:, ju].reshape(-1)
-    l_ = order[:, lu].reshape(-1)
-    srt = np.sort(np.column_stack((i, j, l_)), axis=1)
-    tri = srt[np.unique(_row_keys(srt), return_index=True)[1]]
-    s_opp = np.column_stack(
-        (d[tri[:, 1], tri[:, 2]], d[tri[:, 0], tri[:, 2]], d[tri[:, 0], tri[:, 1]])
-    )
-    rank = np.argsort(s_opp, axis=1, kind="stable")
-    sides = np.take_along_axis(s_opp, rank, axis=1)
-    verts = np.take_along_axis(tri, rank, axis=1)
-    ok = (sides[:, 0] >= p.min_side) & (sides[:, 2] <= p.max_side)
-    return verts[ok], sides[ok]
+    return _kernels.triangles(np.ascontiguousarray(xy, dtype=float), int(p.neighbors),
+                              float(p.min_side), float(p.max_side))
 
 
 def _triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (ia, ib) of triangles whose sorted sides agree within ``tol``.
-
-    A's triangles are binned on (longest, middle) side in cells of ``tol`` and sorted by
-    cell key; each B triangle looks up the 3 x 3 neighbouring cells by binary search.
-    """
+    """Index pairs (ia, ib) of triangles whose sorted sides agree within ``tol`` (ordered by
+    ib, then ia)."""
     if sa.shape[0] == 0 or sb.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    span = int(np.ceil(max(sa[:, 2].max(), sb[:, 2].max()) / tol)) + 3
-    ka = np.floor(sa[:, 2] / tol).astype(np.int64) * span + np.floor(sa[:, 1] / tol).astype(
-        np.int64
-    )
-    order = np.argsort(ka, kind="stable")
-    ks = ka[order]
-    b2 = np.floor(sb[:, 2] / tol).astype(np.int64)
-    b1 = np.floor(sb[:, 1] / tol).astype(np.int64)
-    ia_all, ib_all = [], []
-    for d2 in (-1, 0, 1):
-        for d1 in (-1, 0, 1):
-            q = (b2 + d2) * span + (b1 + d1)
-            lo = np.searchsorted(ks, q, "left")
-            hi = np.searchsorted(ks, q, "right")
-            cnt = hi - lo
-            tot = int(cnt.sum())
-            if tot == 0:
-                continue
-            ib = np.repeat(np.arange(sb.shape[0]), cnt)
-            start = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt)
-            ia_all.append(order[start + np.arange(tot)])
-            ib_all.append(ib)
-    if not ia_all:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    ia = np.concatenate(ia_all)
-    ib = np.concatenate(ib_all)
-    ok = np.all(np.abs(sa[ia] - sb[ib]) <= tol, axis=1)
-    ia, ib = ia[ok], ib[ok]
-    key = np.lexsort((ia, ib))  # deterministic order, independent of the cell loop
-    return ia[key], ib[key]
+    return _kernels.triangle_pairs(np.ascontiguousarray(sa, dtype=float),
+                                   np.ascontiguousarray(sb, dtype=float), float(tol))
 
 
 def _fit3(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -618,115 +564,38 @@ def _fit3(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return th, t, rms
 
 
-def _inv2(s: np.ndarray) -> np.ndarray:
-    """Inverse of a stack (..., 2, 2) of symmetric positive definite matrices."""
-    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-    out = np.empty_like(s)
-    out[..., 0, 0] = s[..., 1, 1] / det
-    out[..., 1, 1] = s[..., 0, 0] / det
-    out[..., 0, 1] = -s[..., 0, 1] / det
-    out[..., 1, 0] = -s[..., 1, 0] / det
-    return out
-
-
-# Point-landmark pairs up to which nearest neighbours are found by brute force (measured:
-# a tree's build and query cost more below about this; 40 x 40 landmarks x 60 hypotheses
-# scored 2.6x faster by the tree, one verification of 40 x 40 1.7x faster by brute force).
-BRUTE_PAIRS = 20_000
-
-
-def _max_eig2(cov: np.ndarray) -> float:
-    """Largest eigenvalue over a stack (k, 2, 2) of symmetric 2x2 matrices (0 when empty)."""
-    if cov.shape[0] == 0:
-        return 0.0
-    p, q, r = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
-    return float(np.max(0.5 * (p + r) + np.sqrt((0.5 * (p - r)) ** 2 + q * q)))
-
-
 class _Maps:
     """The two constellations with their covariances, and verification under a transform.
 
-    Nearest neighbours (a k-d tree over A for many points, see :meth:`_nearest`) are
-    searched only as far as a B landmark can still pass the gate: ``d2 < chi2`` needs a
-    distance below ``sqrt(chi2 lmax(S))``, and ``lmax(S) <= lmax(cov_a) + lmax(cov_b) +
-    inflate^2`` over all landmarks. Beyond that a B landmark is no inlier whichever A
-    landmark is nearest, so the counts are those of the nearest neighbour over all of A.
-    Why: scoring hundreds of hypotheses by brute force grows as (h, m, n); at paper scale
-    the maps are small and it made no difference in the run, but on maps of 120 landmarks
-    the tree scored 300 hypotheses 2.7x faster.
+    The gate, its refinement and the batch score run compiled
+    (:mod:`robot_agent.match_kernels`): at paper scale the maps hold tens of landmarks and
+    numpy's fixed cost per call was most of each verification.
     """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
-        self.a = np.asarray(a, dtype=float).reshape(-1, 2)
-        self.b = np.asarray(b, dtype=float).reshape(-1, 2)
-        self.cov_a = np.asarray(cov_a, dtype=float).reshape(-1, 2, 2)
-        self.cov_b = np.asarray(cov_b, dtype=float).reshape(-1, 2, 2)
+        self.a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+        self.b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
+        self.cov_a = np.ascontiguousarray(cov_a, dtype=float).reshape(-1, 2, 2)
+        self.cov_b = np.ascontiguousarray(cov_b, dtype=float).reshape(-1, 2, 2)
         self.p = p
         # cov_b = [[p, q], [q, r]] in double-angle form: R C R' = hs + hd (c2, -c2) ...
-        cbp, self._cbq, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 0, 1], self.cov_b[:, 1, 1]
+        cbp, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 1, 1]
+        self._cbq = np.ascontiguousarray(self.cov_b[:, 0, 1])
         self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
-        self._lmax = _max_eig2(self.cov_a) + _max_eig2(self.cov_b)
-        self._a2 = (self.a**2).sum(-1)
-        self._tree: cKDTree | None = None
 
-    def _nearest(self, pts: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """Per point (k, 2): the row of its nearest A landmark, and which points have none
-        within ``reach`` m (their row is 0 and means nothing), or None when every row is
-        the nearest over all of A.
-
-        Few pairs (``BRUTE_PAIRS``): all distances as ``|p|^2 + |a|^2 - 2 p.a`` (one matrix
-        product), cheaper than building and querying a tree for maps of tens of landmarks;
-        more: the k-d tree, searched only as far as ``reach``."""
-        n = self.a.shape[0]
-        if pts.shape[0] * n <= BRUTE_PAIRS:
-            dd = (pts * pts).sum(1)[:, None] + self._a2[None, :] - 2.0 * (pts @ self.a.T)
-            return np.argmin(dd, axis=1), None
-        if self._tree is None:
-            self._tree = cKDTree(self.a)
-        _, nn = self._tree.query(pts, distance_upper_bound=reach)
-        far = nn >= n
-        nn[far] = 0
-        return nn, far
-
-    def _reach(self, inflate: float, radius: float = 0.0) -> float:
-        """m; how far a gated neighbour (or one within ``radius``) can be, with margin."""
-        gate = math.sqrt(self.p.chi2 * (self._lmax + inflate * inflate))
-        return max(gate, radius) * (1.0 + 1e-9) + 1e-12
+    def _gate_args(self) -> tuple[np.ndarray, ...]:
+        return self.a, self.cov_a, self.b, self._hs, self._hd, self._cbq
 
     def score(self, th: np.ndarray, t: np.ndarray, inflate: float) -> np.ndarray:
         """Inlier counts (one-to-one) of many hypotheses at once (h,).
 
         Same gate as :meth:`verify`; used to rank raw hypotheses before refining the best.
         """
-        n, m, h = self.a.shape[0], self.b.shape[0], th.shape[0]
-        out = np.zeros(h, dtype=np.int64)
-        if h == 0 or m == 0 or n == 0:
-            return out
-        c, s = np.cos(th), np.sin(th)
-        bx = c[:, None] * self.b[None, :, 0] - s[:, None] * self.b[None, :, 1] + t[:, 0, None]
-        by = s[:, None] * self.b[None, :, 0] + c[:, None] * self.b[None, :, 1] + t[:, 1, None]
-        nn, far = self._nearest(np.column_stack((bx.reshape(-1), by.reshape(-1))),
-                                self._reach(inflate))
-        if far is None:
-            hh, mm = np.divmod(np.arange(h * m), m)
-        else:
-            hh, mm = np.divmod(np.nonzero(~far)[0], m)  # (hypothesis, B landmark) in reach
-            nn = nn[~far]
-        infl = inflate**2
-        c2 = (c * c - s * s)[hh]
-        s2 = (2 * s * c)[hh]
-        hs, hd, cbq = self._hs[mm], self._hd[mm], self._cbq[mm]
-        ca = self.cov_a[nn]
-        sxx = hs + hd * c2 - cbq * s2 + ca[:, 0, 0] + infl
-        syy = hs - hd * c2 + cbq * s2 + ca[:, 1, 1] + infl
-        sxy = hd * s2 + cbq * c2 + ca[:, 0, 1]
-        ux = bx[hh, mm] - self.a[nn, 0]
-        uy = by[hh, mm] - self.a[nn, 1]
-        d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
-        ok = d2 < self.p.chi2
-        key = np.unique(hh[ok] * n + nn[ok])  # one-to-one: distinct A landmarks
-        out[:] = np.bincount(key // n, minlength=h)
-        return out
+        if th.shape[0] == 0 or self.b.shape[0] == 0:
+            return np.zeros(th.shape[0], dtype=np.int64)
+        return _kernels.score(*self._gate_args(), np.ascontiguousarray(th, dtype=float),
+                              np.ascontiguousarray(t, dtype=float).reshape(-1, 2),
+                              float(inflate), float(self.p.chi2))
 
     def verify(self, theta: float, t: np.ndarray, inflate: float = 0.0) -> _Hyp:
         """Gate every B landmark against its nearest A landmark under (theta, t).
@@ -735,61 +604,28 @@ class _Maps:
         isotropic std to the gate covariance (a raw triangle hypothesis is only as good
         as its three noisy vertices).
         """
-        rot = _rot(theta)
-        bt = self.b @ rot.T + t
-        nn, far = self._nearest(bt, self._reach(inflate, self.p.conflict_radius))
-        nu = bt - self.a[nn]
-        dist2 = (nu * nu).sum(1)  # exact, not from the expansion
-        if far is not None:
-            dist2[far] = np.inf  # no landmark within reach: neither inlier nor conflict
-        # S = cov_a[nn] + R cov_b R' + inflate^2 I, with R C R' of the symmetric 2x2 C in
-        # closed form (as in score); then nu' S^-1 nu from the closed-form 2x2 inverse.
-        c2, s2 = rot[0, 0] ** 2 - rot[1, 0] ** 2, 2.0 * rot[1, 0] * rot[0, 0]
-        ca = self.cov_a[nn]
-        infl = inflate**2 if inflate > 0 else 0.0
-        sxx = self._hs + self._hd * c2 - self._cbq * s2 + ca[:, 0, 0] + infl
-        syy = self._hs - self._hd * c2 + self._cbq * s2 + ca[:, 1, 1] + infl
-        sxy = self._hd * s2 + self._cbq * c2 + ca[:, 0, 1]
-        ux, uy = nu[:, 0], nu[:, 1]
-        d2 = (syy * ux * ux - 2 * sxy * ux * uy + sxx * uy * uy) / (sxx * syy - sxy * sxy)
-        ok = d2 < self.p.chi2
-        if far is not None:
-            ok &= ~far
-        # One-to-one: among B landmarks gated to the same A landmark keep the smallest d2.
-        cand = np.nonzero(ok)[0]
-        if cand.size:
-            o = cand[np.lexsort((d2[cand], nn[cand]))]
-            first = np.ones(o.size, dtype=bool)
-            first[1:] = nn[o][1:] != nn[o][:-1]
-            keep = np.sort(o[first])
-        else:
-            keep = cand
-        inlier = np.zeros(bt.shape[0], dtype=bool)
-        inlier[keep] = True
-        conflicts = int(np.count_nonzero(~inlier & (dist2 < self.p.conflict_radius**2)))
-        pairs = np.column_stack((nn[keep], keep)).astype(np.int64)
-        rms = float(np.sqrt(dist2[keep].mean())) if keep.size else 0.0
-        return _Hyp(theta, np.asarray(t, float), pairs, float(d2[keep].sum()), rms, conflicts)
+        t = np.asarray(t, dtype=float)
+        if self.a.shape[0] == 0:
+            return _Hyp(float(theta), t)
+        pairs, d2sum, rms, conflicts = _kernels.verify(
+            *self._gate_args(), float(theta), float(t[0]), float(t[1]), float(inflate),
+            float(self.p.chi2), float(self.p.conflict_radius))
+        return _Hyp(float(theta), t, pairs, float(d2sum), float(rms), int(conflicts))
 
     def refine(self, h: _Hyp) -> _Hyp:
         """Weighted rigid fit on the inliers, regate (strict), repeat until the set is stable.
 
         The result is always gated strictly, whatever gate produced ``h``.
         """
-        for _ in range(self.p.refine_iterations):
-            if h.n < 2:
-                break
-            ia, ib = h.pairs[:, 0], h.pairs[:, 1]
-            # Weights 2 / trace(cov_a + R cov_b R'); a rotation keeps the trace.
-            tr = self.cov_a[ia, 0, 0] + self.cov_a[ia, 1, 1] + self.cov_b[ib, 0, 0]
-            w = 2.0 / np.maximum(tr + self.cov_b[ib, 1, 1], 1e-12)
-            th, t = rigid_fit(self.a[ia], self.b[ib], w)
-            nh = self.verify(th, t)
-            stable = np.array_equal(nh.pairs, h.pairs)
-            h = nh
-            if stable:
-                break
-        return h
+        if h.n < 2 or self.p.refine_iterations < 1:
+            return h
+        theta, tx, ty, pairs, d2sum, rms, conflicts = _kernels.refine(
+            self.a, self.cov_a, self.b, self.cov_b, self._hs, self._hd, self._cbq,
+            float(h.theta), float(h.t[0]), float(h.t[1]),
+            np.ascontiguousarray(h.pairs, dtype=np.int64), float(self.p.chi2),
+            float(self.p.conflict_radius), int(self.p.refine_iterations))
+        return _Hyp(float(theta), np.array([tx, ty]), pairs, float(d2sum), float(rms),
+                    int(conflicts))
 
 
 def _accept(best: _Hyp, runner: int, p: MatchParams) -> bool:

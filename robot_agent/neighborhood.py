@@ -210,22 +210,12 @@ class _Layout:
 
     keys: list[int]
     cols: list[np.ndarray]
-    # Row of each of the map's landmarks in the concatenation of the variables' points.
-    rows: np.ndarray = field(init=False, repr=False)
     # Per variable, its columns among the map's 2n coordinates (x, y of cols[j]).
     coords: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        order = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
-        rows = np.empty_like(order)
-        rows[order] = np.arange(order.size)
-        object.__setattr__(self, "rows", rows)
         object.__setattr__(self, "coords", [
             np.column_stack((2 * c, 2 * c + 1)).reshape(-1) for c in self.cols])
-
-    def points(self, v: gtsam.Values) -> np.ndarray:
-        """(n, 2) the map's landmarks, in its own order, from the variables in ``v``."""
-        return np.concatenate([v.atVector(k) for k in self.keys]).reshape(-1, 2)[self.rows]
 
     def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """``a`` (m, 2n), columns over the map's landmarks in its order, as (key, columns of
@@ -296,30 +286,41 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     """
     r, b = cm.sqrt_information
     n = cm.size
-    x0 = cm.lin_point.reshape(-1)
-    r2 = r.reshape(2 * n * n, 2)  # row (i, k): R[i, 2k:2k+2], landmark k's two columns
-    rx, ry = np.ascontiguousarray(r[:, 0::2]), np.ascontiguousarray(r[:, 1::2])
+    # Everything in the variables' point order (the concatenation of the layout's
+    # variables), R's columns permuted once here: the callback then reads the variables as
+    # they come and hands gtsam contiguous column ranges, no gather or scatter per call.
+    order = np.concatenate(layout.cols)  # point p of the variables is landmark order[p]
+    rv = np.ascontiguousarray(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
+    x0 = np.ascontiguousarray(cm.lin_point[order].reshape(-1))
+    r2 = rv.reshape(2 * n * n, 2)  # row (i, p): R[i, point p's two columns]
+    rx, ry = np.ascontiguousarray(rv[:, 0::2]), np.ascontiguousarray(rv[:, 1::2])
     # d e / d T: the translation columns do not depend on the state.
     jt_xy = np.column_stack((-rx.sum(1), -ry.sum(1)))
     tk = int(tkey)
-    keys = [tk] + [int(k) for k in layout.keys]
+    lkeys = [int(k) for k in layout.keys]
+    keys = [tk] + lkeys
+    ends = np.cumsum([2 * c.size for c in layout.cols]).tolist()
+    spans = list(zip([0] + ends[:-1], ends, strict=True))
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
         t = v.atPose2(tk)
         c, s = np.cos(t.theta()), np.sin(t.theta())
-        pts = layout.points(v)
-        dx, dy = pts[:, 0] - t.x(), pts[:, 1] - t.y()
-        q = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
-        e = r @ (q.reshape(-1) - x0) - b
+        flat = v.atVector(lkeys[0]) if len(lkeys) == 1 else np.concatenate(
+            [v.atVector(k) for k in lkeys])
+        dx, dy = flat[0::2] - t.x(), flat[1::2] - t.y()
+        q = np.empty(2 * n)
+        q[0::2] = c * dx + s * dy
+        q[1::2] = -s * dx + c * dy
+        e = rv @ (q - x0) - b
         if jac is not None:
             jt = np.empty((2 * n, 3))
             jt[:, :2] = jt_xy
-            jt[:, 2] = rx @ q[:, 1] - ry @ q[:, 0]
+            jt[:, 2] = rx @ q[1::2] - ry @ q[0::2]
             rt = np.array([[c, s], [-s, c]])  # Rot^T
-            jl = (r2 @ rt).reshape(2 * n, 2 * n)  # block k = R[:, k] @ Rot^T: one GEMM
+            jl = (r2 @ rt).reshape(2 * n, 2 * n)  # block p = R[:, p] @ Rot^T: one GEMM
             jac[0] = jt
-            for j, (_, blk) in enumerate(layout.blocks(jl)):
-                jac[j + 1] = blk
+            for j, (lo, hi) in enumerate(spans):
+                jac[j + 1] = jl[:, lo:hi]
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), keys, error)

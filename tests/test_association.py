@@ -12,6 +12,8 @@ from robot_agent.association import (
     KnownAssociator,
     MatchParams,
     _Maps,
+    _triangle_pairs,
+    _triangles_uncached,
     associate_local,
     match_known,
     match_maps,
@@ -210,6 +212,77 @@ def test_match_known_and_rigid_fit():
     assert m is not None and m.inliers == 9
     assert m.transform.equals(gtsam.Pose2(), 1e-9)
     assert match_known(ids_a[:1], a[:1], cov[:1], ids_a[:1], a[:1], cov[:1]) is None
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_weighted_rigid_fit_minimizes_the_weighted_squared_error(seed):
+    """The closed form against a brute-force search over the angle (the optimal
+    translation at a given angle is the weighted centroids' difference)."""
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(2, 30))
+    b = rng.uniform(-5, 5, (k, 2))
+    a = gtsam.Pose2(*rng.uniform(-3, 3, 3)).transformFrom(b.T).T + rng.normal(0, 0.3, (k, 2))
+    w = rng.uniform(0.01, 5.0, k)
+
+    def cost(theta):
+        r = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        rb = b @ r.T
+        t = np.average(a - rb, axis=0, weights=w)
+        return float(np.sum(w * ((rb + t - a) ** 2).sum(1))), t
+
+    th, t = rigid_fit(a, b, w)
+    grid = np.linspace(-np.pi, np.pi, 20001)
+    best = min(cost(g)[0] for g in grid)
+    assert cost(th)[0] <= best + 1e-9
+    np.testing.assert_allclose(t, cost(th)[1], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_triangles_equal_their_definition(seed):
+    """Each landmark with every two of its k nearest (the lower index first on equal
+    distances: integer coordinates make many), each triangle once, in the order of its
+    sorted vertex triple; vertices by opposite side (shortest first), sides in range."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 40))
+    xy = rng.integers(0, 8, (n, 2)).astype(float) if seed % 2 else rng.uniform(0, 15, (n, 2))
+    p = MatchParams()
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    k = min(p.neighbors, n - 1)
+    tri = set()
+    for i in range(n):
+        near = sorted(range(n), key=lambda j: (d[i, j], j != i, j))[1 : k + 1]
+        for u in range(k):
+            for w in range(u + 1, k):
+                tri.add(tuple(sorted((i, near[u], near[w]))))
+    want_v, want_s = [], []
+    for t in sorted(tri):
+        opp = [d[t[1], t[2]], d[t[0], t[2]], d[t[0], t[1]]]
+        rank = sorted(range(3), key=lambda c: (opp[c], c))
+        sides = [opp[c] for c in rank]
+        if sides[0] >= p.min_side and sides[2] <= p.max_side:
+            want_v.append([t[c] for c in rank])
+            want_s.append(sides)
+    verts, sides = _triangles_uncached(xy, p)
+    assert verts.tolist() == want_v
+    np.testing.assert_allclose(sides, np.array(want_s).reshape(-1, 3), rtol=1e-15)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_triangle_pairs_equal_brute_force(seed):
+    """Every pair of triangles whose sorted sides all agree within the tolerance, ordered
+    by B's triangle then A's, on sides quantized so that many sit at the tolerance."""
+    rng = np.random.default_rng(seed)
+    tol = 0.25
+
+    def sides(count):
+        s = np.sort(np.round(rng.uniform(0.5, 6.0, (count, 3)) / 0.05) * 0.05, axis=1)
+        return s
+
+    sa, sb = sides(int(rng.integers(0, 300))), sides(int(rng.integers(0, 300)))
+    ia, ib = _triangle_pairs(sa, sb, tol)
+    want = [(i, j) for j in range(sb.shape[0]) for i in range(sa.shape[0])
+            if np.all(np.abs(sa[i] - sb[j]) <= tol)]
+    assert list(zip(ia.tolist(), ib.tolist(), strict=True)) == want
 
 
 @pytest.mark.slow
