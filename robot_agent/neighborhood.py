@@ -58,6 +58,7 @@ from common.messages import NeighborhoodLandmark
 
 from .association import FrameLink
 from .condense import Condensed
+from .fusion_kernels import transform_residual
 from .members import clusters
 
 MAX_LANDMARK_ID = 2**32 - 1
@@ -292,10 +293,9 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     order = np.concatenate(layout.cols)  # point p of the variables is landmark order[p]
     rv = np.ascontiguousarray(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
     x0 = np.ascontiguousarray(cm.lin_point[order].reshape(-1))
-    r2 = rv.reshape(2 * n * n, 2)  # row (i, p): R[i, point p's two columns]
-    rx, ry = np.ascontiguousarray(rv[:, 0::2]), np.ascontiguousarray(rv[:, 1::2])
     # d e / d T: the translation columns do not depend on the state.
-    jt_xy = np.column_stack((-rx.sum(1), -ry.sum(1)))
+    jt_xy = np.ascontiguousarray(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
+    b = np.ascontiguousarray(b, dtype=float)
     tk = int(tkey)
     lkeys = [int(k) for k in layout.keys]
     keys = [tk] + lkeys
@@ -304,20 +304,11 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
         t = v.atPose2(tk)
-        c, s = np.cos(t.theta()), np.sin(t.theta())
         flat = v.atVector(lkeys[0]) if len(lkeys) == 1 else np.concatenate(
             [v.atVector(k) for k in lkeys])
-        dx, dy = flat[0::2] - t.x(), flat[1::2] - t.y()
-        q = np.empty(2 * n)
-        q[0::2] = c * dx + s * dy
-        q[1::2] = -s * dx + c * dy
-        e = rv @ (q - x0) - b
+        e, jt, jl = transform_residual(flat, t.x(), t.y(), t.theta(), rv, x0, b, jt_xy,
+                                       jac is not None)
         if jac is not None:
-            jt = np.empty((2 * n, 3))
-            jt[:, :2] = jt_xy
-            jt[:, 2] = rx @ q[1::2] - ry @ q[0::2]
-            rt = np.array([[c, s], [-s, c]])  # Rot^T
-            jl = (r2 @ rt).reshape(2 * n, 2 * n)  # block p = R[:, p] @ Rot^T: one GEMM
             jac[0] = jt
             for j, (lo, hi) in enumerate(spans):
                 jac[j + 1] = jl[:, lo:hi]
