@@ -227,12 +227,12 @@ class _Layout:
 def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     """The :class:`_Layout` of a map whose landmark i sits at point ``slots[i][1]`` of
     variable ``slots[i][0]``."""
-    by_key: dict[int, list[tuple[int, int]]] = {}
-    for i, (key, pos) in enumerate(slots):
-        by_key.setdefault(int(key), []).append((pos, i))
-    keys = sorted(by_key)
-    return _Layout(keys, [np.array([i for _, i in sorted(by_key[k])], dtype=np.int64)
-                          for k in keys])
+    n = len(slots)
+    key = np.fromiter((k for k, _ in slots), dtype=np.uint64, count=n)  # gtsam keys
+    pos = np.fromiter((p for _, p in slots), dtype=np.int64, count=n)
+    order = np.lexsort((pos, key))  # by variable, then by point in it
+    keys, starts = np.unique(key[order], return_index=True)
+    return _Layout([int(k) for k in keys], np.split(order, starts[1:]) if n else [])
 
 
 def _jacobian_factor(
