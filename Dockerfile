@@ -2,7 +2,7 @@
 # the eclipse/zenoh image instead). Build: docker build -t ddfsim:latest .
 FROM python:3.11-slim
 
-# gtsam and shapely ship manylinux wheels; nothing to compile.
+# gtsam, shapely and numba ship manylinux wheels; nothing to compile at install.
 ENV PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1 \
     OPENBLAS_NUM_THREADS=1 \
@@ -25,5 +25,8 @@ COPY launch_configs launch_configs
 # Editable install on purpose: the code finds launch_configs/ (configs and the zenoh
 # client config) next to its own source, i.e. in /app, where compose also mounts it.
 RUN pip install --no-deps -e .
+# numba's machine code for the agents' kernels, compiled once into the image (about 20 s)
+# instead of by every agent container at its start (robot_agent/kernels.py).
+RUN python -c "from robot_agent import kernels; kernels.warm_up()"
 
 CMD ["ddfsim", "--help"]

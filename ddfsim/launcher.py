@@ -335,6 +335,11 @@ class Launcher:
                 raise LaunchError(f"router (pid {router.pid}) not listening after "
                                   f"{ROUTER_START_TIMEOUT_S:.0f} s")
         groups = self.agent_groups()
+        if groups:
+            # The agents load numba's cache instead of each compiling it (robot_agent/kernels.py).
+            from robot_agent import kernels
+
+            kernels.warm_up()
         self._emit(f"[run] mode {self.mode}: router {self.endpoint}, run id {self.run_id}, "
                    f"{len(groups)} agent process{'es' if len(groups) != 1 else ''}, "
                    f"out {self.out}")

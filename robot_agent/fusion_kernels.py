@@ -52,3 +52,10 @@ def transform_residual(flat, tx, ty, theta, rv, x0, b, jt_xy, with_jacobians):
             jl[i, p + 1] = rx * s + ry * c
         jt[i, 2] = acc
     return e, jt, jl
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) :func:`transform_residual` for both of its uses."""
+    z = np.zeros(2)
+    for jac in (True, False):
+        transform_residual(z, 0.0, 0.0, 0.0, np.eye(2), z, z, np.zeros((2, 2)), jac)

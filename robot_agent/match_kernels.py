@@ -242,3 +242,18 @@ def triangles(xy: np.ndarray, neighbors: int, min_side: float, max_side: float):
                 sides[t, c] = s[rank[c]]
             t += 1
     return verts[:t], sides[:t]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel here on tiny inputs, so the first
+    match of a run does not stall for the compilation (about 20 s on a cold cache)."""
+    a = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    cov = np.tile(np.eye(2) * 0.01, (3, 1, 1))
+    h = np.full(3, 0.01)
+    z = np.zeros(3)
+    pairs, *_ = verify(a, cov, a, h, z, z, 0.0, 0.0, 0.0, 0.0, 9.0, 1.0)
+    refine(a, cov, a, cov, h, z, z, 0.0, 0.0, 0.0, pairs, 9.0, 1.0, 1)
+    score(a, cov, a, h, z, z, np.zeros(1), np.zeros((1, 2)), 0.0, 9.0)
+    rigid_fit(a, a, np.ones(3))
+    _, sides = triangles(a, 6, 0.5, 12.0)
+    triangle_pairs(sides, sides, 0.1)

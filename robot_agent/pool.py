@@ -29,6 +29,7 @@ from common.messages import (
     decode,
     encode,
 )
+from robot_agent import kernels
 from robot_agent.agent import Agent
 
 log = logging.getLogger("ddfsim.agent")
@@ -69,6 +70,8 @@ class AgentPool:
         self.bus = bus
         self.run_id = run_id
         self.debug = debug
+        # Before the tokens: no step of the run waits for numba (robot_agent/kernels.py).
+        kernels.warm_up()
         self.agents = {rid: Agent(rid, cfg) for rid in sorted(robot_ids)}
         self._subs = {rid: bus.subscribe(keys.in_key(run_id, rid)) for rid in self.agents}
         self._control = bus.subscribe(keys.control_key(run_id))

@@ -11,7 +11,8 @@ PURE = [
     "robot_agent/agent.py", "robot_agent/local_sam.py", "robot_agent/association.py",
     "robot_agent/condense.py", "robot_agent/cache.py", "robot_agent/neighborhood.py",
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
-    "common/geometry.py", "robot_agent/match_kernels.py",
+    "common/geometry.py", "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
+    "robot_agent/kernels.py",
 ]
 FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm"}
 
