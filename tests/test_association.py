@@ -459,7 +459,7 @@ def test_cluster_keys_still_refuse_chance_alignments():
     assert claimed == 0
 
 
-# --- the gate's nearest neighbours (k-d tree) against brute force -------------------------
+# --- the gate's nearest neighbours and one-to-one choice against brute force ---------------
 
 
 def _brute_gate(a, cov_a, b, cov_b, theta, t, inflate, chi2):
@@ -487,11 +487,11 @@ def _brute_gate(a, cov_a, b, cov_b, theta, t, inflate, chi2):
 
 @pytest.mark.parametrize("seed", range(12))
 def test_gate_nearest_neighbours_equal_brute_force(seed):
-    """_Maps.verify and _Maps.score (k-d tree searched only as far as a gate can reach)
-    give the inliers, conflicts and counts of the nearest neighbour over all of A, on
-    partial overlaps with anisotropic covariances up to 0.3 m^2 and wrong hypotheses."""
+    """_Maps.verify and _Maps.score (compiled: robot_agent/match_kernels.py) give the
+    inliers, conflicts and counts of the nearest neighbour over all of A, on partial
+    overlaps with anisotropic covariances up to 0.3 m^2 and wrong hypotheses."""
     rng = np.random.default_rng(seed)
-    n, m = int(rng.integers(5, 300)), int(rng.integers(5, 300))  # both sides of BRUTE_PAIRS
+    n, m = int(rng.integers(5, 300)), int(rng.integers(5, 300))  # small and large maps
     a = rng.uniform(0, 40, (n, 2))
     th0 = rng.uniform(-3, 3)
     r0 = np.array([[np.cos(th0), -np.sin(th0)], [np.sin(th0), np.cos(th0)]])
