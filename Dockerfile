@@ -6,7 +6,8 @@ FROM python:3.11-slim
 ENV PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1 \
     OPENBLAS_NUM_THREADS=1 \
-    OMP_NUM_THREADS=1
+    OMP_NUM_THREADS=1 \
+    NUMBA_CPU_NAME=generic
 
 WORKDIR /app
 # Dependencies first (pinned in pyproject.toml, eclipse-zenoh among them), so editing the
@@ -26,7 +27,8 @@ COPY launch_configs launch_configs
 # client config) next to its own source, i.e. in /app, where compose also mounts it.
 RUN pip install --no-deps -e .
 # numba's machine code for the agents' kernels, compiled once into the image (about 20 s)
-# instead of by every agent container at its start (robot_agent/kernels.py).
+# instead of by every agent container at its start (robot_agent/kernels.py); for a generic
+# x86-64 CPU (NUMBA_CPU_NAME above), so the cache holds on any host the image runs on.
 RUN python -c "from robot_agent import kernels; kernels.warm_up()"
 
 CMD ["ddfsim", "--help"]

@@ -24,7 +24,7 @@ margin over the best *different* hypothesis, and few conflicts (see :class:`Matc
 for the measured false-match rates behind the defaults). :func:`match_known` is the
 oracle (shared truth ids).
 
-Pure module (numpy and gtsam only).
+Pure module (numpy, gtsam, and numba for the compiled inner loops: ``match_kernels``).
 """
 
 from __future__ import annotations
@@ -478,9 +478,9 @@ def rigid_fit(
     ``a``, ``b`` (k, 2) m; ``w`` (k,) weights (default 1). Returns ``(theta rad, t (2,))``.
     Closed form (2-D Procrustes, no reflection).
     """
-    a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
-    b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
-    w = np.ones(a.shape[0]) if w is None else np.ascontiguousarray(w, dtype=float)
+    a = _kernels.arg(np.reshape(a, (-1, 2)))
+    b = _kernels.arg(np.reshape(b, (-1, 2)))
+    w = np.ones(a.shape[0]) if w is None else _kernels.arg(np.reshape(w, -1))
     theta, tx, ty = _kernels.rigid_fit(a, b, w)
     return float(theta), np.array([tx, ty])
 
@@ -529,7 +529,7 @@ def _row_keys(rows: np.ndarray) -> np.ndarray:
 def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
     if xy.shape[0] < 3:
         return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
-    return _kernels.triangles(np.ascontiguousarray(xy, dtype=float), int(p.neighbors),
+    return _kernels.triangles(_kernels.arg(xy), int(p.neighbors),
                               float(p.min_side), float(p.max_side))
 
 
@@ -538,8 +538,8 @@ def _triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndar
     ib, then ia)."""
     if sa.shape[0] == 0 or sb.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    return _kernels.triangle_pairs(np.ascontiguousarray(sa, dtype=float),
-                                   np.ascontiguousarray(sb, dtype=float), float(tol))
+    # The cached triangles are read-only: arg copies them (a few hundred rows).
+    return _kernels.triangle_pairs(_kernels.arg(sa), _kernels.arg(sb), float(tol))
 
 
 def _fit3(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -573,15 +573,15 @@ class _Maps:
     """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
-        self.a = np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
-        self.b = np.ascontiguousarray(b, dtype=float).reshape(-1, 2)
-        self.cov_a = np.ascontiguousarray(cov_a, dtype=float).reshape(-1, 2, 2)
-        self.cov_b = np.ascontiguousarray(cov_b, dtype=float).reshape(-1, 2, 2)
+        self.a = _kernels.arg(np.reshape(a, (-1, 2)))
+        self.b = _kernels.arg(np.reshape(b, (-1, 2)))
+        self.cov_a = _kernels.arg(np.reshape(cov_a, (-1, 2, 2)))
+        self.cov_b = _kernels.arg(np.reshape(cov_b, (-1, 2, 2)))
         self.p = p
         # cov_b = [[p, q], [q, r]] in double-angle form: R C R' = hs + hd (c2, -c2) ...
         cbp, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 1, 1]
-        self._cbq = np.ascontiguousarray(self.cov_b[:, 0, 1])
-        self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
+        self._cbq = _kernels.arg(self.cov_b[:, 0, 1])
+        self._hs, self._hd = _kernels.arg(0.5 * (cbp + cbr)), _kernels.arg(0.5 * (cbp - cbr))
 
     def _gate_args(self) -> tuple[np.ndarray, ...]:
         return self.a, self.cov_a, self.b, self._hs, self._hd, self._cbq
@@ -593,8 +593,8 @@ class _Maps:
         """
         if th.shape[0] == 0 or self.b.shape[0] == 0:
             return np.zeros(th.shape[0], dtype=np.int64)
-        return _kernels.score(*self._gate_args(), np.ascontiguousarray(th, dtype=float),
-                              np.ascontiguousarray(t, dtype=float).reshape(-1, 2),
+        return _kernels.score(*self._gate_args(), _kernels.arg(np.reshape(th, -1)),
+                              _kernels.arg(np.reshape(t, (-1, 2))),
                               float(inflate), float(self.p.chi2))
 
     def verify(self, theta: float, t: np.ndarray, inflate: float = 0.0) -> _Hyp:
@@ -622,7 +622,7 @@ class _Maps:
         theta, tx, ty, pairs, d2sum, rms, conflicts = _kernels.refine(
             self.a, self.cov_a, self.b, self.cov_b, self._hs, self._hd, self._cbq,
             float(h.theta), float(h.t[0]), float(h.t[1]),
-            np.ascontiguousarray(h.pairs, dtype=np.int64), float(self.p.chi2),
+            _kernels.arg(h.pairs, np.int64), float(self.p.chi2),
             float(self.p.conflict_radius), int(self.p.refine_iterations))
         return _Hyp(float(theta), np.array([tx, ty]), pairs, float(d2sum), float(rms),
                     int(conflicts))

@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def transform_residual(flat, tx, ty, theta, rv, x0, b, jt_xy, with_jacobians):
     """Whitened residual ``e = R (T^-1 l - x0) - b`` (2n,) of one condensed map, and when
     asked its Jacobians: ``jt`` (2n, 3) on T (gtsam's body-frame Pose2 tangent) and ``jl``

@@ -13,7 +13,10 @@ covariance enters in double-angle form (``hs``, ``hd``, ``cbq``: see ``_Maps``) 
 ``R cov_b R'`` is closed form.
 
 Pure module: numba and numpy only. Compiled once per machine (``cache=True`` keeps the
-machine code next to this file's bytecode).
+machine code next to this file's bytecode). Division follows numpy (``error_model="numpy"``:
+a singular gate covariance gives inf or NaN, which no gate passes, not an exception).
+numba compiles one version per array layout and writability: callers pass arrays through
+:func:`arg` (C-contiguous, writable), the only versions :func:`warm_up` compiles.
 """
 
 from __future__ import annotations
@@ -24,7 +27,13 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+def arg(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array of ``dtype`` (copied only when it is not):
+    a read-only array (a cached map's, a decoded message's) would compile another version."""
+    return np.require(x, dtype=dtype, requirements=("C", "W"))
+
+
+@njit(cache=True, error_model="numpy")
 def rigid_fit(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[float, float, float]:
     """Weighted least-squares rigid transform ``a ~ R(theta) b + t`` (2-D Procrustes, no
     reflection): ``a``, ``b`` (k, 2) m, ``w`` (k,) weights; returns (theta, tx, ty)."""
@@ -49,7 +58,7 @@ def rigid_fit(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[float, float
     return theta, cax - (c * cbx - s * cby), cay - (s * cbx + c * cby)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _gate_one(a, cov_a, hs, hd, cbq, c2, s2, infl, j, x, y):
     """B landmark ``j`` at (x, y) in A's frame: (nearest A row, squared distance m^2,
     Mahalanobis d2 of the pair under ``cov_a + R cov_b R' + infl I``)."""
@@ -68,7 +77,7 @@ def _gate_one(a, cov_a, hs, hd, cbq, c2, s2, infl, j, x, y):
     return best, bd, d2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def verify(a, cov_a, b, hs, hd, cbq, theta, tx, ty, inflate, chi2, conflict_radius):
     """Gate every B landmark against its nearest A landmark under (theta, tx, ty).
 
@@ -114,7 +123,7 @@ def verify(a, cov_a, b, hs, hd, cbq, theta, tx, ty, inflate, chi2, conflict_radi
     return pairs, d2sum, rms, conflicts
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def refine(a, cov_a, b, cov_b, hs, hd, cbq, theta, tx, ty, pairs, chi2, conflict_radius,
            iterations):
     """Weighted rigid fit on the inliers ``pairs``, regate strictly, repeat until the set is
@@ -146,7 +155,7 @@ def refine(a, cov_a, b, cov_b, hs, hd, cbq, theta, tx, ty, pairs, chi2, conflict
     return theta, tx, ty, pairs, d2sum, rms, conflicts
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def score(a, cov_a, b, hs, hd, cbq, th, t, inflate, chi2):
     """Inlier counts of many hypotheses (h,): per hypothesis the distinct A landmarks that
     some B landmark gates to (its nearest, inflated by ``inflate`` m as in :func:`verify`)."""
@@ -169,7 +178,7 @@ def score(a, cov_a, b, hs, hd, cbq, th, t, inflate, chi2):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (ia, ib) of triangles whose sorted sides (t, 3) m agree within ``tol``
     m on all three, ordered by ib, then ia. A's triangles are sorted by their longest side,
@@ -199,7 +208,7 @@ def triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndarr
     return ia[:k], ib[:k]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def triangles(xy: np.ndarray, neighbors: int, min_side: float, max_side: float):
     """Triangles of each landmark (n, 2) m with two of its ``neighbors`` nearest (by
     distance, the lower index first on a tie), each once: vertices (t, 3) ordered by their

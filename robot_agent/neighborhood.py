@@ -295,7 +295,7 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     x0 = np.ascontiguousarray(cm.lin_point[order].reshape(-1))
     # d e / d T: the translation columns do not depend on the state.
     jt_xy = np.ascontiguousarray(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
-    b = np.ascontiguousarray(b, dtype=float)
+    b = np.require(b, dtype=float, requirements=("C", "W"))  # one compiled version
     tk = int(tkey)
     lkeys = [int(k) for k in layout.keys]
     keys = [tk] + lkeys

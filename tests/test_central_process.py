@@ -137,7 +137,12 @@ def test_a_failed_run_keeps_every_scored_row(tmp_path, monkeypatch):
 
     def on_step(k):
         if k == 9:  # before the checkpoint of step 10 is asked for: it is never answered
-            os.kill(made[0].central._proc.pid, signal.SIGSTOP)
+            # Step 0's checkpoint answered first (or already written), whatever the speed of
+            # the machine: only step 10's is left unanswered.
+            rec = made[0]
+            rec.central._wait(lambda: 0 in rec.central._ready
+                              or all(s != 0 for s, *_ in rec._unwritten))
+            os.kill(rec.central._proc.pid, signal.SIGSTOP)
         if k == 12:
             raise RuntimeError("stop here")
 
