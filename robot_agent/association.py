@@ -38,6 +38,7 @@ import numpy as np
 
 from . import match_kernels as _kernels
 from .cluster_pairs import cluster_pairs
+from .kernels import arg
 from .local_sam import LocalSAM, measurement_points
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -478,9 +479,9 @@ def rigid_fit(
     ``a``, ``b`` (k, 2) m; ``w`` (k,) weights (default 1). Returns ``(theta rad, t (2,))``.
     Closed form (2-D Procrustes, no reflection).
     """
-    a = _kernels.arg(np.reshape(a, (-1, 2)))
-    b = _kernels.arg(np.reshape(b, (-1, 2)))
-    w = np.ones(a.shape[0]) if w is None else _kernels.arg(np.reshape(w, -1))
+    a = arg(np.reshape(a, (-1, 2)))
+    b = arg(np.reshape(b, (-1, 2)))
+    w = np.ones(a.shape[0]) if w is None else arg(np.reshape(w, -1))
     theta, tx, ty = _kernels.rigid_fit(a, b, w)
     return float(theta), np.array([tx, ty])
 
@@ -529,7 +530,7 @@ def _row_keys(rows: np.ndarray) -> np.ndarray:
 def _triangles_uncached(xy: np.ndarray, p: MatchParams) -> tuple[np.ndarray, np.ndarray]:
     if xy.shape[0] < 3:
         return np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
-    return _kernels.triangles(_kernels.arg(xy), int(p.neighbors),
+    return _kernels.triangles(arg(xy), int(p.neighbors),
                               float(p.min_side), float(p.max_side))
 
 
@@ -539,7 +540,7 @@ def _triangle_pairs(sa: np.ndarray, sb: np.ndarray, tol: float) -> tuple[np.ndar
     if sa.shape[0] == 0 or sb.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     # The cached triangles are read-only: arg copies them (a few hundred rows).
-    return _kernels.triangle_pairs(_kernels.arg(sa), _kernels.arg(sb), float(tol))
+    return _kernels.triangle_pairs(arg(sa), arg(sb), float(tol))
 
 
 def _fit3(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -573,15 +574,15 @@ class _Maps:
     """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:
-        self.a = _kernels.arg(np.reshape(a, (-1, 2)))
-        self.b = _kernels.arg(np.reshape(b, (-1, 2)))
-        self.cov_a = _kernels.arg(np.reshape(cov_a, (-1, 2, 2)))
-        self.cov_b = _kernels.arg(np.reshape(cov_b, (-1, 2, 2)))
+        self.a = arg(np.reshape(a, (-1, 2)))
+        self.b = arg(np.reshape(b, (-1, 2)))
+        self.cov_a = arg(np.reshape(cov_a, (-1, 2, 2)))
+        self.cov_b = arg(np.reshape(cov_b, (-1, 2, 2)))
         self.p = p
         # cov_b = [[p, q], [q, r]] in double-angle form: R C R' = hs + hd (c2, -c2) ...
         cbp, cbr = self.cov_b[:, 0, 0], self.cov_b[:, 1, 1]
-        self._cbq = _kernels.arg(self.cov_b[:, 0, 1])
-        self._hs, self._hd = _kernels.arg(0.5 * (cbp + cbr)), _kernels.arg(0.5 * (cbp - cbr))
+        self._cbq = arg(self.cov_b[:, 0, 1])
+        self._hs, self._hd = 0.5 * (cbp + cbr), 0.5 * (cbp - cbr)
 
     def _gate_args(self) -> tuple[np.ndarray, ...]:
         return self.a, self.cov_a, self.b, self._hs, self._hd, self._cbq
@@ -593,8 +594,8 @@ class _Maps:
         """
         if th.shape[0] == 0 or self.b.shape[0] == 0:
             return np.zeros(th.shape[0], dtype=np.int64)
-        return _kernels.score(*self._gate_args(), _kernels.arg(np.reshape(th, -1)),
-                              _kernels.arg(np.reshape(t, (-1, 2))),
+        return _kernels.score(*self._gate_args(), arg(np.reshape(th, -1)),
+                              arg(np.reshape(t, (-1, 2))),
                               float(inflate), float(self.p.chi2))
 
     def verify(self, theta: float, t: np.ndarray, inflate: float = 0.0) -> _Hyp:
@@ -622,7 +623,7 @@ class _Maps:
         theta, tx, ty, pairs, d2sum, rms, conflicts = _kernels.refine(
             self.a, self.cov_a, self.b, self.cov_b, self._hs, self._hd, self._cbq,
             float(h.theta), float(h.t[0]), float(h.t[1]),
-            _kernels.arg(h.pairs, np.int64), float(self.p.chi2),
+            arg(h.pairs, np.int64), float(self.p.chi2),
             float(self.p.conflict_radius), int(self.p.refine_iterations))
         return _Hyp(float(theta), np.array([tx, ty]), pairs, float(d2sum), float(rms),
                     int(conflicts))

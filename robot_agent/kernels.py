@@ -1,4 +1,5 @@
-"""The agent's compiled (numba) kernels: :func:`warm_up` compiles or loads them all.
+"""The agent's compiled (numba) kernels: :func:`warm_up` compiles or loads them all,
+:func:`arg` prepares their array arguments.
 
 numba compiles a kernel at its first call and keeps the machine code in a cache next to
 the source (about 20 s for all of them on a cold cache, under a second to load warm). An
@@ -10,7 +11,17 @@ compiling (50 processes compiling at once on 2 cores would overrun the join time
 
 from __future__ import annotations
 
+import numpy as np
+
 from . import fusion_kernels, match_kernels
+
+
+def arg(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array of ``dtype`` (copied only when it is not),
+    for a kernel's array argument: numba compiles one version per array layout and
+    writability, and a read-only array (a cached map's, a decoded message's) would compile
+    another one than :func:`warm_up` did."""
+    return np.require(x, dtype=dtype, requirements=("C", "W"))
 
 
 def warm_up() -> None:

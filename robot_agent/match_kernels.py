@@ -16,7 +16,8 @@ Pure module: numba and numpy only. Compiled once per machine (``cache=True`` kee
 machine code next to this file's bytecode). Division follows numpy (``error_model="numpy"``:
 a singular gate covariance gives inf or NaN, which no gate passes, not an exception).
 numba compiles one version per array layout and writability: callers pass arrays through
-:func:`arg` (C-contiguous, writable), the only versions :func:`warm_up` compiles.
+:func:`robot_agent.kernels.arg` (C-contiguous, writable), the only versions
+:func:`warm_up` compiles.
 """
 
 from __future__ import annotations
@@ -25,12 +26,6 @@ import math
 
 import numpy as np
 from numba import njit
-
-
-def arg(x, dtype=np.float64) -> np.ndarray:
-    """``x`` as a C-contiguous, writable array of ``dtype`` (copied only when it is not):
-    a read-only array (a cached map's, a decoded message's) would compile another version."""
-    return np.require(x, dtype=dtype, requirements=("C", "W"))
 
 
 @njit(cache=True, error_model="numpy")

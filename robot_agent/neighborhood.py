@@ -59,6 +59,7 @@ from common.messages import NeighborhoodLandmark
 from .association import FrameLink
 from .condense import Condensed
 from .fusion_kernels import transform_residual
+from .kernels import arg
 from .members import clusters
 
 MAX_LANDMARK_ID = 2**32 - 1
@@ -291,11 +292,11 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     # variables), R's columns permuted once here: the callback then reads the variables as
     # they come and hands gtsam contiguous column ranges, no gather or scatter per call.
     order = np.concatenate(layout.cols)  # point p of the variables is landmark order[p]
-    rv = np.ascontiguousarray(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
-    x0 = np.ascontiguousarray(cm.lin_point[order].reshape(-1))
+    rv = arg(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
+    x0 = arg(cm.lin_point[order].reshape(-1))
     # d e / d T: the translation columns do not depend on the state.
-    jt_xy = np.ascontiguousarray(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
-    b = np.require(b, dtype=float, requirements=("C", "W"))  # one compiled version
+    jt_xy = arg(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
+    b = arg(b)
     tk = int(tkey)
     lkeys = [int(k) for k in layout.keys]
     keys = [tk] + lkeys
