@@ -26,9 +26,11 @@ COPY launch_configs launch_configs
 # Editable install on purpose: the code finds launch_configs/ (configs and the zenoh
 # client config) next to its own source, i.e. in /app, where compose also mounts it.
 RUN pip install --no-deps -e .
-# numba's machine code for the agents' kernels, compiled once into the image (about 20 s)
-# instead of by every agent container at its start (robot_agent/kernels.py); for a generic
-# x86-64 CPU (NUMBA_CPU_NAME above), so the cache holds on any host the image runs on.
-RUN python -c "from robot_agent import kernels; kernels.warm_up()"
+# numba's machine code for the agents' kernels and the world's scorer, compiled once into
+# the image (about 20 s) instead of by every container at its start
+# (robot_agent/kernels.py, world_server/scoring_kernels.py); for a generic x86-64 CPU
+# (NUMBA_CPU_NAME above), so the cache holds on any host the image runs on.
+RUN python -c "from robot_agent import kernels; from world_server import scoring_kernels; \
+    kernels.warm_up(); scoring_kernels.warm_up()"
 
 CMD ["ddfsim", "--help"]

@@ -1,6 +1,6 @@
 """The scorer's correspondence and neighborhood scores against brute-force oracles.
 
-The scorer counts pairs over flat member arrays (np.unique groups); the oracles below are
+The scorer counts pairs over flat member arrays (sorted keys, compiled); the oracles below are
 the literal definitions, loops over every pair, on random reports: members labelled or
 not, several members of one robot in one landmark (a report the agents never send, but
 the scorer must still count it by the definition), empty landmarks and reports.
@@ -54,7 +54,7 @@ def _random_case(rng: np.random.Generator) -> tuple[Scorer, StepReport]:
     for r in range(robots):  # labels: some local ids observed, some never
         for lid in range(local_ids):
             if rng.random() < 0.7:
-                scorer._labels.setdefault(r, {})[lid] = int(rng.integers(0, truths))
+                scorer.set_label(r, lid, int(rng.integers(0, truths)))
     nls = []
     for _ in range(int(rng.integers(0, 15))):
         k = int(rng.integers(0, 5))
@@ -109,6 +109,51 @@ def test_pair_count_equals_brute_force(seed):
     assert _pair_count(*cols) == brute
 
 
+@pytest.mark.parametrize("seed", range(60))
+def test_compiled_correspondence_counts_equal_the_numpy_pair_counts(seed):
+    """The compiled counts (ranked columns, packed keys) against the numpy pair counts
+    they replaced, on members whose robot ids and labels span any int64 (a report's
+    values are the agents' word: ranks keep the keys small whatever they are)."""
+    from world_server import scoring_kernels
+    from world_server.scoring import _pair_count
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 200))
+    spread = [1, 2**20, 2**40, 2**61][seed % 4]
+    landmark = np.sort(rng.integers(0, max(1, n // 2), n)).astype(np.int64)
+    robot = rng.integers(-3, 4, n).astype(np.int64) * spread
+    truth = np.where(rng.random(n) < 0.3, -1, rng.integers(0, 5, n) * spread).astype(np.int64)
+    lab = truth >= 0
+    lm, rb, tr = landmark[lab], robot[lab], truth[lab]
+    want = (_pair_count(landmark) - _pair_count(landmark, robot),
+            _pair_count(lm, tr) - _pair_count(lm, tr, rb),
+            _pair_count(tr) - _pair_count(tr, rb))
+    assert tuple(scoring_kernels.correspondence_counts(landmark, robot, truth)) == want
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_rigid_fit_is_the_procrustes_solution(seed):
+    """The closed-form fit against the SVD solution of the same least squares (Umeyama,
+    no reflection), noisy and exact, few and many points."""
+    from world_server.scoring import rigid_fit
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 60))
+    src = rng.normal(0, 20, (n, 2))
+    th = rng.uniform(-np.pi, np.pi)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    dst = src @ rot.T + rng.normal(0, 50, 2) + rng.normal(0, [0.0, 0.05, 3.0][seed % 3], (n, 2))
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - ms).T @ (dst - md))
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r_svd = vt.T @ np.diag([1.0, d]) @ u.T
+    r, t = rigid_fit(src, dst)
+    assert r == pytest.approx(r_svd, abs=1e-9)
+    assert t == pytest.approx(md - r_svd @ ms, abs=1e-7)
+    if seed % 3 == 0:  # exact data: the true transform back
+        assert r == pytest.approx(rot, abs=1e-12)
+
+
 def _frame_case(rng, known_start: bool, broken: bool, truths=None):
     """Robot 0's local map: 8 true landmarks seen from a random frame, with 2 cm noise; its
     neighborhood the same landmarks, half of them shifted 5 m by a wrong match when
@@ -124,7 +169,8 @@ def _frame_case(rng, known_start: bool, broken: bool, truths=None):
         nb_xy[4:] += 5.0
     scorer = Scorer(landmarks, known_start=known_start)
     truths = list(range(8)) if truths is None else truths
-    scorer._labels[0] = {i: int(truths[i]) for i in range(8)}
+    for i in range(8):
+        scorer.set_label(0, i, int(truths[i]))
     nls = [NeighborhoodLandmark(members=[(0, i)], xy=tuple(nb_xy[i]), cov=(1e-4, 0, 0, 1e-4))
            for i in range(8)]
     report = StepReport(

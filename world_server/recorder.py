@@ -26,6 +26,7 @@ import numpy as np
 from common import config as cfgmod
 from common.config import Config
 from common.messages import StepReport
+from world_server import scoring_kernels
 from world_server.central_process import InlineCentral, ProcessCentral
 from world_server.scoring import Scorer, landmark_rmse
 
@@ -112,6 +113,7 @@ class Recorder:
         scen = world.scenario
         self.truth = np.asarray(scen.landmarks, float)
         self.scorer = Scorer(self.truth, cfg.agent.known_start)
+        scoring_kernels.warm_up()  # compiled (or loaded) here, not inside the first step
         # Centralized RMSE is scored like the agents': rigid fit unless frames are known.
         self._fit = not cfg.agent.known_start
         self.central = (ProcessCentral if central_process else InlineCentral)(

@@ -38,6 +38,7 @@ Pure module (numpy, gtsam).
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -45,22 +46,29 @@ import gtsam
 import numpy as np
 
 from common.messages import StepReport
+from world_server import scoring_kernels
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rotation R and translation t with ``dst ~= R @ src + t`` (2D, no scale).
 
-    Needs at least two non-coincident points; with fewer returns the identity.
+    Closed form (2-D Procrustes): with both point sets centred, the angle is
+    ``atan2(sum of cross products, sum of dot products)``, the rotation an SVD of their
+    cross-covariance gives (no reflection), without the SVD's fixed cost: the world fits
+    every robot's maps at every step. Needs at least two non-coincident points; with fewer
+    returns the identity.
     """
     src = np.asarray(src, float)
     dst = np.asarray(dst, float)
     if len(src) < 2:
         return np.eye(2), (dst - src).mean(axis=0) if len(src) else np.zeros(2)
     ms, md = src.mean(axis=0), dst.mean(axis=0)
-    h = (src - ms).T @ (dst - md)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    r = vt.T @ np.diag([1.0, d]) @ u.T
+    a, b = src - ms, dst - md
+    dot = float(a[:, 0] @ b[:, 0] + a[:, 1] @ b[:, 1])
+    cross = float(a[:, 0] @ b[:, 1] - a[:, 1] @ b[:, 0])
+    th = math.atan2(cross, dot)
+    c, s = math.cos(th), math.sin(th)
+    r = np.array([[c, -s], [s, c]])
     return r, md - r @ ms
 
 
@@ -163,7 +171,10 @@ class Scorer:
     _counts: dict[int, dict[int, dict[int, int]]] = field(
         default_factory=lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(int)))
     )
+    # robot -> local id -> truth label; written only through set_label
     _labels: dict[int, dict[int, int]] = field(default_factory=dict)
+    # robot -> the same labels as an array over local ids (-1: none), for vectorized lookup
+    _label_arr: dict[int, np.ndarray] = field(default_factory=dict)
     # robot -> (truth id, local id or -1) of every measurement, for association scores
     _pairs_log: dict[int, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
     _log_row: dict[int, dict[int, int]] = field(default_factory=dict)  # robot -> step -> row
@@ -193,14 +204,26 @@ class Scorer:
         self._pairs_log[robot].append(np.stack([truth_ids, assoc], axis=1))
         if report.relabels is not None:
             changed |= self._relabel(robot, report.relabels.numpy())
-        labels = self._labels.setdefault(robot, {})
         for a in changed:
             c = counts[a]
-            if not c:  # every measurement of it went to other ids
-                labels.pop(a, None)
-                continue
             # Majority; ties to the lowest truth id, so the label never depends on order.
-            labels[a] = min(c, key=lambda t: (-c[t], t))
+            # None: every measurement of it went to other ids.
+            self.set_label(robot, a, min(c, key=lambda t: (-c[t], t)) if c else None)
+
+    def set_label(self, robot: int, local_id: int, truth: int | None) -> None:
+        """Set (None: clear) the truth label of ``robot``'s local landmark ``local_id``
+        (>= 0), in the dict and in the array the vectorized lookups read."""
+        labels = self._labels.setdefault(robot, {})
+        arr = self._label_arr.get(robot, np.zeros(0, np.int64))
+        if local_id >= arr.shape[0]:
+            grown = np.full(max(local_id + 1, 2 * arr.shape[0]), -1, np.int64)
+            grown[: arr.shape[0]] = arr
+            arr = self._label_arr[robot] = grown
+        if truth is None:
+            labels.pop(local_id, None)
+            arr[local_id] = -1
+        else:
+            labels[local_id] = arr[local_id] = int(truth)
 
     def _relabel(self, robot: int, rows: np.ndarray) -> set[int]:
         """Apply ``[step, measurement index, new local id]`` rows to the logged
@@ -237,9 +260,17 @@ class Scorer:
     def truth_of(self, robot: int, local_id: int) -> int | None:
         return self._labels.get(robot, {}).get(int(local_id))
 
+    def _truths(self, robot: int, local_ids: np.ndarray) -> np.ndarray:
+        """The truth label of each of ``robot``'s ``local_ids`` (-1: none), vectorized."""
+        arr = self._label_arr.get(robot)
+        out = np.full(local_ids.shape[0], -1, np.int64)
+        if arr is not None:
+            ok = (local_ids >= 0) & (local_ids < arr.shape[0])
+            out[ok] = arr[local_ids[ok]]
+        return out
+
     def score(self, robot: int, report: StepReport) -> RobotScore:
         """RMSEs and NEES of this report's maps (after :meth:`observe` of the same step)."""
-        labels = self._labels.get(robot, {})
         ids = report.local_ids.numpy()
         xy = report.local_xy.numpy()
         members = self._members(report)
@@ -249,8 +280,9 @@ class Scorer:
         n_xy = [nbl[k].xy for k in rows.tolist()]
         n_cov = [nbl[k].cov for k in rows.tolist()]
         # The local landmarks with a truth, and their truths.
-        sel = [i for i, lid in enumerate(ids.tolist()) if lid in labels]
-        sel_truth = [labels[int(ids[i])] for i in sel]
+        local_truth = self._truths(robot, ids.astype(np.int64, copy=False))
+        sel = np.nonzero(local_truth >= 0)[0]
+        sel_truth = local_truth[sel]
         out = RobotScore()
         if self.known_start:
             rot, trans, out.alignment = np.eye(2), np.zeros(2), "known_start"
@@ -259,17 +291,17 @@ class Scorer:
                 src, dst = np.asarray(n_xy), self.landmarks[np.asarray(n_truth)]
             else:
                 src = xy[sel]
-                dst = self.landmarks[sel_truth] if sel else src
+                dst = self.landmarks[sel_truth] if sel.size else src
             if len(src) < 3:
                 self.last[robot] = out
                 return out
             rot, trans = rigid_fit(src, dst)
             out.alignment = "rigid_fit"
         out.transform = pose_of(rot, trans)
-        if sel:
+        if sel.size:
             tru = self.landmarks[sel_truth]
             rot_l, trans_l = rot, trans
-            if not self.known_start and len(set(sel_truth)) >= 3:
+            if not self.known_start and np.unique(sel_truth).size >= 3:
                 rot_l, trans_l = rigid_fit(xy[sel], tru)
             out.local_transform = pose_of(rot_l, trans_l)
             est = xy[sel] @ rot_l.T + trans_l
@@ -294,14 +326,16 @@ class Scorer:
     def _members(self, report: StepReport) -> _Members:
         """Every member of the report's neighborhood landmarks, flat, with its label."""
         nls = report.neighborhood
-        flat = [m for nl in nls for m in nl.members]
-        n = len(flat)
-        get = self._labels.get
-        empty: dict[int, int] = {}
+        flat = np.array([m for nl in nls for m in nl.members], dtype=np.int64).reshape(-1, 2)
+        robot, lid = flat[:, 0], flat[:, 1]
+        truth = np.full(robot.shape[0], -1, np.int64)
+        for r in np.unique(robot).tolist():  # the few robots of one neighborhood
+            of_r = robot == r
+            truth[of_r] = self._truths(r, lid[of_r])
         return _Members(
             np.repeat(np.arange(len(nls)), [len(nl.members) for nl in nls]).astype(np.int64),
-            np.fromiter((r for r, _ in flat), np.int64, n),
-            np.fromiter((get(r, empty).get(lid, -1) for r, lid in flat), np.int64, n),
+            robot.copy(),
+            truth,
         )
 
     def correspondence_counts(
@@ -313,9 +347,13 @@ class Scorer:
         right: those whose two members carry the same truth label; true: pairs of labelled
         members anywhere in the neighborhood from different robots with the same label.
         Each is a count of pairs agreeing on some columns minus those agreeing on the
-        robot too (pair counting over ``np.unique`` groups, no loop over pairs).
+        robot too (pair counting over sorted keys, no loop over pairs): one compiled call
+        (:mod:`world_server.scoring_kernels`), numpy for a report too large for its keys.
         """
         m = self._members(report) if members is None else members
+        if m.landmark.shape[0] < scoring_kernels.MAX_MEMBERS:
+            a, r, t = scoring_kernels.correspondence_counts(m.landmark, m.robot, m.truth)
+            return int(a), int(r), int(t)
         lab = m.truth >= 0
         lm, rb, tr = m.landmark[lab], m.robot[lab], m.truth[lab]
         asserted = _pair_count(m.landmark) - _pair_count(m.landmark, m.robot)
