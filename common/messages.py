@@ -25,7 +25,8 @@ from typing import Any, TypeVar
 import msgspec
 import numpy as np
 
-SCHEMA_VERSION = 1
+# 2: Outgoing carries each map once (Outgoing.maps, MapRef).
+SCHEMA_VERSION = 2
 
 _DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
 
@@ -130,13 +131,54 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     start: list[float] | None = None
 
 
+class MapRef(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One contact's message within an :class:`Outgoing`: ``maps`` are indices into
+    ``Outgoing.maps``."""
+
+    to: int
+    maps: list[int]
+
+
 class Outgoing(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="outgoing"):
-    """Agent -> world: the messages a robot sends at step k, one per contact."""
+    """Agent -> world: the messages a robot sends at step k, one per contact.
+
+    Each distinct condensed map travels once, in ``maps``; ``messages`` name theirs by
+    index. A robot's new map goes to every contact, so at paper scale a step's messages
+    held each map about 1.8 times. The world delivers them as the :class:`MapMessage` s of
+    :meth:`map_messages` (sender ``robot``, step ``step``), and counts each one's bytes as
+    sent alone: the radio sends one message per contact.
+    """
 
     v: int
     robot: int
     step: int
-    messages: list[MapMessage]
+    maps: list[CondensedMap]
+    messages: list[MapRef]
+
+    @classmethod
+    def of(cls, robot: int, step: int, per_contact: list[tuple[int, list[CondensedMap]]]
+           ) -> Outgoing:
+        """The Outgoing of ``(contact, its maps)`` pairs, each map (by robot and version)
+        once."""
+        index: dict[tuple[int, int], int] = {}
+        maps: list[CondensedMap] = []
+        refs = []
+        for to, cms in per_contact:
+            idx = []
+            for cm in cms:
+                k = (cm.robot, cm.version)
+                if k not in index:
+                    index[k] = len(maps)
+                    maps.append(cm)
+                idx.append(index[k])
+            refs.append(MapRef(to=int(to), maps=idx))
+        return cls(v=SCHEMA_VERSION, robot=int(robot), step=int(step), maps=maps,
+                   messages=refs)
+
+    def map_messages(self) -> list[MapMessage]:
+        """The messages as their contacts receive them (indices checked by decode)."""
+        return [MapMessage(sender=self.robot, to=ref.to, step=self.step,
+                           maps=[self.maps[i] for i in ref.maps]) for ref in self.messages]
 
 
 class Metrics(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -320,8 +362,14 @@ def decode(
         raise MessageError(f"{kind.__name__}.robot: {msg.robot} does not match key robot {robot}")
     _check_arrays(msg, kind.__name__)
     if isinstance(msg, Outgoing):
-        for i, mm in enumerate(msg.messages):
-            _check_map_message(mm, f"Outgoing.messages[{i}]", msg.robot)
+        for i, cm in enumerate(msg.maps):
+            _check_condensed(cm, f"Outgoing.maps[{i}]")
+        n = len(msg.maps)
+        for i, ref in enumerate(msg.messages):
+            bad = [j for j in ref.maps if not 0 <= j < n]
+            if bad:
+                raise MessageError(f"Outgoing.messages[{i}].maps: index {bad[0]} not among "
+                                   f"the {n} maps")
     elif isinstance(msg, StepInput):
         if msg.measurements.numpy().shape[1:] != (2,) or msg.measurements.numpy().ndim != 2:
             raise MessageError("StepInput.measurements: expected shape (m, 2)")

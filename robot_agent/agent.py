@@ -496,16 +496,20 @@ class Agent:
         # A rebuilt graph is condensed at once: its ids may have changed.
         if si.step % cfg.agent.condense_every == 0 or self.own is None or relabels is not None:
             t1 = time.perf_counter()
+            # The newest pose is eliminated last: its joint with the landmarks is what the
+            # next step's association gates with (LocalSAM.predicted_joint_covariance).
+            newest = pose_key(si.step)
             if self.condenser is not None:
                 fresh = self.condenser.condense(
                     sam.graph, sam.estimate, sam.landmark_keys, pose_key,
-                    ids=sam.landmark_ids, robot=self.robot, version=si.step,
+                    ids=sam.landmark_ids, robot=self.robot, version=si.step, keep_pose=newest,
                 )
             else:
                 fresh = condense(
                     sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
-                    ids=sam.landmark_ids, robot=self.robot, version=si.step,
+                    ids=sam.landmark_ids, robot=self.robot, version=si.step, keep_pose=newest,
                 )
+            sam.set_pose_joint(fresh.pose_joint)
             if self.own is None or self._changed(self.own, fresh):
                 self.own = fresh
                 self.cache.set_own(to_message(self.robot, si.step, fresh))
@@ -528,14 +532,12 @@ class Agent:
             # refresh: the neighborhood time statistics are of solves.
             nb_time = 0.0 if self._nb_reused else time.perf_counter() - t2
 
-        messages = []
+        per_contact = []
         for contact in si.contacts:
             maps = self.cache.outgoing_for(contact, limit=cfg.agent.gossip_max_maps)
             if maps:
-                messages.append(
-                    MapMessage(sender=self.robot, to=int(contact), step=si.step, maps=maps)
-                )
-        out = Outgoing(v=SCHEMA_VERSION, robot=self.robot, step=si.step, messages=messages)
+                per_contact.append((int(contact), maps))
+        out = Outgoing.of(self.robot, si.step, per_contact)
 
         nb = self.neighborhood
         if nb is not None:

@@ -17,7 +17,7 @@ Pure module.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import gtsam
@@ -44,6 +44,9 @@ class Condensed:
     vector: np.ndarray
     robot: int = -1
     version: int = -1
+    # The joint with the newest pose it was condensed from (condense's keep_pose), or None;
+    # never sent (the wire form is the map alone).
+    pose_joint: PoseJoint | None = field(default=None, repr=False)
 
     def __iter__(self) -> Iterator[np.ndarray]:
         return iter((self.ids, self.lin_point, self.information, self.vector))
@@ -104,7 +107,12 @@ class Condensed:
             # From the Cholesky factor (LAPACK dpotri): half the flops of a general inverse.
             inv, info = lapack.dpotri(low, lower=1)
             if info == 0:
-                return np.tril(inv) + np.tril(inv, -1).T  # dpotri writes the lower half
+                # dpotri writes the lower half; the upper is the factor's, zero. The mirror
+                # by one sum (the diagonal doubled, then halved: exact) instead of two
+                # np.tril masks, a third of this property's time.
+                full = inv + inv.T
+                full[np.diag_indices_from(full)] *= 0.5
+                return full
         return np.linalg.inv(self.information)
 
     @cached_property
@@ -175,6 +183,53 @@ class Condensed:
         return Condensed(ids, lin, info, vec, self.robot, self.version)
 
 
+@dataclass(frozen=True, eq=False)
+class PoseJoint:
+    """The Gaussian of one pose and a local graph's landmarks, with every other pose
+    eliminated: what :func:`condense` had before it eliminated that pose too.
+
+    ``keys``: the pose's key, then the landmarks' keys (the condensed map's order);
+    ``information``: (3 + 2n) square, over ``[x, y, theta]`` of the pose (gtsam's Pose2
+    tangent, body frame) then ``[l0.x, l0.y, ...]`` (m, own frame), linearized at the
+    estimate the map was condensed at. Local association gates with its covariance
+    (:meth:`robot_agent.local_sam.LocalSAM.predicted_joint_covariance`).
+    """
+
+    keys: tuple[int, ...]
+    information: np.ndarray
+
+    @cached_property
+    def _rows(self) -> dict[int, int]:
+        """Key -> its first row (the pose 0, landmark i 3 + 2i)."""
+        return {k: 0 if i == 0 else 1 + 2 * i for i, k in enumerate(self.keys)}
+
+    @cached_property
+    def _cholesky(self) -> np.ndarray | None:
+        low, info = lapack.dpotrf(self.information, lower=1, clean=1)
+        return low if info == 0 else None
+
+    def covariance(self, keys: Sequence[int]) -> np.ndarray | None:
+        """Joint covariance of ``keys`` (the pose first, then landmarks; rows in the
+        order given), or None when a key is not in it or the information is not
+        numerically positive definite. From the Cholesky factor ``L``: the rows ``S`` of
+        ``H^-1`` are ``W' W`` with ``W = L^-1 E_S``, no full inverse."""
+        if not keys or int(keys[0]) != self.keys[0]:
+            return None
+        rows = [0, 1, 2]
+        for k in keys[1:]:
+            r = self._rows.get(int(k), 0)
+            if r < 3:
+                return None
+            rows += [r, r + 1]
+        low = self._cholesky
+        if low is None:
+            return None
+        sel = np.zeros((low.shape[0], len(rows)))
+        sel[rows, np.arange(len(rows))] = 1.0
+        w = solve_triangular(low, sel, lower=True, check_finite=False)
+        return w.T @ w
+
+
 def _ordering(keys: Sequence[int]) -> gtsam.Ordering:
     o = gtsam.Ordering()
     for k in keys:
@@ -191,6 +246,7 @@ def condense(
     ids: np.ndarray | Sequence[int] | None = None,
     robot: int = -1,
     version: int = -1,
+    keep_pose: int | None = None,
 ) -> Condensed:
     """Eliminate every pose of ``graph`` linearized at ``estimate``; Gaussian on landmarks.
 
@@ -198,7 +254,10 @@ def condense(
     id). ``pose_keys``: every other variable of the graph (eliminated). ``ids``: the local
     ids for the result (default: the keys' symbol indices). Landmark estimates in
     ``estimate`` are the linearization point; the returned ``vector`` is the gradient term
-    there (near zero when the estimate is converged).
+    there (near zero when the estimate is converged). ``keep_pose``: one of ``pose_keys``
+    (the newest) eliminated last, by hand: the joint before it is the result's
+    :attr:`Condensed.pose_joint`, the map its Schur complement (the same Gaussian, for the
+    cost of one 3x3 solve).
     """
     lkeys = [int(k) for k in landmark_keys]
     if ids is None:
@@ -208,12 +267,27 @@ def condense(
     if n == 0:
         return Condensed(ids, np.zeros((0, 2)), np.zeros((0, 0)), np.zeros(0), robot, version)
     lin = graph.linearize(estimate)
-    _, rest = lin.eliminatePartialSequential(gtsam.KeyVector([int(k) for k in pose_keys]))
-    h, eta = rest.hessian(_ordering(lkeys))
-    h = np.asarray(h)
+    pose_list = [int(k) for k in pose_keys]
+    keep = int(keep_pose) if keep_pose is not None and int(keep_pose) in pose_list else None
+    _, rest = lin.eliminatePartialSequential(
+        gtsam.KeyVector([k for k in pose_list if k != keep]))
+    joint = None
+    if keep is None:
+        h, eta = rest.hessian(_ordering(lkeys))
+        h, eta = np.asarray(h), np.asarray(eta, dtype=float).reshape(-1)
+    else:
+        j, eta_j = rest.hessian(_ordering([keep] + lkeys))
+        j, eta_j = np.asarray(j), np.asarray(eta_j, dtype=float).reshape(-1)
+        j = 0.5 * (j + j.T)
+        joint = PoseJoint(tuple([keep] + lkeys), j)
+        # The pose eliminated: the Schur complement of its 3x3 block.
+        hxl = j[:3, 3:]
+        sol = np.linalg.solve(j[:3, :3], np.column_stack((hxl, eta_j[:3])))
+        h = j[3:, 3:] - hxl.T @ sol[:, :-1]
+        eta = eta_j[3:] - hxl.T @ sol[:, -1]
     h = 0.5 * (h + h.T)  # exact symmetry: the message sends only the upper triangle
     lp = np.array([estimate.atPoint2(k) for k in lkeys], dtype=float).reshape(n, 2)
-    return Condensed(ids, lp, h, np.asarray(eta, dtype=float).reshape(-1), robot, version)
+    return Condensed(ids, lp, h, eta, robot, version, pose_joint=joint)
 
 
 def to_message(robot: int, version: int, condensed: Condensed, dtype: str = "<f8") -> CondensedMap:
@@ -315,10 +389,12 @@ class LaggedCondenser:
         ids: np.ndarray | Sequence[int] | None = None,
         robot: int = -1,
         version: int = -1,
+        keep_pose: int | None = None,
     ) -> Condensed:
         """As :func:`condense` of the whole local graph, with the older steps folded.
 
-        ``pose_key``: step -> the pose's key (``local_sam.pose_key``)."""
+        ``pose_key``: step -> the pose's key (``local_sam.pose_key``); ``keep_pose`` as in
+        :func:`condense` (a pose of the window)."""
         while len(self._ranges) - self._folded > self.lag:
             self._fold(graph, estimate, pose_key)
         poses = ([] if self._boundary is None else [self._boundary]) + [
@@ -326,5 +402,5 @@ class LaggedCondenser:
         ]
         return condense(
             self._window(graph), estimate, landmark_keys, poses, ids=ids, robot=robot,
-            version=version,
+            version=version, keep_pose=keep_pose,
         )

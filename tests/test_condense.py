@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.messages import MapMessage, Odometry, Outgoing, decode, encode
+from common.messages import Odometry, Outgoing, decode, encode
 from robot_agent.condense import Condensed, condense, from_message, to_message
 from robot_agent.local_sam import LocalSAM, landmark_key, pose_key
 
@@ -160,10 +160,8 @@ def test_message_round_trip():
     sam = _random_local_graph(8)
     cm = sam.condense(robot=5, version=24)
     msg = to_message(5, 24, cm)
-    wire = encode(
-        Outgoing(v=1, robot=5, step=24, messages=[MapMessage(sender=5, to=6, step=24, maps=[msg])])
-    )
-    back = decode(wire, Outgoing, robot=5).messages[0].maps[0]
+    wire = encode(Outgoing.of(5, 24, [(6, [msg])]))
+    back = decode(wire, Outgoing, robot=5).map_messages()[0].maps[0]
     ids, lp, h, eta = from_message(back)
     np.testing.assert_array_equal(ids, cm.ids)
     np.testing.assert_array_equal(lp, cm.lin_point)
@@ -290,3 +288,70 @@ def test_lagged_condense_in_a_live_run_stays_close_to_exact(seed):
     sd_l = np.sqrt(np.diagonal(lagged.covariance))
     sd_e = np.sqrt(np.diagonal(exact.covariance))
     assert np.max(np.abs(sd_l / sd_e - 1)) < 0.05
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_pose_joint_is_the_joint_marginal_and_its_schur_complement_the_map(seed):
+    """condense(keep_pose=newest): the map equals the plain condense (the newest pose
+    eliminated by hand), and the pose joint's covariance of (pose, some landmarks) equals
+    gtsam.Marginals of the whole graph at the estimate, in the order asked."""
+    sam = _random_local_graph(seed)
+    newest = pose_key(sam.last_step)
+    plain = condense(sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys)
+    kept = condense(sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys,
+                    keep_pose=newest)
+    assert _rel(kept.information, plain.information) < 1e-9
+    assert np.abs(kept.vector - plain.vector).max() < 1e-9 * max(1.0, np.abs(plain.vector).max())
+    assert plain.pose_joint is None and kept.pose_joint is not None
+    rng = np.random.default_rng(seed)
+    lkeys = sam.landmark_keys
+    some = [lkeys[i] for i in rng.permutation(len(lkeys))[: max(1, len(lkeys) // 2)]]
+    keys = [newest] + some
+    want = np.asarray(gtsam.Marginals(sam.graph, sam.estimate).jointMarginalCovariance(
+        gtsam.KeyVector(keys)).fullMatrix())
+    got = kept.pose_joint.covariance(keys)
+    assert _rel(got, want) < 1e-8
+    # Not a joint of these keys: another pose first, a landmark it does not hold.
+    assert kept.pose_joint.covariance([pose_key(0)] + some) is None
+    assert kept.pose_joint.covariance([newest, landmark_key(10_000)]) is None
+
+
+def test_lagged_pose_joint_equals_the_plain_one_within_the_lag():
+    """With a lag beyond the run the lagged condenser's pose joint is condense's."""
+    ref, _ = _lagged_run(2, lag=1000)
+    from robot_agent.condense import LaggedCondenser
+
+    lc = LaggedCondenser(1000)
+    graph = gtsam.NonlinearFactorGraph()
+    for step, factors in enumerate(_factors_per_step(ref)):
+        graph.push_back(factors)
+        lc.observe(graph, step)
+    newest = pose_key(ref.last_step)
+    lagged = lc.condense(graph, ref.estimate, ref.landmark_keys, pose_key, keep_pose=newest)
+    plain = condense(ref.graph, ref.estimate, ref.landmark_keys, ref.pose_keys,
+                     keep_pose=newest)
+    assert _rel(lagged.pose_joint.information, plain.pose_joint.information) < 1e-12
+
+
+def test_association_gates_with_the_pose_joint_only_at_its_estimate():
+    """LocalSAM.predicted_joint_covariance takes the pose joint handed over for the
+    current estimate (equal to it, propagated), and after an update, which changes the
+    estimate, ISAM2's joint marginal again (equal to it exactly)."""
+    sam = _random_local_graph(1)
+    newest = pose_key(sam.last_step)
+    ids = sam.landmark_ids[:4].tolist()
+    keys = [newest] + [landmark_key(i) for i in ids]
+    isam_p = np.asarray(sam._isam.jointMarginalCovariance(keys).fullMatrix())
+    cm = condense(sam.graph, sam.estimate, sam.landmark_keys, sam.pose_keys, keep_pose=newest)
+    sam.set_pose_joint(cm.pose_joint)
+    _, p = sam.predicted_joint_covariance(None, ids)
+    np.testing.assert_array_equal(p, cm.pose_joint.covariance(keys))
+    # A different linearization than ISAM2's, but the same Gaussian to first order.
+    assert _rel(p, isam_p) < 0.1
+    step = sam.last_step + 1
+    odo = Odometry(dx=0.3, dy=0.0, dtheta=0.05, sigma_xy=0.03, sigma_theta=0.01)
+    sam.update(step, odo, np.zeros((0, 2)), np.zeros(0, np.int64), *SIGMA_BR)
+    _, p2 = sam.predicted_joint_covariance(None, ids)
+    keys2 = [pose_key(step)] + [landmark_key(i) for i in ids]
+    np.testing.assert_array_equal(
+        p2, np.asarray(sam._isam.jointMarginalCovariance(keys2).fullMatrix()))

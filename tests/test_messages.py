@@ -11,6 +11,7 @@ from common.messages import (
     Array,
     CondensedMap,
     MapMessage,
+    MapRef,
     MessageError,
     Metrics,
     Outgoing,
@@ -38,20 +39,30 @@ def _cmap(robot=1, n=3, seed=0):
 
 
 def _outgoing(robot=1):
-    return Outgoing(
-        v=SCHEMA_VERSION,
-        robot=robot,
-        step=3,
-        messages=[MapMessage(sender=robot, to=2, step=3, maps=[_cmap(robot), _cmap(4, 2)])],
-    )
+    own, relayed = _cmap(robot), _cmap(4, 2)
+    return Outgoing.of(robot, 3, [(2, [own, relayed]), (5, [own])])
 
 
 def test_round_trip_is_exact():
     out = _outgoing()
     back = decode(encode(out), Outgoing, robot=1)
     assert back == out
-    h = unpack_upper(back.messages[0].maps[0].information_upper.numpy(), 6)
+    h = unpack_upper(back.maps[0].information_upper.numpy(), 6)
     assert np.allclose(h, h.T)
+
+
+def test_outgoing_carries_each_map_once_and_delivers_every_message():
+    """Two contacts get the own map: it travels once; each contact's MapMessage is the
+    one it would have had alone (sender, step, its maps in order)."""
+    own, relayed = _cmap(1), _cmap(4, 2)
+    out = decode(encode(Outgoing.of(1, 3, [(2, [own, relayed]), (5, [own]), (6, [])])),
+                 Outgoing, robot=1)
+    assert len(out.maps) == 2
+    assert out.map_messages() == [
+        MapMessage(sender=1, to=2, step=3, maps=[own, relayed]),
+        MapMessage(sender=1, to=5, step=3, maps=[own]),
+        MapMessage(sender=1, to=6, step=3, maps=[]),
+    ]
 
 
 @given(st.integers(1, 12), st.integers(0, 10_000))
@@ -70,7 +81,7 @@ BAD_CASES = {
     "garbage": b"\x93\xff\x00garbage",
     "truncated": encode(_outgoing())[:-7],
     "empty": b"",
-    "wrong version": encode(_outgoing()).replace(b"\xa1v\x01", b"\xa1v\x63", 1),
+    "wrong version": encode(_outgoing()).replace(b"\xa1v\x02", b"\xa1v\x63", 1),
     "huge length claim": b"\xdb\xff\xff\xff\xff",
 }
 
@@ -82,14 +93,16 @@ def test_malformed_rejected(name):
 
 
 def test_spoofed_sender_rejected():
+    # The messages' sender is the Outgoing's robot, which must be the key's.
     with pytest.raises(MessageError, match="does not match key robot"):
         decode(encode(_outgoing(robot=1)), Outgoing, robot=2)
+
+
+@pytest.mark.parametrize("index", [2, -1, 10**6])
+def test_a_message_naming_a_map_it_does_not_carry_is_rejected(index):
     out = _outgoing()
-    forged = Outgoing(
-        v=out.v, robot=1, step=3,
-        messages=[MapMessage(sender=5, to=2, step=3, maps=[])],
-    )
-    with pytest.raises(MessageError, match="sender"):
+    forged = msgspec.structs.replace(out, messages=[MapRef(to=2, maps=[0, index])])
+    with pytest.raises(MessageError, match=r"Outgoing.messages\[0\].maps: index"):
         decode(encode(forged), Outgoing, robot=1)
 
 
@@ -115,8 +128,8 @@ def test_bad_arrays_rejected():
     wrong_dim = msgspec.structs.replace(cm, information_vector=Array.of(np.zeros(5)))
     bad_dtype = msgspec.structs.replace(cm, lin_point=Array(dtype="|O", shape=(1,), data=b"x"))
     for bad in (bad_shape, nan, wrong_dim, bad_dtype):
-        msg = Outgoing(v=SCHEMA_VERSION, robot=1, step=0,
-                       messages=[MapMessage(sender=1, to=2, step=0, maps=[bad])])
+        msg = Outgoing(v=SCHEMA_VERSION, robot=1, step=0, maps=[bad],
+                       messages=[MapRef(to=2, maps=[0])])
         with pytest.raises(MessageError):
             decode(encode(msg), Outgoing, robot=1)
 

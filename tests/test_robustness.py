@@ -34,7 +34,7 @@ from common.messages import (
     SCHEMA_VERSION,
     Array,
     Control,
-    MapMessage,
+    MapRef,
     MessageError,
     Metrics,
     Odometry,
@@ -90,13 +90,14 @@ def forgeries(run: str, robots: int, step: int) -> dict[str, list[tuple[str, byt
         agents.append((key, encode(step_input(other, step))))  # spoofed recipient
         nan = Array.of(np.array([[0.1, np.nan]]))
         agents.append((key, encode(step_input(r, step, measurements=nan))))  # non-finite
-        out = Outgoing(v=V, robot=r, step=step, messages=[])
+        out = Outgoing(v=V, robot=r, step=step, maps=[], messages=[])
         key = keys.out_key(run, r)
         world += [(key, b) for b in _broken(
             encode(out), encode(msgspec.structs.replace(out, v=V + 1)), 100 + r)]
-        world.append((key, encode(Outgoing(v=V, robot=other, step=step, messages=[]))))
-        spoofed = MapMessage(sender=other, to=r, step=step, maps=[])
-        world.append((key, encode(Outgoing(v=V, robot=r, step=step, messages=[spoofed]))))
+        world.append((key, encode(Outgoing(v=V, robot=other, step=step, maps=[], messages=[]))))
+        dangling = MapRef(to=other, maps=[0])  # names a map the Outgoing does not carry
+        world.append((key, encode(Outgoing(v=V, robot=r, step=step, maps=[],
+                                           messages=[dangling]))))
         rep = step_report(r, step)
         key = keys.report_key(run, r)
         world += [(key, b) for b in _broken(
@@ -106,7 +107,8 @@ def forgeries(run: str, robots: int, step: int) -> dict[str, list[tuple[str, byt
         world.append((key, encode(step_report(r, step, local_ids=Array.of([0], "<i8"),
                                               local_xy=nan_xy))))
     # A robot the run does not have.
-    world.append((keys.out_key(run, 77), encode(Outgoing(v=V, robot=77, step=step, messages=[]))))
+    world.append((keys.out_key(run, 77),
+                  encode(Outgoing(v=V, robot=77, step=step, maps=[], messages=[]))))
     world.append((keys.report_key(run, 77), encode(step_report(77, step))))
     stop = Control(v=V, command="stop", run=run)
     control = _broken(encode(stop), encode(msgspec.structs.replace(stop, v=V + 1)), 300)

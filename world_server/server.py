@@ -244,7 +244,7 @@ class WorldServer:
                 continue
             reports[rid] = rep
             self.agent_rejected[rid] = rep.metrics.rejected
-            for mm in out.messages if rid in reports else []:
+            for mm in out.map_messages() if rid in reports else []:
                 if mm.to not in self.live:
                     self.counters.messages_no_link += 1
                     continue
