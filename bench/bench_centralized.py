@@ -4,11 +4,11 @@
                                       [--every 10 50]
 
 The reference (world_server/scoring.py, CentralizedReference: every robot's raw
-measurements with true ids in one ISAM2 graph, then one batch Levenberg-Marquardt solve)
-is scoring only; the agents never see it. For each ``run.centralized_every`` value it
-steps the world alone (no agents), folds each step in as the Recorder does, and prints the
-time of the ISAM2 updates, of the final batch solve, and the final landmark RMSE (rigid
-fit), so the cheaper schedule can be checked to reach the same optimum.
+measurements with true ids in one graph, solved in batch at every checkpoint from the one
+before) is scoring only; the agents never see it. For each ``run.centralized_every`` value
+it steps the world alone (no agents), folds each step in as the Recorder does, and prints
+the time of the checkpoints, of the final solve, and the final landmark RMSE (rigid fit),
+so the cheaper schedule can be checked to reach the same optimum.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from world_server.world import World  # noqa: E402
 
 
 def measure(config: str, steps: int, every: int) -> tuple[float, float, float]:
-    """(ISAM2 update seconds, final solve seconds, final RMSE m) for one schedule."""
+    """(checkpoint seconds, final solve seconds, final RMSE m) for one schedule."""
     cfg = load(config, {"run.steps": steps})
     world = World(cfg)
     truth = np.asarray(world.scenario.landmarks, float)
@@ -48,7 +48,7 @@ def measure(config: str, steps: int, every: int) -> tuple[float, float, float]:
                         cfg.sensing.sigma_bearing, cfg.sensing.sigma_range)
         if every and (ws.step % every == 0 or i == steps - 1):
             t = time.perf_counter()
-            central.update(extra_iterations=2)  # as the Recorder does
+            central.checkpoint()  # as the Recorder does
             updates += time.perf_counter() - t
     t = time.perf_counter()
     est = central.solve()
@@ -65,7 +65,7 @@ def main() -> int:
     print(f"{args.config}, {args.steps} steps")
     for every in args.every:
         updates, solve, rmse = measure(args.config, args.steps, every)
-        print(f"  centralized_every {every:4d}: ISAM2 updates {updates:7.1f} s, "
+        print(f"  centralized_every {every:4d}: checkpoints {updates:7.1f} s, "
               f"final solve {solve:6.1f} s, final RMSE {rmse:.4f} m", flush=True)
     return 0
 

@@ -200,6 +200,12 @@ class AgentConfig:
     robust_kernel: float | None = _k(
         None, "whitened units or null; Huber threshold k on bearing-range factors (real data)"
     )
+    gate_covariance: str = _k(
+        "condensed",
+        "condensed | isam2; local association's joint covariance of pose and landmarks: "
+        "the last condense's pose joint while it is current (0.2 ms) or ISAM2's joint "
+        "marginal (1-2.5 ms)",
+    )
     gossip_max_maps: int | None = _k(
         None,
         "maps or null; at most this many cached maps per message to a contact and step, own "
@@ -729,6 +735,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
            "neighborhood.outvote_centroid", "must be null or >= 0 m")
     _check(n.outvote_centroid is None or n.outvote is not None, source,
            "neighborhood.outvote_centroid", "needs neighborhood.outvote (what it keeps)")
+    _check(
+        a.gate_covariance in ("condensed", "isam2"),
+        source,
+        "agent.gate_covariance",
+        f"must be 'condensed' or 'isam2', got {a.gate_covariance!r}",
+    )
     _check(
         asc.mode in ("unlabeled", "known"),
         source,

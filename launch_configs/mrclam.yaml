@@ -61,6 +61,13 @@ agent:
   # value; it bounds the pull of the gross outliers above. The centralized reference uses
   # the same kernel (world_server/scoring.py), so the comparison stays fair.
   robust_kernel: 1.345
+  # Local association gates with ISAM2's joint marginal here. With the condensed map's pose
+  # joint (the default since 7efd93c; here fresh one step in ten, condense_every: 10) the
+  # unlabeled replay's neighborhood RMSE was 0.072 m against 0.060 m (2.15 x the
+  # centralized 0.033 m instead of 1.79 x), its local maps unchanged (0.140 m). One run of
+  # one dataset: whether that is the covariance or one match gone another way early in the
+  # run was not measured.
+  gate_covariance: isam2
   # Condense every 10 steps (4 s of data): each condense linearizes the whole local graph,
   # so its cost grows with the run; the maps change little in 4 s (the robots drive at
   # about 0.1-0.2 m/s) and the last condense is at most 9 steps before the end.

@@ -498,7 +498,7 @@ class Agent:
             t1 = time.perf_counter()
             # The newest pose is eliminated last: its joint with the landmarks is what the
             # next step's association gates with (LocalSAM.predicted_joint_covariance).
-            newest = pose_key(si.step)
+            newest = pose_key(si.step) if cfg.agent.gate_covariance == "condensed" else None
             if self.condenser is not None:
                 fresh = self.condenser.condense(
                     sam.graph, sam.estimate, sam.landmark_keys, pose_key,

@@ -237,9 +237,10 @@ def test_known_start_scores_the_local_map_without_a_fit():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_centralized_solve_reaches_the_qr_batch_optimum(seed):
-    """The reference's final solve (Cholesky first) ends where a plain QR batch solve of
-    the same graph from the same ISAM2 start ends: same error, same landmarks."""
+def test_every_centralized_checkpoint_is_the_qr_batch_optimum(seed):
+    """Each checkpoint (Cholesky first, warm started from the one before) ends where a
+    plain QR batch solve of the graph so far ends from the first guesses: the same error,
+    the same landmarks; the final solve is the last checkpoint."""
     import gtsam
 
     from common import config as cfgmod
@@ -250,21 +251,25 @@ def test_centralized_solve_reaches_the_qr_batch_optimum(seed):
     world = World(cfg)
     ref = CentralizedReference(world.scenario.starts, cfg.agent.prior_sigma_xy,
                                cfg.agent.prior_sigma_theta)
-    for _ in range(cfg.run.steps):
-        ws = world.step()
-        for r in range(cfg.robots.count):
-            ref.add(r, ws.step, ws.odometry[r], ws.measurements[r], ws.truth_ids[r],
-                    cfg.sensing.sigma_bearing, cfg.sensing.sigma_range)
-    ref.update(extra_iterations=2)
     params = gtsam.LevenbergMarquardtParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
     params.setMaxIterations(100)
     params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-10)
-    qr = gtsam.LevenbergMarquardtOptimizer(ref.graph, ref.isam.calculateEstimate(),
-                                           params).optimize()
-    est = ref.solve()
-    assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-9)
-    a, b = ref.landmarks(est), ref.landmarks(qr)
-    assert a.keys() == b.keys() and a
-    assert max(float(np.abs(a[t] - b[t]).max()) for t in a) < 1e-6
+    checked = 0
+    for _ in range(cfg.run.steps):
+        ws = world.step()
+        for r in range(cfg.robots.count):
+            ref.add(r, ws.step, ws.odometry[r], ws.measurements[r], ws.truth_ids[r],
+                    cfg.sensing.sigma_bearing, cfg.sensing.sigma_range)
+        if ws.step % 10 != 9:
+            continue
+        est = ref.checkpoint()
+        qr = gtsam.LevenbergMarquardtOptimizer(ref.graph, ref.values, params).optimize()
+        assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-9)
+        a, b = ref.landmarks(est), ref.landmarks(qr)
+        assert a.keys() == b.keys() and a
+        assert max(float(np.abs(a[t] - b[t]).max()) for t in a) < 1e-6
+        checked += 1
+    assert checked == 3
+    assert ref.solve() is ref.estimate

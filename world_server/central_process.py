@@ -1,10 +1,11 @@
 """The world's centralized reference, in this process or in a child process.
 
 The reference (:class:`~world_server.scoring.CentralizedReference`: every robot's raw
-measurements with true ids, ISAM2, then one batch solve) is scoring only. Brought up to
-date every ``run.centralized_every`` steps, one ISAM2 update of paper_50 takes seconds
-(26.8 s over 400 steps, QR). gtsam holds the GIL, so in the world's loop such an update
-stalled the agents: they finish the one step the pipelined loop gives them ahead and wait.
+measurements with true ids, solved in batch at every checkpoint) is scoring only. Brought
+up to date every ``run.centralized_every`` steps, one checkpoint of paper_50 takes seconds
+(from 1 s at step 50 to about 10 s at step 399). gtsam holds the GIL, so in the world's
+loop such a solve stalled the agents: they finish the one step the pipelined loop gives
+them ahead and wait.
 :class:`ProcessCentral` runs the reference in a child process instead; the Recorder
 writes a checkpoint's rows once its RMSE arrives. :class:`InlineCentral` (memory mode,
 where nothing overlaps anyway) computes it at once. Both run the same code on the same
@@ -59,9 +60,8 @@ class InlineCentral:
             self.ref.add(robot, step, odometry, z, ids, *self.sigmas)
 
     def request(self, step: int) -> None:
-        """Bring the reference up to date after ``step`` and score it (two extra
-        relinearizations: one update alone left a 10-step batch 3x the optimum's RMSE)."""
-        self.ref.update(extra_iterations=2)
+        """Solve the reference after ``step`` (its checkpoint) and score it."""
+        self.ref.checkpoint()
         self._ready[step] = landmark_rmse(self.ref.landmarks(), self.truth, fit=self.fit)
 
     def take(self, step: int, wait: bool = False) -> float | None:

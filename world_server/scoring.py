@@ -27,11 +27,12 @@ What is scored and how (all distances in metres, world frame unless said otherwi
   landmark is asserted; it is right when both have the same truth. Recall counts the pairs
   with the same truth among all members of the neighborhood.
 - *Centralized reference*: all robots' raw odometry and measurements with true
-  associations in one gtsam graph, kept incrementally with ISAM2 and finished by one batch
-  Levenberg-Marquardt solve; the gauge is a prior on robot 0's true start only (the others'
-  starts get a 100 m prior, so robots no landmark ties together stay solvable): no information
-  the agents lack, beyond knowing every association. With ``agent.known_start`` every
-  robot's start gets the agents' tight prior and no rigid fit is applied, as for the agents.
+  associations in one gtsam graph, solved in batch (Levenberg-Marquardt) at every
+  checkpoint from the previous checkpoint's solution; the gauge is a prior on robot 0's
+  true start only (the others' starts get a 100 m prior, so robots no landmark ties
+  together stay solvable): no information the agents lack, beyond knowing every
+  association. With ``agent.known_start`` every robot's start gets the agents' tight prior
+  and no rigid fit is applied, as for the agents.
 
 Pure module (numpy, gtsam).
 """
@@ -386,9 +387,14 @@ class Scorer:
 class CentralizedReference:
     """All robots' raw measurements with true associations, in one gtsam graph.
 
-    Poses ``X(robot, step)`` and landmarks ``L(truth id)`` in the world frame. Kept with
-    ISAM2 so a per-step estimate is cheap; :meth:`solve` finishes with one batch
-    Levenberg-Marquardt solve of the whole graph.
+    Poses ``X(robot, step)`` and landmarks ``L(truth id)`` in the world frame. Each
+    :meth:`checkpoint` is one batch Levenberg-Marquardt solve of the whole graph so far,
+    started from the last checkpoint's solution (the poses added since dead-reckoned from
+    it, new landmarks placed from their first sighting): the centralized optimum at that
+    step. ISAM2, brought up to date every 50 steps with two extra relinearizations, had been
+    up to 4x that optimum's landmark RMSE in between (paper_50 at step 250: 0.112 m against
+    0.026 m), and its final batch solve cost as much as all the checkpoints. :meth:`solve`
+    is the checkpoint of everything added.
     """
 
     def __init__(
@@ -403,18 +409,14 @@ class CentralizedReference:
         # With agent.known_start every robot's prior sits on its true start, as the agents'.
         self.known_start = known_start
         self.graph = gtsam.NonlinearFactorGraph()
-        self.values = gtsam.Values()
-        self._new_graph = gtsam.NonlinearFactorGraph()
-        self._new_values = gtsam.Values()
+        self.values = gtsam.Values()  # every variable's first guess (dead reckoning)
+        self.estimate = gtsam.Values()  # the last checkpoint's solution
+        self._new_values = gtsam.Values()  # the variables added since it
         self.robust_kernel = robust_kernel
-        params = gtsam.ISAM2Params()
-        # QR: robots tied to the gauge only by their loose start prior make the normal
-        # equations too ill-conditioned for Cholesky (IndeterminateSystem at paper scale).
-        params.setFactorization("QR")
-        params.relinearizeSkip = 1
-        params.setRelinearizeThreshold(0.01)
-        self.isam = gtsam.ISAM2(params)
+        # The newest pose of each robot as the next one is dead-reckoned from: the
+        # checkpoint's solution once there is one.
         self._last_pose: dict[int, gtsam.Pose2] = {}
+        self._last_step: dict[int, int] = {}
         self._seen: set[int] = set()
         self._prior = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([prior_sigma_xy, prior_sigma_xy, prior_sigma_theta])
@@ -431,7 +433,6 @@ class CentralizedReference:
 
     def _add(self, factor) -> None:
         self.graph.add(factor)
-        self._new_graph.add(factor)
 
     def _insert(self, key: int, value) -> None:
         self.values.insert(key, value)
@@ -463,6 +464,7 @@ class CentralizedReference:
             pose = self._last_pose[robot].compose(odo)
         self._insert(key, pose)
         self._last_pose[robot] = pose
+        self._last_step[robot] = int(step)
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
         if self.robust_kernel is not None:
             # The agents' own measurement model (agent.robust_kernel), for a fair reference.
@@ -479,59 +481,68 @@ class CentralizedReference:
                 self._insert(lk, gtsam.Point2(guess))
             self._add(gtsam.BearingRangeFactor2D(key, lk, gtsam.Rot2(bearing), rng, noise))
 
-    def update(self, extra_iterations: int = 0) -> None:
-        """Fold the factors added since the last call into ISAM2, then relinearize
-        ``extra_iterations`` more times (measured: 2 bring a 10-step batch to the batch
-        optimum's RMSE, where one update alone left it 3x worse)."""
-        self.isam.update(self._new_graph, self._new_values)
-        for _ in range(extra_iterations):
-            self.isam.update()
-        self._new_graph = gtsam.NonlinearFactorGraph()
+    def checkpoint(self) -> gtsam.Values:
+        """Solve everything added so far (see the class docstring); returns the solution,
+        also :attr:`estimate`. Nothing added since the last checkpoint: that one's."""
+        if self._new_values.size() == 0 and self.estimate.size() == self.values.size():
+            return self.estimate
+        start = gtsam.Values(self.estimate)
+        start.insert(self._new_values)
+        self.estimate = self._batch(start)
         self._new_values = gtsam.Values()
+        for robot, step in self._last_step.items():
+            self._last_pose[robot] = self.estimate.atPose2(self.pose_key(robot, step))
+        return self.estimate
 
     def landmarks(self, estimate: gtsam.Values | None = None) -> dict[int, np.ndarray]:
-        """Truth id -> estimated [x, y] (world frame) of every landmark anybody observed."""
-        est = estimate if estimate is not None else self.isam.calculateEstimate()
+        """Truth id -> estimated [x, y] (world frame) of every landmark anybody observed
+        (of ``estimate``, default the last checkpoint's)."""
+        est = estimate if estimate is not None else self.estimate
         return {t: np.asarray(est.atPoint2(self.landmark_key(t))) for t in sorted(self._seen)}
 
     SOLVE_MAX_ITERATIONS = 100
 
     def solve(self) -> gtsam.Values:
-        """One batch Levenberg-Marquardt solve of the whole graph, from the ISAM2 estimate.
+        """The final solve: the checkpoint of everything added (:meth:`checkpoint`)."""
+        return self.checkpoint()
+
+    def _batch(self, start: gtsam.Values) -> gtsam.Values:
+        """One batch Levenberg-Marquardt solve of the whole graph from ``start``.
 
         Cholesky first; QR where gtsam finds the normal equations indeterminate, or where
         Cholesky did not converge within ``SOLVE_MAX_ITERATIONS`` or gave up at LM's
-        largest lambda. From the ISAM2 estimate, paper_50 at 400 steps (20,000 poses)
+        largest lambda. paper_50 at 400 steps (20,000 poses): from an ISAM2 estimate it
         solved in 18.0 s with Cholesky against 28.7 s with QR, both in 7 iterations to the
-        same error (170781.5763) and landmark RMSE (0.02449 m)."""
-        self.update()
-        init = self.isam.calculateEstimate() if self.graph.size() else self.values
+        same error and landmark RMSE (0.02449 m); from the checkpoint 50 steps before, in 4
+        iterations."""
+        if self.graph.size() == 0:
+            return gtsam.Values(start)
 
-        def batch(solver: str, start: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
+        def batch(solver: str, init: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
             params = gtsam.LevenbergMarquardtParams()
             params.setLinearSolverType(solver)
             params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
             params.setRelativeErrorTol(1e-10)
             params.setAbsoluteErrorTol(1e-10)
-            opt = gtsam.LevenbergMarquardtOptimizer(self.graph, start, params)
+            opt = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params)
             opt.optimize()
             return opt
 
         try:
-            opt = batch("MULTIFRONTAL_CHOLESKY", init)
+            opt = batch("MULTIFRONTAL_CHOLESKY", start)
             upper = gtsam.LevenbergMarquardtParams().getlambdaUpperBound()
             if opt.iterations() < self.SOLVE_MAX_ITERATIONS and opt.lambda_() < upper:
                 return opt.values()
             # Not converged, or given up at the largest lambda: LM takes a failed
             # (indeterminate) Cholesky solve as a reason to raise lambda, so a system too
             # ill-conditioned for it crawls or stops instead of failing.
-            init = opt.values()
+            start = opt.values()
         except RuntimeError:
             # gtsam's IndeterminantLinearSystemException: robots tied to the gauge only by
             # their loose start prior can make the normal equations too ill-conditioned for
-            # Cholesky (the ISAM2 above hits it at paper scale); QR works on the Jacobian.
+            # Cholesky; QR works on the Jacobian.
             pass
-        return batch("MULTIFRONTAL_QR", init).values()
+        return batch("MULTIFRONTAL_QR", start).values()
 
 
 def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> float:
