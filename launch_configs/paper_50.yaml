@@ -22,11 +22,12 @@ neighborhood:
 run:
   steps: 400
   # The world's centralized reference (scoring only) over 50 robots x 400 steps is a
-  # 20,000-pose graph. `python bench/bench_centralized.py`, beside four other busy
-  # processes on the 2 cores (so the ratio is what counts): brought up to date every 10
-  # steps its ISAM2 updates took 613 s and the final batch solve 163 s; every 50 steps,
-  # 114 s and 77 s, with the same final RMSE (0.0245 m). The per-step centralized curve
-  # then has a point every 50 steps.
+  # 20,000-pose graph, solved in batch at every checkpoint from the one before (each
+  # checkpoint is the optimum at its step; 1 s at step 50, about 10 s at step 399). When it
+  # was ISAM2 (`python bench/bench_centralized.py` then, beside four other busy processes,
+  # so the ratio is what counts): every 10 steps its updates took 613 s and the final
+  # batch solve 163 s; every 50 steps, 114 s and 77 s, with the same final RMSE
+  # (0.0245 m). The per-step centralized curve has a point every 50 steps.
   centralized_every: 50
 # Work bounds: the agents' work per step must not grow with the team. At 50 robots, 98 %
 # of the full map searches failed (robots in range whose maps do not overlap) and every new
