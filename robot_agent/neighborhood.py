@@ -47,7 +47,6 @@ Pure module (the only clock use is ``time.perf_counter`` to *measure* reported t
 from __future__ import annotations
 
 import time
-import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -72,31 +71,6 @@ WARM_SHIFT = 0.5
 WARM_ANGLE = 0.1
 # m; how tightly a tie holds a centroid at its targets' mean (a hard constraint in effect).
 TIE_SIGMA = 1e-4
-
-# Each map's factor of its last solve, with what it was made for: consecutive solves of one
-# neighborhood mostly hold the same versions of the others' maps in the same variables (only
-# the own map changes every step), and a factor is a function of (map, variables, frame)
-# alone, so it is made once. Keyed by the Condensed object (one per robot and version in
-# the map cache), held weakly: an entry goes with its map.
-_FACTORS: weakref.WeakKeyDictionary[Condensed, tuple[tuple, gtsam.NonlinearFactor]] = (
-    weakref.WeakKeyDictionary())
-
-
-def _map_factor(cm: Condensed, slots: tuple, tkey: int | None,
-                frame: gtsam.Pose2 | None) -> gtsam.NonlinearFactor:
-    """The factor of ``cm`` whose landmark i sits at point ``slots[i][1]`` of variable
-    ``slots[i][0]``: on ``(T_j, landmarks)`` (``tkey``), or linear in the landmarks with
-    ``frame`` known (None: the owner's identity); the last solve's when it was made for the
-    same."""
-    key = (slots, tkey, None if frame is None else (frame.x(), frame.y(), frame.theta()))
-    hit = _FACTORS.get(cm)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-    layout = _layout(slots)
-    factor = (_transform_factor(cm, tkey, layout) if tkey is not None
-              else _linear_factor(cm, layout, frame))
-    _FACTORS[cm] = (key, factor)
-    return factor
 
 
 def nb_transform_key(robot: int) -> int:
@@ -780,13 +754,13 @@ def solve_neighborhood(
         cm = maps[r]
         if cm.size == 0:
             continue
-        slots = tuple([slot[(r, int(lid))] for lid in cm.ids.tolist()])
+        layout = _layout([slot[(r, int(lid))] for lid in cm.ids.tolist()])
         if r == owner:
-            graph.add(_map_factor(cm, slots, None, None))
+            graph.add(_linear_factor(cm, layout, None))
         elif r in fixed:
-            graph.add(_map_factor(cm, slots, None, fixed[r]))
+            graph.add(_linear_factor(cm, layout, fixed[r]))
         else:
-            graph.add(_map_factor(cm, slots, nb_transform_key(r), None))
+            graph.add(_transform_factor(cm, nb_transform_key(r), layout))
 
     for f in tie_factors:
         graph.add(f)

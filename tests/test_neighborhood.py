@@ -665,35 +665,3 @@ def test_a_centroid_whose_targets_are_not_in_the_solve_is_marginalized_out():
     assert tied.robots == dropped.robots == [0] and tied.members == dropped.members
     np.testing.assert_allclose(tied.xy, dropped.xy, atol=1e-9)
     np.testing.assert_allclose(tied.cov, dropped.cov, rtol=1e-9)
-
-
-def test_a_map_factor_is_reused_only_for_the_same_variables():
-    """Consecutive solves over the same map objects reuse their factors and give the same
-    solution as with freshly made factors; a map whose landmarks sit in other variables
-    (here: after a link to a third map merges some of them) gets a new factor."""
-    from robot_agent import neighborhood as nb
-
-    rng = np.random.default_rng(9)
-    lms = separated_points(rng, 60, 20.0)
-    starts = [np.array([8.0, 10.0, 0.3]), np.array([11.5, 9.5, 2.0]), np.array([10, 12.5, -1.0])]
-    runs = [_run(rng, lms, s, 40) for s in starts]
-    cms = [_local(r).condense(robot=i, version=39) for i, r in enumerate(runs)]
-    links = {}
-    for a, b in ((0, 1), (1, 2), (0, 2)):
-        m = match_known(cms[a].ids, cms[a].mean, cms[a].covariance_blocks,
-                        cms[b].ids, cms[b].mean, cms[b].covariance_blocks)
-        links[(a, b)] = m.link(a, cms[a].ids, b, cms[b].ids)
-    two = [links[(0, 1)], links[(0, 2)]]
-    first = solve_neighborhood(cms[0], cms[1:], two, k=3)
-    made = {r: nb._FACTORS[cms[r]] for r in range(3)}
-    second = solve_neighborhood(cms[0], cms[1:], two, k=3)
-    assert all(nb._FACTORS[cms[r]] is made[r] for r in range(3))  # nothing made again
-    np.testing.assert_array_equal(second.xy, first.xy)
-    np.testing.assert_array_equal(second.cov, first.cov)
-    nb._FACTORS.clear()
-    fresh = solve_neighborhood(cms[0], cms[1:], two, k=3)
-    np.testing.assert_array_equal(fresh.xy, first.xy)
-    # The link between 1 and 2 merges landmarks of theirs: other variables, new factors.
-    three = solve_neighborhood(cms[0], cms[1:], list(links.values()), k=3)
-    assert nb._FACTORS[cms[1]][0] != made[1][0] and nb._FACTORS[cms[1]][1] is not made[1][1]
-    assert three.correspondences >= first.correspondences
