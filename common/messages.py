@@ -426,16 +426,21 @@ def _triu_flat(m: int) -> np.ndarray:
     return flat
 
 
+def mirror_triangle(t: np.ndarray) -> np.ndarray:
+    """The symmetric matrix of square ``t``, which holds one triangle (diagonal included)
+    and zeros in the other: ``t + t'`` with the diagonal halved (exact: doubling, then
+    halving)."""
+    full = t + t.T
+    full.flat[:: t.shape[0] + 1] *= 0.5
+    return full
+
+
 def unpack_upper(u: np.ndarray, m: int) -> np.ndarray:
     """The symmetric m x m matrix from :func:`pack_upper`'s output.
 
-    One scatter into the upper triangle, then ``h + h'`` with the diagonal halved (exact:
-    the lower triangle is zero, and doubling then halving is exact): the scatter into the
-    transposed view it replaced wrote across rows, and was most of a received map's
+    One scatter into the upper triangle, then :func:`mirror_triangle`: the scatter into
+    the transposed view it replaced wrote across rows, and was most of a received map's
     decoding (218 -> 32 us at 60 landmarks)."""
     h = np.zeros(m * m)
     h[_triu_flat(m)] = u
-    h = h.reshape(m, m)
-    full = h + h.T
-    full.flat[:: m + 1] *= 0.5
-    return full
+    return mirror_triangle(h.reshape(m, m))

@@ -24,7 +24,7 @@ import gtsam
 import numpy as np
 from scipy.linalg import lapack, solve_triangular
 
-from common.messages import Array, CondensedMap, pack_upper, unpack_upper
+from common.messages import Array, CondensedMap, mirror_triangle, pack_upper, unpack_upper
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,12 +107,9 @@ class Condensed:
             # From the Cholesky factor (LAPACK dpotri): half the flops of a general inverse.
             inv, info = lapack.dpotri(low, lower=1)
             if info == 0:
-                # dpotri writes the lower half; the upper is the factor's, zero. The mirror
-                # by one sum (the diagonal doubled, then halved: exact) instead of two
-                # np.tril masks, a third of this property's time.
-                full = inv + inv.T
-                full[np.diag_indices_from(full)] *= 0.5
-                return full
+                # dpotri writes the lower half; the upper is the factor's, zero. One sum
+                # instead of two np.tril masks, a third of this property's time.
+                return mirror_triangle(inv)
         return np.linalg.inv(self.information)
 
     @cached_property

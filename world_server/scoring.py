@@ -484,7 +484,7 @@ class CentralizedReference:
     def checkpoint(self) -> gtsam.Values:
         """Solve everything added so far (see the class docstring); returns the solution,
         also :attr:`estimate`. Nothing added since the last checkpoint: that one's."""
-        if self._new_values.size() == 0 and self.estimate.size() == self.values.size():
+        if self._new_values.size() == 0:
             return self.estimate
         start = gtsam.Values(self.estimate)
         start.insert(self._new_values)
