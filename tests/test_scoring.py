@@ -238,9 +238,11 @@ def test_known_start_scores_the_local_map_without_a_fit():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_every_centralized_checkpoint_is_the_qr_batch_optimum(seed):
-    """Each checkpoint (Cholesky first, warm started from the one before) ends where a
-    plain QR batch solve of the graph so far ends from the first guesses: the same error,
-    the same landmarks; the final solve is the last checkpoint."""
+    """Each checkpoint (Cholesky first, warm started from the one before, stopped at
+    gtsam's default tolerance) ends where a plain QR batch solve of the graph so far ends
+    from the first guesses at a tolerance of 1e-10: the same error within 1e-7 (relative)
+    and the same landmarks within 0.1 mm (seeds 0-7 measured at most 3.6e-9 and 0.010 mm);
+    the final solve is the last checkpoint."""
     import gtsam
 
     from common import config as cfgmod
@@ -266,10 +268,10 @@ def test_every_centralized_checkpoint_is_the_qr_batch_optimum(seed):
             continue
         est = ref.checkpoint()
         qr = gtsam.LevenbergMarquardtOptimizer(ref.graph, ref.values, params).optimize()
-        assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-9)
+        assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-7)
         a, b = ref.landmarks(est), ref.landmarks(qr)
         assert a.keys() == b.keys() and a
-        assert max(float(np.abs(a[t] - b[t]).max()) for t in a) < 1e-6
+        assert max(float(np.abs(a[t] - b[t]).max()) for t in a) < 1e-4
         checked += 1
     assert checked == 3
     assert ref.solve() is ref.estimate

@@ -501,6 +501,13 @@ class CentralizedReference:
         return {t: np.asarray(est.atPoint2(self.landmark_key(t))) for t in sorted(self._seen)}
 
     SOLVE_MAX_ITERATIONS = 100
+    # Relative (and absolute) error decrease at which a solve stops: gtsam's default.
+    # At 1e-10 the paper_50 checkpoints took 102 s in all against 56 s, to the same
+    # landmark RMSE at every checkpoint (5-6 digits; final 0.024496 m), and that tighter
+    # solve was no nearer the optimum: it ended where Levenberg-Marquardt's lambda had
+    # climbed to 1e3-1e5 on the ill-conditioned system (robots held only by their loose
+    # start priors), at step 399 0.78 higher in error (0.5 chi2 of 170,847) than this one.
+    SOLVE_TOLERANCE = 1e-5
 
     def solve(self) -> gtsam.Values:
         """The final solve: the checkpoint of everything added (:meth:`checkpoint`)."""
@@ -522,8 +529,8 @@ class CentralizedReference:
             params = gtsam.LevenbergMarquardtParams()
             params.setLinearSolverType(solver)
             params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
-            params.setRelativeErrorTol(1e-10)
-            params.setAbsoluteErrorTol(1e-10)
+            params.setRelativeErrorTol(self.SOLVE_TOLERANCE)
+            params.setAbsoluteErrorTol(self.SOLVE_TOLERANCE)
             opt = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params)
             opt.optimize()
             return opt
