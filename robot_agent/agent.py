@@ -26,6 +26,7 @@ Pure module (``time.perf_counter`` only measures the reported times).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
@@ -61,6 +62,7 @@ from robot_agent.condense import (
     from_message,
     to_message,
 )
+from robot_agent.decoded_maps import DecodedMaps
 from robot_agent.local_sam import LocalSAM, pose_key
 from robot_agent.neighborhood import (
     NeighborhoodResult,
@@ -73,10 +75,11 @@ from robot_agent.relocalize import LocalAssociator
 
 
 def _implausible(
-    cm: CondensedMap, step: int, robots: int
+    cm: CondensedMap, step: int, robots: int,
+    decode: Callable[[CondensedMap], Condensed] = from_message,
 ) -> tuple[str | None, Condensed | None]:
     """Why ``cm`` cannot be a robot's condensed map at ``step`` (or None), and its numpy
-    form when it can (decoded and factored once: the cache keeps it)."""
+    form when it can (decoded by ``decode`` and factored once: the cache keeps it)."""
     if not 0 <= cm.robot < robots:
         return f"origin robot {cm.robot} not in the team", None
     if cm.version > step:
@@ -84,7 +87,7 @@ def _implausible(
     ids = cm.landmark_ids.numpy(check=False)
     if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= 2**32):
         return "landmark id out of range", None
-    decoded = from_message(cm)
+    decoded = decode(cm)
     if decoded.size and decoded.cholesky is None:
         return "information matrix not positive definite", None
     return None, decoded
@@ -126,15 +129,20 @@ def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
 
 
 class Agent:
-    """The DDF-SAM agent of robot ``robot`` under config ``cfg``."""
+    """The DDF-SAM agent of robot ``robot`` under config ``cfg``.
 
-    def __init__(self, robot: int, cfg: Config) -> None:
+    ``maps``: received maps' numpy forms shared with the other agents of this process (a
+    pool's :class:`DecodedMaps`), or None to decode every received map itself.
+    """
+
+    def __init__(self, robot: int, cfg: Config, maps: DecodedMaps | None = None) -> None:
         self.robot = int(robot)
         self.cfg = cfg
+        self._decode = maps.get if maps is not None else from_message
         self.known_association = cfg.association.mode == "known"
         self.known_frames = cfg.agent.known_start
         self.sam: LocalSAM | None = None
-        self.cache = MapCache(self.robot)
+        self.cache = MapCache(self.robot, self._decode)
         self.known = KnownAssociator() if self.known_association else None
         self.local_association = LocalAssociator.from_config(cfg)
         # Committed detections, kept for re-association (agent.reassociate_every).
@@ -615,7 +623,7 @@ class Agent:
                 if cached is not None and cm.version <= cached:
                     keep.append(cm)  # the cache ignores it anyway
                     continue
-                why, decoded = _implausible(cm, step, self.cfg.robots.count)
+                why, decoded = _implausible(cm, step, self.cfg.robots.count, self._decode)
                 if why is None:
                     keep.append(cm)
                     screened.append(decoded)

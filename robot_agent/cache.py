@@ -21,7 +21,7 @@ Pure module.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from common.messages import CondensedMap, MapMessage
 
@@ -32,10 +32,15 @@ class MapCache:
     """Newest CondensedMap per origin robot, with per-contact gossip bookkeeping.
 
     ``owner``: this robot's id; its own map goes in with :meth:`set_own` (or :meth:`offer`).
+    ``decode``: a message's numpy form (default :func:`from_message`; the agents of a pool
+    pass their shared :meth:`DecodedMaps.get <robot_agent.decoded_maps.DecodedMaps.get>`).
     """
 
-    def __init__(self, owner: int) -> None:
+    def __init__(
+        self, owner: int, decode: Callable[[CondensedMap], Condensed] = from_message
+    ) -> None:
         self.owner = int(owner)
+        self._decode = decode
         self._maps: dict[int, CondensedMap] = {}
         self._decoded: dict[int, Condensed] = {}
         # contact -> origin -> newest version that contact has (sent or received from it)
@@ -79,7 +84,7 @@ class MapCache:
             return None
         d = self._decoded.get(r)
         if d is None or d.version != cm.version:
-            d = from_message(cm)
+            d = self._decode(cm)
             self._decoded[r] = d
         return d
 

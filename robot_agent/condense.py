@@ -27,6 +27,13 @@ from scipy.linalg import lapack, solve_triangular
 from common.messages import Array, CondensedMap, mirror_triangle, pack_upper, unpack_upper
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a``, no longer writable: a derived quantity is cached on its map, which the agents
+    of one process may share (robot_agent/decoded_maps.py), so none may edit it."""
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True, eq=False)
 class Condensed:
     """A condensed map in numpy form (the decoded :class:`CondensedMap`).
@@ -85,7 +92,7 @@ class Condensed:
             ok = s > 1e-12 * max(float(s.max()), 1e-300)
             inv[ok] = 1.0 / s[ok]
             b = inv * (v.T @ self.vector)
-        return r, b
+        return _read_only(r), _read_only(b)
 
     @cached_property
     def cholesky(self) -> np.ndarray | None:
@@ -93,7 +100,7 @@ class Condensed:
         positive definite (computed once: the screen of a received map, its square-root
         information and its covariance share it)."""
         try:
-            return np.linalg.cholesky(self.information)
+            return _read_only(np.linalg.cholesky(self.information))
         except np.linalg.LinAlgError:
             return None
 
@@ -109,8 +116,8 @@ class Condensed:
             if info == 0:
                 # dpotri writes the lower half; the upper is the factor's, zero. One sum
                 # instead of two np.tril masks, a third of this property's time.
-                return mirror_triangle(inv)
-        return np.linalg.inv(self.information)
+                return _read_only(mirror_triangle(inv))
+        return _read_only(np.linalg.inv(self.information))
 
     @cached_property
     def covariance_blocks(self) -> np.ndarray:
@@ -118,14 +125,14 @@ class Condensed:
         n = self.size
         c = self.covariance.reshape(n, 2, n, 2)
         idx = np.arange(n)
-        return np.ascontiguousarray(c[idx, :, idx, :])
+        return _read_only(np.ascontiguousarray(c[idx, :, idx, :]))
 
     @cached_property
     def mean(self) -> np.ndarray:
         """(n, 2) m: the Gaussian's mean, ``lin_point + H^-1 eta`` (== lin_point at an optimum)."""
         if self.size == 0:
             return np.zeros((0, 2))
-        return self.lin_point + (self.covariance @ self.vector).reshape(-1, 2)
+        return _read_only(self.lin_point + (self.covariance @ self.vector).reshape(-1, 2))
 
     def marginal(self, keep: Sequence[int] | np.ndarray) -> Condensed:
         """The same Gaussian over only the landmarks whose ids are in ``keep`` (the others

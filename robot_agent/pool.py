@@ -31,6 +31,7 @@ from common.messages import (
 )
 from robot_agent import kernels
 from robot_agent.agent import Agent
+from robot_agent.decoded_maps import DecodedMaps
 
 log = logging.getLogger("ddfsim.agent")
 
@@ -72,7 +73,10 @@ class AgentPool:
         self.debug = debug
         # Before the tokens: no step of the run waits for numba (robot_agent/kernels.py).
         kernels.warm_up()
-        self.agents = {rid: Agent(rid, cfg) for rid in sorted(robot_ids)}
+        # One numpy form per received map version for all of this pool's agents: a version
+        # reaches many of them, and each decoded and factored its own copy.
+        self.maps = DecodedMaps()
+        self.agents = {rid: Agent(rid, cfg, self.maps) for rid in sorted(robot_ids)}
         self._subs = {rid: bus.subscribe(keys.in_key(run_id, rid)) for rid in self.agents}
         self._control = bus.subscribe(keys.control_key(run_id))
         # Tokens last: see the module docstring.

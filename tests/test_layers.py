@@ -12,7 +12,7 @@ PURE = [
     "robot_agent/condense.py", "robot_agent/cache.py", "robot_agent/neighborhood.py",
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
     "common/geometry.py", "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
-    "robot_agent/kernels.py", "world_server/scoring_kernels.py",
+    "robot_agent/kernels.py", "world_server/scoring_kernels.py", "robot_agent/decoded_maps.py",
 ]
 FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm"}
 
