@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import msgspec
 import numpy as np
 
 # 2: Outgoing carries each map once (Outgoing.maps, MapRef).
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
 
@@ -216,6 +217,65 @@ class NeighborhoodLandmark(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     cov: tuple[float, float, float, float]
 
 
+class NeighborhoodMap(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The neighborhood map of a report, in the reporting robot's own frame, by column.
+
+    ``xy`` (n, 2) float64 m and ``cov`` (n, 4) float64 m^2 (each landmark's 2x2 covariance,
+    row major); ``members`` (M, 3) int64 rows ``[landmark row, robot, local id]``, the
+    correspondences fused into each landmark, rows ascending by landmark. Why columns: a
+    report of 150 landmarks as :class:`NeighborhoodLandmark` structs took 200 us to decode
+    and the world decodes 50 reports a step; arrays decode at memcpy speed and the scorer
+    works on arrays anyway.
+    """
+
+    xy: Array
+    cov: Array
+    members: Array
+
+    @staticmethod
+    def of_arrays(xy: Any, cov: Any, members: Any) -> NeighborhoodMap:
+        """From numpy: ``xy`` (n, 2), ``cov`` (n, 4) or (n, 2, 2), ``members`` (M, 3)."""
+        n = int(np.shape(xy)[0])
+        return NeighborhoodMap(
+            xy=Array.of(np.reshape(xy, (n, 2))),
+            cov=Array.of(np.reshape(cov, (n, 4))),
+            members=Array.of(np.reshape(members, (-1, 3)), "<i8"),
+        )
+
+    @staticmethod
+    def of(landmarks: Sequence[NeighborhoodLandmark]) -> NeighborhoodMap:
+        """From one :class:`NeighborhoodLandmark` per landmark (tests, small maps)."""
+        rows = [(k, int(r), int(i)) for k, nl in enumerate(landmarks) for r, i in nl.members]
+        return NeighborhoodMap.of_arrays(
+            np.array([nl.xy for nl in landmarks], float).reshape(-1, 2),
+            np.array([nl.cov for nl in landmarks], float).reshape(-1, 4),
+            np.array(rows, np.int64).reshape(-1, 3),
+        )
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    def member_lists(self) -> list[list[tuple[int, int]]]:
+        """Per landmark, its ``(robot, local id)`` members."""
+        out: list[list[tuple[int, int]]] = [[] for _ in range(len(self))]
+        for k, r, i in self.members.numpy(check=False).tolist():
+            out[k].append((r, i))
+        return out
+
+    def landmarks(self) -> list[NeighborhoodLandmark]:
+        """One :class:`NeighborhoodLandmark` per landmark (the viewer's detail, the final
+        estimates file, tests)."""
+        xy, cov = self.xy.numpy(check=False).tolist(), self.cov.numpy(check=False).tolist()
+        return [
+            NeighborhoodLandmark(members=ms, xy=tuple(p), cov=tuple(c))  # type: ignore[arg-type]
+            for ms, p, c in zip(self.member_lists(), xy, cov, strict=True)
+        ]
+
+
+EMPTY_NEIGHBORHOOD = NeighborhoodMap.of_arrays(np.zeros((0, 2)), np.zeros((0, 4)),
+                                               np.zeros((0, 3), np.int64))
+
+
 class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="report"):
     """Agent -> world after step k (the barrier).
 
@@ -236,7 +296,7 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     associations: Array
     local_ids: Array
     local_xy: Array
-    neighborhood: list[NeighborhoodLandmark]
+    neighborhood: NeighborhoodMap
     transforms: list[tuple[int, float, float, float]] = []
     pose: tuple[float, float, float] | None = None
     relabels: Array | None = None
@@ -291,12 +351,6 @@ def _check_arrays(obj: Any, path: str) -> None:
         if not obj:
             return
         t0 = type(obj[0])
-        if t0 is NeighborhoodLandmark:
-            # Reports carry hundreds of these: one vectorized finiteness check.
-            vals = np.array([nl.xy + nl.cov for nl in obj], dtype=float)
-            if not np.all(np.isfinite(vals)):
-                raise MessageError(f"{path}: non-finite landmark position or covariance")
-            return
         if t0 in _NUMBERS and all(type(x) in _NUMBERS for x in obj) and all(
                 math.isfinite(x) for x in obj if type(x) is float):
             return  # numbers, all finite (else the walk below names the bad one)
@@ -381,16 +435,31 @@ def decode(
     elif isinstance(msg, StepReport):
         # Shapes the world's scoring relies on: a report that disagrees is dropped here
         # rather than crashing the world later.
-        ids = msg.local_ids.numpy()
+        ids = msg.local_ids.numpy(check=False)
         if ids.ndim != 1 or ids.dtype.kind != "i":
             raise MessageError("StepReport.local_ids: expected (n,) integers")
-        if msg.local_xy.numpy().shape != (ids.shape[0], 2):
+        if msg.local_xy.numpy(check=False).shape != (ids.shape[0], 2):
             raise MessageError(f"StepReport.local_xy: expected shape ({ids.shape[0]}, 2)")
-        assoc = msg.associations.numpy()
+        assoc = msg.associations.numpy(check=False)
         if assoc.ndim != 1 or assoc.dtype.kind != "i":
             raise MessageError("StepReport.associations: expected (m,) integers")
+        # (check=False: _check_arrays above scanned every array for non-finite values.)
+        nb = msg.neighborhood
+        nxy = nb.xy.numpy(check=False)
+        n = nxy.shape[0] if nxy.ndim == 2 else -1
+        if nxy.shape != (n, 2):
+            raise MessageError("StepReport.neighborhood.xy: expected shape (n, 2)")
+        if nb.cov.numpy(check=False).shape != (n, 4):
+            raise MessageError(f"StepReport.neighborhood.cov: expected shape ({n}, 4)")
+        mem = nb.members.numpy(check=False)
+        if mem.ndim != 2 or mem.shape[1] != 3 or mem.dtype.kind != "i":
+            raise MessageError("StepReport.neighborhood.members: expected (M, 3) integers")
+        if mem.size and (int(mem[:, 0].min()) < 0 or int(mem[:, 0].max()) >= n
+                         or bool(np.any(np.diff(mem[:, 0]) < 0))):
+            raise MessageError("StepReport.neighborhood.members: landmark rows must be "
+                               f"ascending in 0..{n - 1}")
         if msg.relabels is not None:
-            rl = msg.relabels.numpy()
+            rl = msg.relabels.numpy(check=False)
             if rl.ndim != 2 or rl.shape[1] != 3 or rl.dtype.kind != "i":
                 raise MessageError("StepReport.relabels: expected (r, 3) integers")
             if rl.size and (int(rl[:, 0].max()) > msg.step or int(rl[:, 0].min()) < 0

@@ -682,13 +682,13 @@ class RerunSink:
                  colors=[self._color(r, 170)], radii=[_R_LOCAL], **extra)
         nb = rep.neighborhood
         if nb:
-            nxy = se2_apply(tf, np.array([nl.xy for nl in nb], float))
-            extra = ({"labels": [_members_label(nl.members) for nl in nb],
+            nxy = se2_apply(tf, nb.xy.numpy(check=False))
+            extra = ({"labels": [_members_label(ms) for ms in nb.member_lists()],
                       "show_labels": [False]} if detail else {})
             rows.add(f"robots/{r}/neighborhood", rr.Points2D, positions=nxy, colors=[color],
                      radii=[_R_NEIGH], **extra)
             if detail:
-                covs = np.array([nl.cov for nl in nb], float)
+                covs = nb.cov.numpy(check=False)
                 rec.log(
                     f"robots/{r}/neighborhood/covariance",
                     rr.LineStrips2D(covariance_ellipses(nxy, covs, rotation=tf[2]),
@@ -720,7 +720,7 @@ class RerunSink:
             return cache[j]
 
         segs, colors = [], []
-        for nl in rep.neighborhood:
+        for nl in rep.neighborhood.landmarks():
             if len({int(m[0]) for m in nl.members}) < 2:
                 continue
             fused = se2_apply(tf, np.asarray(nl.xy, float))[0]
@@ -941,13 +941,13 @@ class AgentDebugStream:
                             show_labels=False))
         nb = report.neighborhood
         if nb:
-            nxy = np.array([nl.xy for nl in nb], float)
+            nxy = nb.xy.numpy(check=False)
             rec.log(f"{root}/neighborhood/landmarks",
                     rr.Points2D(nxy, radii=_R_NEIGH, colors=[_TRUTH],
-                                labels=[_members_label(nl.members) for nl in nb],
+                                labels=[_members_label(ms) for ms in nb.member_lists()],
                                 show_labels=False))
             rec.log(f"{root}/neighborhood/covariance",
-                    rr.LineStrips2D(covariance_ellipses(nxy, np.array([nl.cov for nl in nb])),
+                    rr.LineStrips2D(covariance_ellipses(nxy, nb.cov.numpy(check=False)),
                                     radii=_W_THIN, colors=[_GRAY]))
         transforms = {int(t[0]): tuple(float(v) for v in t[1:4]) for t in report.transforms}
         rec.log(f"{root}/neighborhood/frames", rr.Clear(recursive=True))
@@ -960,7 +960,7 @@ class AgentDebugStream:
                                 labels=[f"frame of robot {j}", ""], show_labels=True))
         entries = {int(j): _cache_entry(v) for j, v in cache_summary.items()}
         segs = []
-        for nl in nb:
+        for nl in nb.landmarks():
             for j, lid in nl.members:
                 j = int(j)
                 if j == self.robot or j not in transforms or j not in entries:

@@ -35,12 +35,13 @@ import numpy as np
 
 from common.config import Config
 from common.messages import (
+    EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
     Array,
     CondensedMap,
     MapMessage,
     Metrics,
-    NeighborhoodLandmark,
+    NeighborhoodMap,
     Outgoing,
     StepInput,
     StepReport,
@@ -650,17 +651,11 @@ class Agent:
         return bool(np.max(np.abs(d_new - d_old) / np.maximum(d_old, 1e-12))
                     > a.republish_information)
 
-    def _own_as_neighborhood(self) -> list[NeighborhoodLandmark]:
+    def _own_as_neighborhood(self) -> NeighborhoodMap:
         """Before any neighborhood solve: the own condensed map, as the neighborhood."""
         own = self.own
         if own is None or own.size == 0:
-            return []
-        cov = own.covariance_blocks
-        return [
-            NeighborhoodLandmark(
-                members=[(self.robot, int(i))],
-                xy=(float(p[0]), float(p[1])),
-                cov=tuple(float(v) for v in c.reshape(4)),
-            )
-            for i, p, c in zip(own.ids.tolist(), own.mean, cov, strict=True)
-        ]
+            return EMPTY_NEIGHBORHOOD
+        n = own.size
+        members = np.column_stack((np.arange(n), np.full(n, self.robot), own.ids))
+        return NeighborhoodMap.of_arrays(own.mean, own.covariance_blocks, members)

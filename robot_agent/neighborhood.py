@@ -54,7 +54,7 @@ import gtsam
 import numpy as np
 from scipy.linalg import lapack
 
-from common.messages import NeighborhoodLandmark
+from common.messages import NeighborhoodMap
 
 from .association import FrameLink
 from .condense import Condensed
@@ -118,7 +118,7 @@ class NeighborhoodResult:
     initial_error: float = 0.0
     final_error: float = 0.0
     _row: dict[Member, int] = field(default_factory=dict, repr=False)
-    _report: list[NeighborhoodLandmark] | None = field(
+    _report: NeighborhoodMap | None = field(
         default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -138,23 +138,18 @@ class NeighborhoodResult:
         k = self.row(robot, local_id)
         return None if k is None else self.xy[k]
 
-    def report(self) -> list[NeighborhoodLandmark]:
+    def report(self) -> NeighborhoodMap:
         """The StepReport form (``neighborhood`` field), built once: a kept solution is
         reported again at every step until the next solve."""
         if self._report is None:
             self._report = self._build_report()
         return self._report
 
-    def _build_report(self) -> list[NeighborhoodLandmark]:
-        cov = self.cov if self.cov is not None else np.zeros((self.landmarks, 2, 2))
-        return [
-            NeighborhoodLandmark(
-                members=[(int(r), int(i)) for r, i in ms],
-                xy=(float(p[0]), float(p[1])),
-                cov=tuple(float(v) for v in c.reshape(4)),  # type: ignore[arg-type]
-            )
-            for ms, p, c in zip(self.members, self.xy, cov, strict=True)
-        ]
+    def _build_report(self) -> NeighborhoodMap:
+        n = self.landmarks
+        cov = self.cov if self.cov is not None else np.zeros((n, 2, 2))
+        rows = [(k, r, i) for k, ms in enumerate(self.members) for r, i in ms]
+        return NeighborhoodMap.of_arrays(self.xy, cov, np.array(rows, np.int64).reshape(-1, 3))
 
     def report_transforms(self) -> list[tuple[int, float, float, float]]:
         """``[j, x m, y m, theta rad]`` for each other robot, ascending j."""

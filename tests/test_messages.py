@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.messages import (
+    EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
     Array,
     CondensedMap,
@@ -81,7 +82,8 @@ BAD_CASES = {
     "garbage": b"\x93\xff\x00garbage",
     "truncated": encode(_outgoing())[:-7],
     "empty": b"",
-    "wrong version": encode(_outgoing()).replace(b"\xa1v\x02", b"\xa1v\x63", 1),
+    "wrong version": encode(_outgoing()).replace(
+        b"\xa1v" + bytes([SCHEMA_VERSION]), b"\xa1v\x63", 1),
     "huge length claim": b"\xdb\xff\xff\xff\xff",
 }
 
@@ -154,7 +156,7 @@ def test_step_input_and_report_round_trip():
     rep = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(local_landmarks=2),
         associations=Array.of([0, 1], "<i8"), local_ids=Array.of([0, 1], "<i8"),
-        local_xy=Array.of(np.ones((2, 2))), neighborhood=[],
+        local_xy=Array.of(np.ones((2, 2))), neighborhood=EMPTY_NEIGHBORHOOD,
     )
     assert decode(encode(rep), StepReport, robot=0) == rep
     with pytest.raises(MessageError):
@@ -162,7 +164,7 @@ def test_step_input_and_report_round_trip():
 
 
 def test_non_finite_neighborhood_landmark_rejected():
-    from common.messages import NeighborhoodLandmark
+    from common.messages import NeighborhoodLandmark, NeighborhoodMap
 
     good = [NeighborhoodLandmark(members=[(0, i)], xy=(1.0, 2.0), cov=(1.0, 0.0, 0.0, 1.0))
             for i in range(3)]
@@ -171,12 +173,37 @@ def test_non_finite_neighborhood_landmark_rejected():
     rep = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
         associations=Array.of([0], "<i8"), local_ids=Array.of([0], "<i8"),
-        local_xy=Array.of(np.ones((1, 2))), neighborhood=good,
+        local_xy=Array.of(np.ones((1, 2))), neighborhood=NeighborhoodMap.of(good),
     )
-    assert decode(encode(rep), StepReport, robot=0) == rep
-    with pytest.raises(MessageError, match="non-finite"):
-        decode(encode(msgspec.structs.replace(rep, neighborhood=good + [bad])),
-               StepReport, robot=0)
+    back = decode(encode(rep), StepReport, robot=0)
+    assert back == rep and back.neighborhood.landmarks() == good
+    with pytest.raises(MessageError, match=r"neighborhood\.cov: non-finite"):
+        decode(encode(msgspec.structs.replace(rep, neighborhood=NeighborhoodMap.of(
+            good + [bad]))), StepReport, robot=0)
+
+
+@pytest.mark.parametrize("xy, cov, members, why", [
+    (np.zeros((2, 2)), np.zeros((3, 4)), [[0, 0, 0]], r"neighborhood\.cov: expected shape"),
+    (np.zeros((2, 3)), np.zeros((2, 4)), [[0, 0, 0]], r"neighborhood\.xy: expected shape"),
+    (np.zeros((2, 2)), np.zeros((2, 4)), [[0, 0]], r"neighborhood\.members: expected"),
+    (np.zeros((2, 2)), np.zeros((2, 4)), [[2, 0, 0]], r"neighborhood\.members: landmark rows"),
+    (np.zeros((2, 2)), np.zeros((2, 4)), [[-1, 0, 0]], r"neighborhood\.members: landmark rows"),
+    (np.zeros((2, 2)), np.zeros((2, 4)), [[1, 0, 0], [0, 1, 0]],
+     r"neighborhood\.members: landmark rows"),
+])
+def test_a_neighborhood_of_inconsistent_columns_is_rejected(xy, cov, members, why):
+    """Every column the scorer indexes by landmark row is checked against the rows."""
+    from common.messages import NeighborhoodMap
+
+    nb = NeighborhoodMap(xy=Array.of(xy), cov=Array.of(cov),
+                         members=Array.of(np.asarray(members, np.int64), "<i8"))
+    rep = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
+        associations=Array.of([0], "<i8"), local_ids=Array.of([0], "<i8"),
+        local_xy=Array.of(np.ones((1, 2))), neighborhood=nb,
+    )
+    with pytest.raises(MessageError, match=why):
+        decode(encode(rep), StepReport, robot=0)
 
 
 def test_degenerate_shapes_rejected_not_crashing():
@@ -196,7 +223,7 @@ def test_a_non_finite_number_is_named_by_its_path(field, value, path):
     rep = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
         associations=Array.of([0], "<i8"), local_ids=Array.of([0], "<i8"),
-        local_xy=Array.of(np.ones((1, 2))), neighborhood=[],
+        local_xy=Array.of(np.ones((1, 2))), neighborhood=EMPTY_NEIGHBORHOOD,
         transforms=[(1, 0.5, 0.2, 0.1)], pose=(0.0, 1.0, 0.0),
     )
     assert decode(encode(rep), StepReport, robot=0) == rep

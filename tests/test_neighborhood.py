@@ -238,7 +238,10 @@ def test_unlabeled_end_to_end_from_constellations():
     assert np.einsum("ki,kij,kj->k", nu, np.linalg.inv(res.cov), nu).max() < 9.21
     assert res.landmarks == cen_xy.shape[0] == np.unique(near).size  # no duplicates
     rep = res.report()
-    assert len(rep) == res.landmarks and rep[0].members == [tuple(x) for x in res.members[0]]
+    assert len(rep) == res.landmarks
+    assert rep.member_lists() == [[tuple(x) for x in ms] for ms in res.members]
+    assert np.array_equal(rep.xy.numpy(), res.xy)
+    assert np.array_equal(rep.cov.numpy().reshape(-1, 2, 2), res.cov)
     assert res.report_transforms()[0][0] == 1
 
 

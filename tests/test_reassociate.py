@@ -11,6 +11,7 @@ import pytest
 
 from common import config as cfgmod
 from common.messages import (
+    EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
     Array,
     MessageError,
@@ -206,7 +207,7 @@ def _report(step: int, assoc, relabels=None) -> StepReport:
         v=SCHEMA_VERSION, robot=0, step=step, metrics=Metrics(),
         associations=Array.of(np.asarray(assoc, np.int64), "<i8"),
         local_ids=Array.of(np.zeros(0, np.int64), "<i8"), local_xy=Array.of(np.zeros((0, 2))),
-        neighborhood=[],
+        neighborhood=EMPTY_NEIGHBORHOOD,
         relabels=None if relabels is None else Array.of(np.asarray(relabels, np.int64), "<i8"),
     )
 
@@ -336,7 +337,7 @@ def test_the_neighborhood_is_solved_again_after_a_rebuild():
     checked = 0
     for ws, r, rep in steps:
         if rep.relabels is not None:
-            own = {lid for nl in rep.neighborhood for rr, lid in nl.members if rr == r}
+            own = {lid for ms in rep.neighborhood.member_lists() for rr, lid in ms if rr == r}
             assert own == set(rep.local_ids.numpy().tolist()), (r, ws.step)
             checked += 1
     assert checked == 3 * cfg.robots.count

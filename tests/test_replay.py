@@ -73,7 +73,7 @@ class TravelProbe:
             sc = scores.get(r)
             if sc is None or sc.alignment == "none" or not rep.neighborhood:
                 continue
-            xy = se2_apply(sc.transform, np.array([nl.xy for nl in rep.neighborhood]))
+            xy = se2_apply(sc.transform, rep.neighborhood.xy.numpy())
             d = np.linalg.norm(xy[:, None, :] - self.landmarks[None], axis=-1)
             nearest = d.argmin(axis=1)
             held = {int(t) for t, dm in zip(nearest, d.min(axis=1), strict=True) if dm <= NEAR_M}

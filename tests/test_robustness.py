@@ -31,6 +31,7 @@ from e2e_util import CAP, LIGHT, ROOT, launcher, load_cfg, memory_run
 
 from common import keys
 from common.messages import (
+    EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
     Array,
     Control,
@@ -64,7 +65,7 @@ def step_input(robot: int, step: int, **kw) -> StepInput:
 def step_report(robot: int, step: int, **kw) -> StepReport:
     base = dict(v=V, robot=robot, step=step, metrics=Metrics(),
                 associations=Array.of(np.zeros(0), "<i8"), local_ids=Array.of(np.zeros(0), "<i8"),
-                local_xy=Array.of(np.zeros((0, 2))), neighborhood=[])
+                local_xy=Array.of(np.zeros((0, 2))), neighborhood=EMPTY_NEIGHBORHOOD)
     return StepReport(**{**base, **kw})
 
 

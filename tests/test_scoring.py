@@ -11,14 +11,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.messages import SCHEMA_VERSION, Array, Metrics, NeighborhoodLandmark, StepReport
+from common.messages import (
+    SCHEMA_VERSION,
+    Array,
+    Metrics,
+    NeighborhoodLandmark,
+    NeighborhoodMap,
+    StepReport,
+)
 from world_server.scoring import Scorer
 
 
 def _oracle_counts(scorer: Scorer, report: StepReport) -> tuple[int, int, int]:
     label = scorer.truth_of
     asserted = right = 0
-    for nl in report.neighborhood:
+    for nl in report.neighborhood.landmarks():
         ms = nl.members
         for a in range(len(ms)):
             for b in range(a + 1, len(ms)):
@@ -26,7 +33,7 @@ def _oracle_counts(scorer: Scorer, report: StepReport) -> tuple[int, int, int]:
                     asserted += 1
                     ta, tb = label(*ms[a]), label(*ms[b])
                     right += ta is not None and ta == tb
-    flat = [m for nl in report.neighborhood for m in nl.members]
+    flat = [m for nl in report.neighborhood.landmarks() for m in nl.members]
     true_pairs = 0
     for a in range(len(flat)):
         for b in range(a + 1, len(flat)):
@@ -39,7 +46,7 @@ def _oracle_majority_labels(scorer: Scorer, report: StepReport) -> list[int]:
     """Each labelled landmark's truth, one by one: the label most of its labelled members
     carry, a tie to the one that comes first among them."""
     out = []
-    for nl in report.neighborhood:
+    for nl in report.neighborhood.landmarks():
         labels = [t for t in (scorer.truth_of(*m) for m in nl.members) if t is not None]
         if labels:
             best = max(labels.count(t) for t in labels)
@@ -66,7 +73,7 @@ def _random_case(rng: np.random.Generator) -> tuple[Scorer, StepReport]:
     report = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(), associations=Array.of([], "<i8"),
         local_ids=Array.of([], "<i8"), local_xy=Array.of(np.zeros((0, 2))),
-        neighborhood=nls, transforms=[], pose=(0.0, 0.0, 0.0),
+        neighborhood=NeighborhoodMap.of(nls), transforms=[], pose=(0.0, 0.0, 0.0),
     )
     return scorer, report
 
@@ -82,7 +89,7 @@ def test_neighborhood_rmse_uses_the_members_majority_label(seed):
     scorer, report = _random_case(np.random.default_rng(1000 + seed))
     sc = scorer.score(0, report)
     truths = _oracle_majority_labels(scorer, report)
-    rows = [nl for nl in report.neighborhood
+    rows = [nl for nl in report.neighborhood.landmarks()
             if any(scorer.truth_of(*m) is not None for m in nl.members)]
     if not truths:
         assert np.isnan(sc.rmse_neighborhood_m)
@@ -176,7 +183,8 @@ def _frame_case(rng, known_start: bool, broken: bool, truths=None):
     report = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
         associations=Array.of([], "<i8"), local_ids=Array.of(np.arange(8), "<i8"),
-        local_xy=Array.of(local), neighborhood=nls, transforms=[], pose=(0.0, 0.0, 0.0),
+        local_xy=Array.of(local), neighborhood=NeighborhoodMap.of(nls), transforms=[],
+        pose=(0.0, 0.0, 0.0),
     )
     return scorer, report, landmarks, local, nb_xy
 

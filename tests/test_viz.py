@@ -19,7 +19,14 @@ import numpy as np
 import pytest
 import rerun.chunk as rc
 
-from common.messages import SCHEMA_VERSION, Array, Metrics, NeighborhoodLandmark, StepReport
+from common.messages import (
+    SCHEMA_VERSION,
+    Array,
+    Metrics,
+    NeighborhoodLandmark,
+    NeighborhoodMap,
+    StepReport,
+)
 from common.viz import (
     RECORDING_FILE,
     AgentDebugStream,
@@ -128,7 +135,8 @@ def synthetic_steps(scen, n_steps: int, k: int = 3, sensing_range: float = 6.0, 
             reports[r] = StepReport(
                 v=SCHEMA_VERSION, robot=r, step=step, metrics=m,
                 associations=Array.of(tids[r], "<i8"), local_ids=Array.of(ids, "<i8"),
-                local_xy=Array.of(xy.reshape(-1, 2)), neighborhood=nb, transforms=transforms,
+                local_xy=Array.of(xy.reshape(-1, 2)), neighborhood=NeighborhoodMap.of(nb),
+                transforms=transforms,
                 pose=(float(own_pose[0]), float(own_pose[1]),
                       float(poses[r, 2] - starts[r, 2])),
             )

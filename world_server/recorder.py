@@ -227,7 +227,8 @@ class Recorder:
         for rid, rep in sorted(self.last_reports.items()):
             sc = self.scorer.last.get(rid)
             truths = set()
-            for nl in rep.neighborhood:
+            landmarks = rep.neighborhood.landmarks()
+            for nl in landmarks:
                 for r, lid in nl.members:
                     t = self.scorer.truth_of(r, lid)
                     if t is not None:
@@ -241,7 +242,7 @@ class Recorder:
                 "alignment": sc.alignment if sc else "none",
                 "landmarks": [
                     {"members": [list(m) for m in nl.members], "xy": list(nl.xy)}
-                    for nl in rep.neighborhood
+                    for nl in landmarks
                 ],
                 "transforms": [list(t) for t in rep.transforms],
             }

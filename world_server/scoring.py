@@ -278,8 +278,8 @@ class Scorer:
         rows, n_truth_a = _landmark_truths(members)
         n_truth = n_truth_a.tolist()
         nbl = report.neighborhood
-        n_xy = [nbl[k].xy for k in rows.tolist()]
-        n_cov = [nbl[k].cov for k in rows.tolist()]
+        n_xy = nbl.xy.numpy(check=False)[rows]
+        n_cov = nbl.cov.numpy(check=False)[rows]
         # The local landmarks with a truth, and their truths.
         local_truth = self._truths(robot, ids.astype(np.int64, copy=False))
         sel = np.nonzero(local_truth >= 0)[0]
@@ -326,18 +326,13 @@ class Scorer:
 
     def _members(self, report: StepReport) -> _Members:
         """Every member of the report's neighborhood landmarks, flat, with its label."""
-        nls = report.neighborhood
-        flat = np.array([m for nl in nls for m in nl.members], dtype=np.int64).reshape(-1, 2)
-        robot, lid = flat[:, 0], flat[:, 1]
+        flat = report.neighborhood.members.numpy(check=False)
+        robot, lid = flat[:, 1], flat[:, 2]
         truth = np.full(robot.shape[0], -1, np.int64)
         for r in np.unique(robot).tolist():  # the few robots of one neighborhood
             of_r = robot == r
             truth[of_r] = self._truths(r, lid[of_r])
-        return _Members(
-            np.repeat(np.arange(len(nls)), [len(nl.members) for nl in nls]).astype(np.int64),
-            robot.copy(),
-            truth,
-        )
+        return _Members(flat[:, 0].copy(), robot.copy(), truth)  # writable: numba kernel args
 
     def correspondence_counts(
         self, report: StepReport, members: _Members | None = None
