@@ -283,3 +283,62 @@ def test_every_centralized_checkpoint_is_the_qr_batch_optimum(seed):
         checked += 1
     assert checked == 3
     assert ref.solve() is ref.estimate
+
+
+@pytest.mark.parametrize("progress, solvers", [
+    (True, ["MULTIFRONTAL_CHOLESKY"]),
+    (False, ["MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR"]),
+])
+def test_qr_only_where_cholesky_gave_up_without_progress(progress, solvers):
+    """A Cholesky solve that ends at LM's largest lambda is converged when it lowered the
+    error (how the paper_50 checkpoints end); one that gave up where it started is solved
+    again with QR."""
+    import gtsam
+
+    from common import config as cfgmod
+    from world_server.scoring import CentralizedReference
+    from world_server.world import World
+
+    cfg = cfgmod.load(None, {"run.steps": 10})
+    world = World(cfg)
+    ref = CentralizedReference(world.scenario.starts, cfg.agent.prior_sigma_xy,
+                               cfg.agent.prior_sigma_theta)
+    for _ in range(cfg.run.steps):
+        ws = world.step()
+        for r in range(cfg.robots.count):
+            ref.add(r, ws.step, ws.odometry[r], ws.measurements[r], ws.truth_ids[r],
+                    cfg.sensing.sigma_bearing, cfg.sensing.sigma_range)
+    upper = gtsam.LevenbergMarquardtParams().getlambdaUpperBound()
+    start = gtsam.Values(ref.values)
+    used = []
+    real = ref._lm
+
+    class GaveUp:
+        """The real solve, reported as ended at the largest lambda (and, without progress,
+        at its start)."""
+
+        def __init__(self, opt, init):
+            self.opt, self.init = opt, init
+
+        def iterations(self):
+            return self.opt.iterations()
+
+        def lambda_(self):
+            return upper
+
+        def error(self):
+            return self.opt.error() if progress else ref.graph.error(self.init)
+
+        def values(self):
+            return self.opt.values() if progress else self.init
+
+    def lm(solver, init):
+        used.append(solver)
+        opt = real(solver, init)
+        return GaveUp(opt, init) if solver == "MULTIFRONTAL_CHOLESKY" else opt
+
+    ref._lm = lm
+    est = ref._batch(start)
+    assert used == solvers
+    qr = real("MULTIFRONTAL_QR", start).values()
+    assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-7)

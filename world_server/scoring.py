@@ -508,36 +508,48 @@ class CentralizedReference:
         """The final solve: the checkpoint of everything added (:meth:`checkpoint`)."""
         return self.checkpoint()
 
+    def _lm(self, solver: str, init: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
+        """Levenberg-Marquardt over the whole graph from ``init`` with linear ``solver``,
+        run to convergence (the optimizer, for its error, lambda and iterations)."""
+        params = gtsam.LevenbergMarquardtParams()
+        params.setLinearSolverType(solver)
+        params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
+        params.setRelativeErrorTol(self.SOLVE_TOLERANCE)
+        params.setAbsoluteErrorTol(self.SOLVE_TOLERANCE)
+        opt = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params)
+        opt.optimize()
+        return opt
+
     def _batch(self, start: gtsam.Values) -> gtsam.Values:
         """One batch Levenberg-Marquardt solve of the whole graph from ``start``.
 
         Cholesky first; QR where gtsam finds the normal equations indeterminate, or where
-        Cholesky did not converge within ``SOLVE_MAX_ITERATIONS`` or gave up at LM's
-        largest lambda. paper_50 at 400 steps (20,000 poses): from an ISAM2 estimate it
-        solved in 18.0 s with Cholesky against 28.7 s with QR, both in 7 iterations to the
-        same error and landmark RMSE (0.02449 m); from the checkpoint 50 steps before, in 4
-        iterations."""
+        Cholesky did not converge within ``SOLVE_MAX_ITERATIONS``, or gave up at LM's
+        largest lambda without lowering the error at all. paper_50 at 400 steps (20,000
+        poses): from an ISAM2 estimate it solved in 18.0 s with Cholesky against 28.7 s with
+        QR, both in 7 iterations to the same error and landmark RMSE (0.02449 m); from the
+        checkpoint 50 steps before, in 4 iterations.
+
+        Giving up at the largest lambda after lowering the error is how these solves end
+        once converged: the last iteration finds no smaller error at any damping (on a
+        system this ill-conditioned, some Cholesky solves fail). Every paper_50 checkpoint
+        from step 100 on ended so, and QR from there changed neither the error nor the
+        landmark RMSE in their 6 digits while it doubled the checkpoints' time (41.7 ->
+        87.2 s, the world alone): it runs only when Cholesky made no progress."""
         if self.graph.size() == 0:
             return gtsam.Values(start)
-
-        def batch(solver: str, init: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setLinearSolverType(solver)
-            params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
-            params.setRelativeErrorTol(self.SOLVE_TOLERANCE)
-            params.setAbsoluteErrorTol(self.SOLVE_TOLERANCE)
-            opt = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params)
-            opt.optimize()
-            return opt
-
+        batch = self._lm
         try:
+            initial = self.graph.error(start)
             opt = batch("MULTIFRONTAL_CHOLESKY", start)
             upper = gtsam.LevenbergMarquardtParams().getlambdaUpperBound()
-            if opt.iterations() < self.SOLVE_MAX_ITERATIONS and opt.lambda_() < upper:
+            progressed = opt.error() < initial * (1.0 - self.SOLVE_TOLERANCE)
+            if opt.iterations() < self.SOLVE_MAX_ITERATIONS and (
+                    opt.lambda_() < upper or progressed):
                 return opt.values()
-            # Not converged, or given up at the largest lambda: LM takes a failed
-            # (indeterminate) Cholesky solve as a reason to raise lambda, so a system too
-            # ill-conditioned for it crawls or stops instead of failing.
+            # Not converged, or given up at the largest lambda where it started: LM takes a
+            # failed (indeterminate) Cholesky solve as a reason to raise lambda, so a system
+            # too ill-conditioned for it crawls or stops instead of failing.
             start = opt.values()
         except RuntimeError:
             # gtsam's IndeterminantLinearSystemException: robots tied to the gauge only by
