@@ -23,7 +23,8 @@ run:
   steps: 400
   # The world's centralized reference (scoring only) over 50 robots x 400 steps is a
   # 20,000-pose graph, solved in batch at every checkpoint from the one before (each
-  # checkpoint is the optimum at its step; 1 s at step 50, about 10 s at step 399). When it
+  # checkpoint is the optimum at its step, to gtsam's default tolerance; the eight took
+  # 41.7 s, the world alone, README "Speed at paper scale"). When it
   # was ISAM2 (`python bench/bench_centralized.py` then, beside four other busy processes,
   # so the ratio is what counts): every 10 steps its updates took 613 s and the final
   # batch solve 163 s; every 50 steps, 114 s and 77 s, with the same final RMSE
