@@ -497,7 +497,8 @@ class CentralizedReference:
 
     SOLVE_MAX_ITERATIONS = 100
     # Relative (and absolute) error decrease at which a solve stops: gtsam's default.
-    # At 1e-10 the paper_50 checkpoints took 102 s in all against 56 s, to the same
+    # At 1e-10 the paper_50 checkpoints took 102 s in all against 56 s (both with QR then
+    # re-solving every checkpoint, see _batch), to the same
     # landmark RMSE at every checkpoint (5-6 digits; final 0.024496 m), and that tighter
     # solve was no nearer the optimum: it ended where Levenberg-Marquardt's lambda had
     # climbed to 1e3-1e5 on the ill-conditioned system (robots held only by their loose
