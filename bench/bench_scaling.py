@@ -2,12 +2,18 @@
 
     python bench/bench_scaling.py [--robots 25 50 100 200] [--steps 200] [--mode pool]
                                   [--pools 2] [--config launch_configs/paper_50.yaml]
+                                  [--no-warm-up]
 
 For each team size N the area side is scaled by sqrt(N / 50) and the obstacle and landmark
 counts by N / 50, so robots, landmarks and obstacles keep the density of paper_50.yaml.
 Each size runs ``--steps`` steps (pool mode by default: every message over Zenoh) and
 prints wall time, robot-steps per second, the per-robot-step cost relative to the smallest
 team, and the peak resident memory of the whole process tree (psutil, sampled).
+
+Before the first size, one run of it is made and not counted (``--no-warm-up`` skips it):
+the first run of a sweep had cost 7.8 ms per robot-step where the same run again right
+after cost 6.2 ms, more than the 50-robot run's 6.4 ms, which made the ratios to it read
+low.
 """
 
 from __future__ import annotations
@@ -65,37 +71,52 @@ def main() -> int:
     ap.add_argument("--mode", default="pool", choices=("pool", "memory", "processes"))
     ap.add_argument("--pools", type=int, default=2)
     ap.add_argument("--config", default="launch_configs/paper_50.yaml")
+    ap.add_argument("--warm-up", action=argparse.BooleanOptionalAction, default=True,
+                    help="first one uncounted run of the first size (default: on)")
     args = ap.parse_args()
     rows = []
+    if args.warm_up and args.robots:
+        print(f"warm-up: {args.robots[0]} robots, not counted", flush=True)
+        if run(args, args.robots[0]) is None:
+            return 1
     for n in args.robots:
-        with tempfile.TemporaryDirectory() as tmp:
-            cmd = [sys.executable, "-m", "ddfsim", "run", args.config, "--mode", args.mode,
-                   "--steps", str(args.steps), "--out", tmp, "--quiet"]
-            if args.mode == "pool":
-                cmd += ["--pools", str(args.pools)]
-            for s in scaled(args.config, n):
-                cmd += ["--set", s]
-            t0 = time.perf_counter()
-            proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
-            stop, peak = threading.Event(), []
-            th = threading.Thread(target=peak_rss, args=(proc, stop, peak))
-            th.start()
-            rc = proc.wait()
-            stop.set()
-            th.join()
-            wall = time.perf_counter() - t0
-            if rc != 0:
-                print(f"{n} robots: run failed with exit code {rc}")
-                continue
-            s = json.loads((Path(tmp) / "summary.json").read_text())
+        got = run(args, n)
+        if got is None:
+            continue
+        wall, s, peak = got
         cost = s["wall_s"] / (n * args.steps)
-        rows.append((n, wall, s["wall_s"], n * args.steps / s["wall_s"], cost, peak[0]))
+        rows.append((n, wall, s["wall_s"], n * args.steps / s["wall_s"], cost, peak))
         base = rows[0][4]
         print(f"{n:5d} robots: wall {wall:7.1f} s (loop {s['wall_s']:7.1f} s), "
               f"{n * args.steps / s['wall_s']:7.1f} robot-steps/s, per robot-step "
               f"{1e3 * cost:6.1f} ms = {cost / base:4.2f} x the {rows[0][0]}-robot cost, "
-              f"peak memory {peak[0] / 2**30:5.2f} GB", flush=True)
+              f"peak memory {peak / 2**30:5.2f} GB", flush=True)
     return 0
+
+
+def run(args: argparse.Namespace, n: int) -> tuple[float, dict, int] | None:
+    """One run of ``n`` robots: (wall s, its summary.json, peak memory bytes), or None
+    (printed) when it failed."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "ddfsim", "run", args.config, "--mode", args.mode,
+               "--steps", str(args.steps), "--out", tmp, "--quiet"]
+        if args.mode == "pool":
+            cmd += ["--pools", str(args.pools)]
+        for s in scaled(args.config, n):
+            cmd += ["--set", s]
+        t0 = time.perf_counter()
+        proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+        stop, peak = threading.Event(), []
+        th = threading.Thread(target=peak_rss, args=(proc, stop, peak))
+        th.start()
+        rc = proc.wait()
+        stop.set()
+        th.join()
+        wall = time.perf_counter() - t0
+        if rc != 0:
+            print(f"{n} robots: run failed with exit code {rc}")
+            return None
+        return wall, json.loads((Path(tmp) / "summary.json").read_text()), peak[0]
 
 
 if __name__ == "__main__":
