@@ -334,11 +334,11 @@ def test_qr_only_where_cholesky_gave_up_without_progress(progress, solvers):
 
     def lm(solver, init):
         used.append(solver)
-        opt = real(solver, init)
-        return GaveUp(opt, init) if solver == "MULTIFRONTAL_CHOLESKY" else opt
+        opt, initial = real(solver, init)
+        return (GaveUp(opt, init) if solver == "MULTIFRONTAL_CHOLESKY" else opt), initial
 
     ref._lm = lm
     est = ref._batch(start)
     assert used == solvers
-    qr = real("MULTIFRONTAL_QR", start).values()
+    qr = real("MULTIFRONTAL_QR", start)[0].values()
     assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-7)

@@ -498,28 +498,32 @@ class CentralizedReference:
     SOLVE_MAX_ITERATIONS = 100
     # Relative (and absolute) error decrease at which a solve stops: gtsam's default.
     # At 1e-10 the paper_50 checkpoints took 102 s in all against 56 s (both with QR then
-    # re-solving every checkpoint, see _batch), to the same
-    # landmark RMSE at every checkpoint (5-6 digits; final 0.024496 m), and that tighter
-    # solve was no nearer the optimum: it ended where Levenberg-Marquardt's lambda had
-    # climbed to 1e3-1e5 on the ill-conditioned system (robots held only by their loose
-    # start priors), at step 399 0.78 higher in error (0.5 chi2 of 170,847) than this one.
+    # re-solving every checkpoint, see _batch), to the same landmark RMSE at every
+    # checkpoint (5-6 digits; final 0.024496 m), and that tighter solve was no nearer the
+    # optimum: it ended where Levenberg-Marquardt's lambda had climbed to 1e3-1e5 on the
+    # ill-conditioned system (robots held only by their loose start priors), at step 399
+    # 0.78 higher in error (0.5 chi2 of 170,847) than this one.
     SOLVE_TOLERANCE = 1e-5
 
     def solve(self) -> gtsam.Values:
         """The final solve: the checkpoint of everything added (:meth:`checkpoint`)."""
         return self.checkpoint()
 
-    def _lm(self, solver: str, init: gtsam.Values) -> gtsam.LevenbergMarquardtOptimizer:
+    def _lm(self, solver: str,
+            init: gtsam.Values) -> tuple[gtsam.LevenbergMarquardtOptimizer, float]:
         """Levenberg-Marquardt over the whole graph from ``init`` with linear ``solver``,
-        run to convergence (the optimizer, for its error, lambda and iterations)."""
+        run to convergence: the optimizer (for its error, lambda and iterations) and the
+        error at ``init`` (the optimizer's own, not evaluated again: 62 ms at paper_50's
+        last checkpoint)."""
         params = gtsam.LevenbergMarquardtParams()
         params.setLinearSolverType(solver)
         params.setMaxIterations(self.SOLVE_MAX_ITERATIONS)
         params.setRelativeErrorTol(self.SOLVE_TOLERANCE)
         params.setAbsoluteErrorTol(self.SOLVE_TOLERANCE)
         opt = gtsam.LevenbergMarquardtOptimizer(self.graph, init, params)
+        initial = opt.error()
         opt.optimize()
-        return opt
+        return opt, initial
 
     def _batch(self, start: gtsam.Values) -> gtsam.Values:
         """One batch Levenberg-Marquardt solve of the whole graph from ``start``.
@@ -539,10 +543,8 @@ class CentralizedReference:
         87.2 s, the world alone): it runs only when Cholesky made no progress."""
         if self.graph.size() == 0:
             return gtsam.Values(start)
-        batch = self._lm
         try:
-            initial = self.graph.error(start)
-            opt = batch("MULTIFRONTAL_CHOLESKY", start)
+            opt, initial = self._lm("MULTIFRONTAL_CHOLESKY", start)
             upper = gtsam.LevenbergMarquardtParams().getlambdaUpperBound()
             progressed = opt.error() < initial * (1.0 - self.SOLVE_TOLERANCE)
             if opt.iterations() < self.SOLVE_MAX_ITERATIONS and (
@@ -557,7 +559,7 @@ class CentralizedReference:
             # their loose start prior can make the normal equations too ill-conditioned for
             # Cholesky; QR works on the Jacobian.
             pass
-        return batch("MULTIFRONTAL_QR", start).values()
+        return self._lm("MULTIFRONTAL_QR", start)[0].values()
 
 
 def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> float:
