@@ -47,6 +47,7 @@ Pure module (the only clock use is ``time.perf_counter`` to *measure* reported t
 from __future__ import annotations
 
 import time
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -202,17 +203,13 @@ class _Layout:
     ``keys[j]`` holds exactly the map's landmarks ``cols[j]`` (indices into ``cm.ids``),
     in the variable's point order ``[x0, y0, x1, y1, ...]``: a landmark block holds the
     landmarks of one set of robots, each of which is in every one of those maps; a tie's
-    centroid is one point.
+    centroid is one point. ``coords[j]``: the columns of variable j among the map's 2n
+    coordinates (x, y of ``cols[j]``). Built by :func:`_layout`.
     """
 
     keys: list[int]
     cols: list[np.ndarray]
-    # Per variable, its columns among the map's 2n coordinates (x, y of cols[j]).
-    coords: list[np.ndarray] = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "coords", [
-            np.column_stack((2 * c, 2 * c + 1)).reshape(-1) for c in self.cols])
+    coords: list[np.ndarray] = field(repr=False)
 
     def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """``a`` (m, 2n), columns over the map's landmarks in its order, as (key, columns of
@@ -224,11 +221,24 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     """The :class:`_Layout` of a map whose landmark i sits at point ``slots[i][1]`` of
     variable ``slots[i][0]``."""
     n = len(slots)
+    if n == 0:
+        return _Layout([], [], [])
     key = np.fromiter((k for k, _ in slots), dtype=np.uint64, count=n)  # gtsam keys
     pos = np.fromiter((p for _, p in slots), dtype=np.int64, count=n)
     order = np.lexsort((pos, key))  # by variable, then by point in it
-    keys, starts = np.unique(key[order], return_index=True)
-    return _Layout([int(k) for k in keys], np.split(order, starts[1:]) if n else [])
+    sorted_keys = key[order]
+    # Where the variable changes; plain slices of one array per variable (np.split and
+    # one column_stack per variable were most of this function's time).
+    bounds = [0, *(np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1).tolist(), n]
+    both = np.empty(2 * n, dtype=np.int64)
+    both[0::2] = 2 * order
+    both[1::2] = 2 * order + 1
+    spans = list(zip(bounds[:-1], bounds[1:], strict=True))
+    return _Layout(
+        sorted_keys[bounds[:-1]].tolist(),
+        [order[lo:hi] for lo, hi in spans],
+        [both[2 * lo : 2 * hi] for lo, hi in spans],
+    )
 
 
 def _jacobian_factor(
@@ -274,6 +284,38 @@ def _linear_factor(
     return gtsam.LinearContainerFactor(hessian, values)
 
 
+# Per map and point order, the transform factor's state-independent arrays. A map's
+# factor is rebuilt at every solve it enters, and most solves see the other robots' maps
+# (one object per robot and version, shared by a pool's agents) in the order of the solve
+# before: only the owner's map changed. Keyed weakly by the map, so they go with it.
+_PARTS: weakref.WeakKeyDictionary[Condensed, dict[bytes, tuple[np.ndarray, ...]]] = (
+    weakref.WeakKeyDictionary())
+_PARTS_PER_MAP = 8  # point orders kept per map (the oldest dropped first)
+
+
+def _transform_parts(cm: Condensed, order: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(rv, x0, b, jt_xy)`` of :func:`transform_residual` for map ``cm`` with its
+    landmarks in the point order ``order`` (indices into ``cm.ids``): everything in the
+    variables' point order, R's columns permuted once, so the callback reads the variables
+    as they come and hands gtsam contiguous column ranges, no gather or scatter per call.
+    The arrays are shared between factors: nothing writes to them."""
+    memo = _PARTS.get(cm)
+    if memo is None:
+        memo = _PARTS[cm] = {}
+    key = order.tobytes()
+    parts = memo.get(key)
+    if parts is None:
+        r, b = cm.sqrt_information
+        rv = arg(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
+        # d e / d T: the translation columns do not depend on the state.
+        jt_xy = arg(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
+        parts = (rv, arg(cm.lin_point[order].reshape(-1)), arg(b), jt_xy)
+        if len(memo) >= _PARTS_PER_MAP:
+            del memo[next(iter(memo))]
+        memo[key] = parts
+    return parts
+
+
 def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.CustomFactor:
     """The condensed map of a robot with unknown frame: a factor on (T_j, its landmarks).
 
@@ -281,17 +323,9 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     and, for gtsam's body-frame Pose2 tangent, ``d(T^-1 l)/d T = [[-1, 0, qy], [0, -1,
     -qx]]`` with ``q = T^-1 l``.
     """
-    r, b = cm.sqrt_information
     n = cm.size
-    # Everything in the variables' point order (the concatenation of the layout's
-    # variables), R's columns permuted once here: the callback then reads the variables as
-    # they come and hands gtsam contiguous column ranges, no gather or scatter per call.
     order = np.concatenate(layout.cols)  # point p of the variables is landmark order[p]
-    rv = arg(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
-    x0 = arg(cm.lin_point[order].reshape(-1))
-    # d e / d T: the translation columns do not depend on the state.
-    jt_xy = arg(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
-    b = arg(b)
+    rv, x0, b, jt_xy = _transform_parts(cm, order)
     tk = int(tkey)
     lkeys = [int(k) for k in layout.keys]
     keys = [tk] + lkeys

@@ -381,6 +381,26 @@ def test_transform_factor_jacobians_numerically():
     assert np.allclose(r.T @ b, cm.vector)
 
 
+def test_transform_factor_of_one_map_in_two_layouts():
+    """One map's factor is built from parts cached per point order: two layouts of the same
+    map, built in turn (each twice), each give its own condensed Gaussian, never the
+    other's parts."""
+    from robot_agent.neighborhood import _layout, _transform_factor
+
+    rng = np.random.default_rng(3)
+    cm, keys, layout_a = _blocked_map(rng)
+    swapped = [(1 - k if k < 2 else k, pos) for k, pos in _SLOTS]  # blocks 0 and 1 swapped
+    layout_b = _layout([(keys[k], pos) for k, pos in swapped])
+    assert [c.tolist() for c in layout_a.cols] != [c.tolist() for c in layout_b.cols]
+    tkey = nb_transform_key(1)
+    frame = gtsam.Pose2(0.4, -0.3, 0.8)
+    for slots, layout in ((_SLOTS, layout_a), (swapped, layout_b)) * 2:
+        f = _transform_factor(cm, tkey, layout)
+        v = _random_values(rng, keys, tkey, frame)
+        pts = np.array([v.atVector(keys[k])[2 * pos : 2 * pos + 2] for k, pos in slots])
+        assert f.error(v) == pytest.approx(_map_gaussian_error(cm, frame, pts), rel=1e-9)
+
+
 def test_linear_factor_is_the_condensed_gaussian():
     """The own (or a fixed-frame) map's linear factor over out-of-order blocks equals the
     condensed Gaussian at any landmark values, with or without a frame."""
