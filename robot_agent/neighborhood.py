@@ -180,6 +180,17 @@ class _Groups:
             self.parent[m], m = root, self.parent[m]
         return root
 
+    def link(self, a: Member, b: Member) -> bool:
+        """:meth:`add` both, then :meth:`union` them (one call per correspondence)."""
+        parent = self.parent
+        if a not in parent:
+            parent[a] = a
+            self.robots[a] = {a[0]: a[1]}
+        if b not in parent:
+            parent[b] = b
+            self.robots[b] = {b[0]: b[1]}
+        return self.union(a, b)
+
     def union(self, a: Member, b: Member) -> bool:
         """Merge; False (nothing done) if that would join two landmarks of one robot."""
         ra, rb = self.find(a), self.find(b)
@@ -204,12 +215,17 @@ class _Layout:
     in the variable's point order ``[x0, y0, x1, y1, ...]``: a landmark block holds the
     landmarks of one set of robots, each of which is in every one of those maps; a tie's
     centroid is one point. ``coords[j]``: the columns of variable j among the map's 2n
-    coordinates (x, y of ``cols[j]``). Built by :func:`_layout`.
+    coordinates (x, y of ``cols[j]``); ``points``: the ``cols`` one after the other (point
+    p of the variables is landmark ``points[p]``); ``spans[j]``: variable j's columns
+    ``[lo, hi)`` among the variables' 2n coordinates in that order. Built by
+    :func:`_layout`.
     """
 
     keys: list[int]
     cols: list[np.ndarray]
     coords: list[np.ndarray] = field(repr=False)
+    points: np.ndarray = field(repr=False)
+    spans: list[tuple[int, int]] = field(repr=False)
 
     def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """``a`` (m, 2n), columns over the map's landmarks in its order, as (key, columns of
@@ -222,10 +238,10 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     variable ``slots[i][0]``."""
     n = len(slots)
     if n == 0:
-        return _Layout([], [], [])
-    key = np.fromiter((k for k, _ in slots), dtype=np.uint64, count=n)  # gtsam keys
-    pos = np.fromiter((p for _, p in slots), dtype=np.int64, count=n)
-    order = np.lexsort((pos, key))  # by variable, then by point in it
+        return _Layout([], [], [], np.zeros(0, dtype=np.int64), [])
+    table = np.array(slots, dtype=np.uint64).reshape(n, 2)  # gtsam keys, points
+    key = table[:, 0]
+    order = np.lexsort((table[:, 1], key))  # by variable, then by point in it
     sorted_keys = key[order]
     # Where the variable changes; plain slices of one array per variable (np.split and
     # one column_stack per variable were most of this function's time).
@@ -238,6 +254,8 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
         sorted_keys[bounds[:-1]].tolist(),
         [order[lo:hi] for lo, hi in spans],
         [both[2 * lo : 2 * hi] for lo, hi in spans],
+        order,
+        [(2 * lo, 2 * hi) for lo, hi in spans],
     )
 
 
@@ -324,13 +342,11 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     -qx]]`` with ``q = T^-1 l``.
     """
     n = cm.size
-    order = np.concatenate(layout.cols)  # point p of the variables is landmark order[p]
-    rv, x0, b, jt_xy = _transform_parts(cm, order)
+    rv, x0, b, jt_xy = _transform_parts(cm, layout.points)
     tk = int(tkey)
-    lkeys = [int(k) for k in layout.keys]
+    lkeys = layout.keys
     keys = [tk] + lkeys
-    ends = np.cumsum([2 * c.size for c in layout.cols]).tolist()
-    spans = list(zip([0] + ends[:-1], ends, strict=True))
+    spans = layout.spans
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, jac: list | None) -> np.ndarray:
         t = v.atPose2(tk)
@@ -619,10 +635,7 @@ def solve_neighborhood(
             if la not in ia or lb not in ib:
                 rejected += 1
                 continue
-            ma, mb = (a, la), (b, lb)
-            groups.add(ma)
-            groups.add(mb)
-            if not groups.union(ma, mb):
+            if not groups.link((a, la), (b, lb)):
                 rejected += 1
 
     # --- which robots are anchored to the owner's frame ----------------------------------
@@ -680,25 +693,32 @@ def solve_neighborhood(
             for cms, tg in ties]
     tied = {m for cms, _ in ties for m in cms}
     root_members: dict[Member, list[Member]] = {}
+    parent = groups.parent
     for r in robots:
         for lid in maps[r].ids.tolist():
-            m = (r, int(lid))
+            m = (r, lid)
             if m in tied:
                 continue
-            root = groups.find(m) if m in groups.parent else m
+            root = groups.find(m) if m in parent else m
             root_members.setdefault(root, []).append(m)
     member_lists = sorted((sorted(ms) for ms in root_members.values()), key=lambda ms: ms[0])
     land_of: dict[Member, int] = {}  # member -> its merged landmark (row of member_lists)
     guesses = np.zeros((len(member_lists), 2))
     correspondences = 0
+    # Landmark blocks (module docstring): the landmarks of one set of robots are one Vector
+    # variable, each landmark two of its coordinates.
+    by_robots: dict[tuple[int, ...], list[int]] = {}
+    init_row = initial._row if initial is not None else None
     for k, ms in enumerate(member_lists):
         correspondences += len(ms) - 1
+        rs = {r for r, _ in ms}
+        by_robots.setdefault(tuple(sorted(rs)), []).append(k)
         guess = None
-        if initial is not None and all(r in warm for r, _ in ms):
+        if init_row is not None and warm.issuperset(rs):
             for m in ms:
-                p = initial.position(*m)
-                if p is not None:
-                    guess = p
+                row = init_row.get(m)
+                if row is not None:
+                    guess = initial.xy[row]
                     break
         if guess is None:
             # The owner's member if any, else the first: its map point in the owner's frame.
@@ -708,11 +728,6 @@ def solve_neighborhood(
         guesses[k] = guess
         for m in ms:
             land_of[m] = k
-    # Landmark blocks (module docstring): the landmarks of one set of robots are one Vector
-    # variable, each landmark two of its coordinates.
-    by_robots: dict[tuple[int, ...], list[int]] = {}
-    for k, ms in enumerate(member_lists):
-        by_robots.setdefault(tuple(sorted({r for r, _ in ms})), []).append(k)
     block_lands = [np.array(ks, dtype=np.int64) for _, ks in sorted(by_robots.items())]
     block_keys = [nb_block_key(i) for i in range(len(block_lands))]
     slot: dict[Member, tuple[int, int]] = {}  # member -> (variable key, point in it)
@@ -783,7 +798,7 @@ def solve_neighborhood(
         cm = maps[r]
         if cm.size == 0:
             continue
-        layout = _layout([slot[(r, int(lid))] for lid in cm.ids.tolist()])
+        layout = _layout([slot[(r, lid)] for lid in cm.ids.tolist()])
         if r == owner:
             graph.add(_linear_factor(cm, layout, None))
         elif r in fixed:
