@@ -167,11 +167,6 @@ class _Groups:
         self.parent: dict[Member, Member] = {}
         self.robots: dict[Member, dict[int, int]] = {}  # root -> robot -> local id
 
-    def add(self, m: Member) -> None:
-        if m not in self.parent:
-            self.parent[m] = m
-            self.robots[m] = {m[0]: m[1]}
-
     def find(self, m: Member) -> Member:
         root = m
         while self.parent[root] != root:
@@ -181,7 +176,8 @@ class _Groups:
         return root
 
     def link(self, a: Member, b: Member) -> bool:
-        """:meth:`add` both, then :meth:`union` them (one call per correspondence)."""
+        """Add both members (each a group of its own if new), then :meth:`union` them:
+        one call per correspondence."""
         parent = self.parent
         if a not in parent:
             parent[a] = a
@@ -249,13 +245,13 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     both = np.empty(2 * n, dtype=np.int64)
     both[0::2] = 2 * order
     both[1::2] = 2 * order + 1
-    spans = list(zip(bounds[:-1], bounds[1:], strict=True))
+    runs = list(zip(bounds[:-1], bounds[1:], strict=True))  # each variable's points
     return _Layout(
         sorted_keys[bounds[:-1]].tolist(),
-        [order[lo:hi] for lo, hi in spans],
-        [both[2 * lo : 2 * hi] for lo, hi in spans],
+        [order[lo:hi] for lo, hi in runs],
+        [both[2 * lo : 2 * hi] for lo, hi in runs],
         order,
-        [(2 * lo, 2 * hi) for lo, hi in spans],
+        [(2 * lo, 2 * hi) for lo, hi in runs],
     )
 
 
