@@ -1,0 +1,135 @@
+"""CPU that Zenoh spends moving big payloads: router, publisher and subscriber processes.
+
+    python bench/bench_transport.py [--steps 200] [--messages 25] [--size 200000]
+                                    [--queue N] [--repeat 2]
+
+The shape of a pool run's traffic: each step the publisher puts ``--messages`` payloads of
+``--size`` bytes on as many keys (condensed maps run 50-150 KB), the subscriber takes them
+all and acknowledges the step, and only then does the next step go out, as at the world's
+barrier. Every session loads the repository's configs (``launch_configs/zenoh/``
+client.json5 and router.json5, through ``common.transport``); ``--queue N`` overrides the
+data priority's transmit queue (batches of 64 KB per link) in all three, e.g. ``--queue 2``
+for zenoh's default. Prints, per run, each process's CPU (user + system, s) and the sum per
+GB moved. Timing uses the wall clock and process CPU; nothing here feeds a result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import zenoh  # noqa: E402
+
+from common.transport import zenoh_client_config, zenoh_router_config  # noqa: E402
+from ddfsim.cmd_router import bound_endpoint  # noqa: E402
+
+QUEUE_KEY = "transport/link/tx/queue/size/data"
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _with_queue(cfg: zenoh.Config, queue: int | None) -> zenoh.Config:
+    if queue is not None:
+        cfg.insert_json5(QUEUE_KEY, str(int(queue)))
+    return cfg
+
+
+def _router(queue: int | None) -> None:
+    """Listen on a free port, print it, serve until stdin closes, print the CPU spent
+    serving (start-up not counted)."""
+    session = zenoh.open(_with_queue(zenoh_router_config("tcp/127.0.0.1:0"), queue))
+    print(bound_endpoint(session, "tcp/127.0.0.1:0"), flush=True)
+    c0 = _cpu()
+    sys.stdin.read()
+    print(f"{_cpu() - c0:.3f}", flush=True)
+    session.close()
+
+
+def _subscriber(endpoint: str, queue: int | None, steps: int, messages: int) -> None:
+    """Take every payload, acknowledge each step; print the CPU spent taking them and
+    the bytes taken."""
+    session = zenoh.open(_with_queue(zenoh_client_config(endpoint), queue))
+    sub = session.declare_subscriber("bench/data/**", zenoh.handlers.FifoChannel(1 << 20))
+    ack = session.declare_publisher("bench/ack", congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.5)  # let the router learn the subscription before the first put
+    ack.put(b"ready")
+    c0, taken = _cpu(), 0
+    for k in range(steps):
+        for _ in range(messages):
+            taken += len(sub.recv().payload.to_bytes())
+        ack.put(b"%d" % k)
+    print(f"{_cpu() - c0:.3f} {taken}", flush=True)
+    session.close()
+
+
+def one_run(args: argparse.Namespace) -> tuple[float, float, float, float, int]:
+    """(publisher, subscriber, router CPU s, wall s, bytes) of one run."""
+    me = [sys.executable, __file__]
+    q = [] if args.queue is None else ["--queue", str(args.queue)]
+    router = subprocess.Popen([*me, "--role", "router", *q], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    endpoint = router.stdout.readline().strip()
+    sub = subprocess.Popen([*me, "--role", "subscriber", "--connect", endpoint, *q,
+                            "--steps", str(args.steps), "--messages", str(args.messages)],
+                           stdout=subprocess.PIPE, text=True)
+    session = zenoh.open(_with_queue(zenoh_client_config(endpoint), args.queue))
+    acks = session.declare_subscriber("bench/ack", zenoh.handlers.FifoChannel(1 << 20))
+    pubs = [session.declare_publisher(f"bench/data/{i}",
+                                      congestion_control=zenoh.CongestionControl.BLOCK,
+                                      reliability=zenoh.Reliability.RELIABLE)
+            for i in range(args.messages)]
+    acks.recv()
+    payload = os.urandom(args.size)
+    c0, t0 = _cpu(), time.perf_counter()
+    for _ in range(args.steps):
+        for p in pubs:
+            p.put(payload)
+        acks.recv()
+    wall, pub_cpu = time.perf_counter() - t0, _cpu() - c0
+    sub_cpu, taken = sub.stdout.readline().split()
+    sub.wait()
+    router_cpu = float(router.communicate("")[0].split()[-1])
+    session.close()
+    return pub_cpu, float(sub_cpu), router_cpu, wall, int(taken)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--messages", type=int, default=25, help="payloads per step")
+    p.add_argument("--size", type=int, default=200_000, help="bytes per payload")
+    p.add_argument("--queue", type=int, default=None,
+                   help="data queue batches per link (1-16; default: the configs')")
+    p.add_argument("--repeat", type=int, default=2)
+    p.add_argument("--role", choices=("router", "subscriber"), help=argparse.SUPPRESS)
+    p.add_argument("--connect", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.role == "router":
+        _router(args.queue)
+        return 0
+    if args.role == "subscriber":
+        _subscriber(args.connect, args.queue, args.steps, args.messages)
+        return 0
+    queue = args.queue if args.queue is not None else zenoh_client_config(
+        "tcp/127.0.0.1:7447").get_json(QUEUE_KEY)
+    print(f"{args.steps} steps x {args.messages} puts of {args.size:,} B, data queue {queue}")
+    for i in range(args.repeat):
+        pub, sub, router, wall, taken = one_run(args)
+        gb = taken / 1e9
+        print(f"run {i}: CPU publisher {pub:.2f} s, subscriber {sub:.2f} s, router {router:.2f} s"
+              f" = {(pub + sub + router) / gb:.2f} s per GB; wall {wall:.2f} s for {gb:.2f} GB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
