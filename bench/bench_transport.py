@@ -61,11 +61,17 @@ def _subscriber(endpoint: str, queue: int | None, steps: int, messages: int) -> 
     session = zenoh.open(_with_queue(zenoh_client_config(endpoint), queue))
     sub = session.declare_subscriber("bench/data/**", zenoh.handlers.FifoChannel(1 << 20))
     ack = session.declare_publisher("bench/ack", congestion_control=zenoh.CongestionControl.BLOCK)
-    time.sleep(0.5)  # let the router learn the subscription before the first put
-    ack.put(b"ready")
+    # "ready" until the first payload comes: the publisher may not have subscribed to the
+    # acknowledgements yet when this process is up.
     c0, taken = _cpu(), 0
+    first = None
+    while first is None:
+        ack.put(b"ready")
+        time.sleep(0.05)
+        first = sub.try_recv()
+    taken += len(first.payload.to_bytes())
     for k in range(steps):
-        for _ in range(messages):
+        for _ in range(messages - (1 if k == 0 else 0)):
             taken += len(sub.recv().payload.to_bytes())
         ack.put(b"%d" % k)
     print(f"{_cpu() - c0:.3f} {taken}", flush=True)
@@ -88,13 +94,14 @@ def one_run(args: argparse.Namespace) -> tuple[float, float, float, float, int]:
                                       congestion_control=zenoh.CongestionControl.BLOCK,
                                       reliability=zenoh.Reliability.RELIABLE)
             for i in range(args.messages)]
-    acks.recv()
+    acks.recv()  # the subscriber is up ("ready" may come again until it takes a payload)
     payload = os.urandom(args.size)
     c0, t0 = _cpu(), time.perf_counter()
-    for _ in range(args.steps):
+    for k in range(args.steps):
         for p in pubs:
             p.put(payload)
-        acks.recv()
+        while acks.recv().payload.to_bytes() != b"%d" % k:
+            pass
     wall, pub_cpu = time.perf_counter() - t0, _cpu() - c0
     sub_cpu, taken = sub.stdout.readline().split()
     sub.wait()
