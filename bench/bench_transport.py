@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import resource
 import subprocess
 import sys
@@ -78,36 +79,74 @@ def _subscriber(endpoint: str, queue: int | None, steps: int, messages: int) -> 
     session.close()
 
 
+STEP_TIMEOUT_S = 30.0
+
+
+def _ack(acks: queue.Queue, want: bytes | None, sub: subprocess.Popen) -> None:
+    """Wait for the acknowledgement ``want`` (any, when None); RuntimeError when the
+    subscriber process ended or nothing came within STEP_TIMEOUT_S."""
+    deadline = time.monotonic() + STEP_TIMEOUT_S
+    while True:
+        try:
+            got = acks.get(timeout=0.5)  # blocks: no CPU of ours spent waiting
+        except queue.Empty:
+            if sub.poll() is not None:
+                raise RuntimeError(
+                    f"the subscriber process exited with {sub.returncode}") from None
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"no acknowledgement {want!r} within {STEP_TIMEOUT_S:.0f} s") from None
+            continue
+        if want is None or got == want:
+            return
+
+
 def one_run(args: argparse.Namespace) -> tuple[float, float, float, float, int]:
-    """(publisher, subscriber, router CPU s, wall s, bytes) of one run."""
+    """(publisher, subscriber, router CPU s, wall s, bytes) of one run; the router and
+    subscriber processes are stopped whatever happens."""
     me = [sys.executable, __file__]
     q = [] if args.queue is None else ["--queue", str(args.queue)]
     router = subprocess.Popen([*me, "--role", "router", *q], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True)
-    endpoint = router.stdout.readline().strip()
-    sub = subprocess.Popen([*me, "--role", "subscriber", "--connect", endpoint, *q,
-                            "--steps", str(args.steps), "--messages", str(args.messages)],
-                           stdout=subprocess.PIPE, text=True)
-    session = zenoh.open(_with_queue(zenoh_client_config(endpoint), args.queue))
-    acks = session.declare_subscriber("bench/ack", zenoh.handlers.FifoChannel(1 << 20))
-    pubs = [session.declare_publisher(f"bench/data/{i}",
-                                      congestion_control=zenoh.CongestionControl.BLOCK,
-                                      reliability=zenoh.Reliability.RELIABLE)
-            for i in range(args.messages)]
-    acks.recv()  # the subscriber is up ("ready" may come again until it takes a payload)
-    payload = os.urandom(args.size)
-    c0, t0 = _cpu(), time.perf_counter()
-    for k in range(args.steps):
-        for p in pubs:
-            p.put(payload)
-        while acks.recv().payload.to_bytes() != b"%d" % k:
-            pass
-    wall, pub_cpu = time.perf_counter() - t0, _cpu() - c0
-    sub_cpu, taken = sub.stdout.readline().split()
-    sub.wait()
-    router_cpu = float(router.communicate("")[0].split()[-1])
-    session.close()
-    return pub_cpu, float(sub_cpu), router_cpu, wall, int(taken)
+    sub = session = None
+    try:
+        endpoint = router.stdout.readline().strip()
+        if not endpoint:
+            raise RuntimeError(f"the router process exited with {router.wait()}")
+        sub = subprocess.Popen([*me, "--role", "subscriber", "--connect", endpoint, *q,
+                                "--steps", str(args.steps), "--messages", str(args.messages)],
+                               stdout=subprocess.PIPE, text=True)
+        session = zenoh.open(_with_queue(zenoh_client_config(endpoint), args.queue))
+        acks: queue.Queue = queue.Queue()
+        ack_sub = session.declare_subscriber(  # noqa: F841 - kept alive for the run
+            "bench/ack", lambda sample: acks.put(sample.payload.to_bytes()))
+        pubs = [session.declare_publisher(f"bench/data/{i}",
+                                          congestion_control=zenoh.CongestionControl.BLOCK,
+                                          reliability=zenoh.Reliability.RELIABLE)
+                for i in range(args.messages)]
+        _ack(acks, None, sub)  # the subscriber is up ("ready" repeats until a payload comes)
+        deadline = time.monotonic() + STEP_TIMEOUT_S
+        while not all(p.matching_status.matching for p in pubs):  # no put before it counts
+            if time.monotonic() > deadline:
+                raise RuntimeError("the publishers never matched the subscriber")
+            time.sleep(0.01)
+        payload = os.urandom(args.size)
+        c0, t0 = _cpu(), time.perf_counter()
+        for k in range(args.steps):
+            for p in pubs:
+                p.put(payload)
+            _ack(acks, b"%d" % k, sub)
+        wall, pub_cpu = time.perf_counter() - t0, _cpu() - c0
+        sub_cpu, taken = sub.communicate(timeout=STEP_TIMEOUT_S)[0].split()
+        router_cpu = float(router.communicate("", timeout=STEP_TIMEOUT_S)[0].split()[-1])
+        return pub_cpu, float(sub_cpu), router_cpu, wall, int(taken)
+    finally:
+        if session is not None:
+            session.close()
+        for proc in (sub, router):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,6 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--role", choices=("router", "subscriber"), help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.queue is not None and not 1 <= args.queue <= 16:
+        p.error(f"--queue: {args.queue} is not in 1-16 (zenoh's range)")
+    for name in ("steps", "messages", "size", "repeat"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name}: {getattr(args, name)} must be >= 1")
     if args.role == "router":
         _router(args.queue)
         return 0
