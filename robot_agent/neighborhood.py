@@ -212,7 +212,8 @@ class _Layout:
     landmarks of one set of robots, each of which is in every one of those maps; a tie's
     centroid is one point. ``coords[j]``: the columns of variable j among the map's 2n
     coordinates (x, y of ``cols[j]``); ``points``: the ``cols`` one after the other (point
-    p of the variables is landmark ``points[p]``); ``spans[j]``: variable j's columns
+    p of the variables is landmark ``points[p]``); ``point_coords``: the ``coords`` one
+    after the other (x, y of ``points``); ``spans[j]``: variable j's columns
     ``[lo, hi)`` among the variables' 2n coordinates in that order. Built by
     :func:`_layout`.
     """
@@ -221,6 +222,7 @@ class _Layout:
     cols: list[np.ndarray]
     coords: list[np.ndarray] = field(repr=False)
     points: np.ndarray = field(repr=False)
+    point_coords: np.ndarray = field(repr=False)
     spans: list[tuple[int, int]] = field(repr=False)
 
     def blocks(self, a: np.ndarray) -> list[tuple[int, np.ndarray]]:
@@ -234,7 +236,7 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     variable ``slots[i][0]``."""
     n = len(slots)
     if n == 0:
-        return _Layout([], [], [], np.zeros(0, dtype=np.int64), [])
+        return _Layout([], [], [], np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), [])
     table = np.array(slots, dtype=np.uint64).reshape(n, 2)  # gtsam keys, points
     key = table[:, 0]
     order = np.lexsort((table[:, 1], key))  # by variable, then by point in it
@@ -242,15 +244,16 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     # Where the variable changes; plain slices of one array per variable (np.split and
     # one column_stack per variable were most of this function's time).
     bounds = [0, *(np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1).tolist(), n]
-    both = np.empty(2 * n, dtype=np.int64)
-    both[0::2] = 2 * order
-    both[1::2] = 2 * order + 1
+    point_coords = np.empty(2 * n, dtype=np.int64)
+    point_coords[0::2] = 2 * order
+    point_coords[1::2] = 2 * order + 1
     runs = list(zip(bounds[:-1], bounds[1:], strict=True))  # each variable's points
     return _Layout(
         sorted_keys[bounds[:-1]].tolist(),
         [order[lo:hi] for lo, hi in runs],
-        [both[2 * lo : 2 * hi] for lo, hi in runs],
+        [point_coords[2 * lo : 2 * hi] for lo, hi in runs],
         order,
+        point_coords,
         [(2 * lo, 2 * hi) for lo, hi in runs],
     )
 
@@ -307,23 +310,23 @@ _PARTS: weakref.WeakKeyDictionary[Condensed, dict[bytes, tuple[np.ndarray, ...]]
 _PARTS_PER_MAP = 8  # point orders kept per map (the oldest dropped first)
 
 
-def _transform_parts(cm: Condensed, order: np.ndarray) -> tuple[np.ndarray, ...]:
+def _transform_parts(cm: Condensed, layout: _Layout) -> tuple[np.ndarray, ...]:
     """``(rv, x0, b, jt_xy)`` of :func:`transform_residual` for map ``cm`` with its
-    landmarks in the point order ``order`` (indices into ``cm.ids``): everything in the
+    landmarks in the layout's point order (``layout.points``): everything in the
     variables' point order, R's columns permuted once, so the callback reads the variables
     as they come and hands gtsam contiguous column ranges, no gather or scatter per call.
     The arrays are shared between factors: nothing writes to them."""
     memo = _PARTS.get(cm)
     if memo is None:
         memo = _PARTS[cm] = {}
-    key = order.tobytes()
+    key = layout.points.tobytes()
     parts = memo.get(key)
     if parts is None:
         r, b = cm.sqrt_information
-        rv = arg(r[:, np.column_stack((2 * order, 2 * order + 1)).reshape(-1)])
+        rv = arg(r[:, layout.point_coords])
         # d e / d T: the translation columns do not depend on the state.
         jt_xy = arg(np.column_stack((-rv[:, 0::2].sum(1), -rv[:, 1::2].sum(1))))
-        parts = (rv, arg(cm.lin_point[order].reshape(-1)), arg(b), jt_xy)
+        parts = (rv, arg(cm.lin_point[layout.points].reshape(-1)), arg(b), jt_xy)
         if len(memo) >= _PARTS_PER_MAP:
             del memo[next(iter(memo))]
         memo[key] = parts
@@ -338,7 +341,7 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
     -qx]]`` with ``q = T^-1 l``.
     """
     n = cm.size
-    rv, x0, b, jt_xy = _transform_parts(cm, layout.points)
+    rv, x0, b, jt_xy = _transform_parts(cm, layout)
     tk = int(tkey)
     lkeys = layout.keys
     keys = [tk] + lkeys
