@@ -160,3 +160,66 @@ def test_a_failed_run_keeps_every_scored_row(tmp_path, monkeypatch):
     assert len(rows) == 13 * cfg.robots.count
     assert {r["rmse_centralized_m"] != "" for r in rows if r["step"] == "0"} == {True}
     assert {r["rmse_centralized_m"] for r in rows if r["step"] == "10"} == {""}
+
+
+def test_a_busy_child_never_blocks_the_world():
+    """The world hands a step to the child without waiting for it to read: with the child
+    stopped (as if busy with a long checkpoint), 20 steps of paper_50 (about 330 KB, five
+    times the pipe's buffer) go in at once, and once it runs again its answer is the inline
+    one."""
+    import os
+    import pickle
+    import signal
+    import threading
+
+    cfg = cfgmod.load("launch_configs/paper_50.yaml", {"run.steps": 20})
+    world = World(cfg)
+    steps = []
+    for _ in range(cfg.run.steps):
+        ws = world.step()
+        steps.append((ws.step, [(r, ws.odometry[r], ws.measurements[r], ws.truth_ids[r])
+                                for r in range(cfg.robots.count)]))
+    assert sum(len(pickle.dumps(("add", *s))) for s in steps) > 256_000
+    inline = InlineCentral(*_args(World(cfg), cfg))
+    for s in steps:
+        inline.add_step(*s)
+    inline.request(19)
+    expected = inline.take(19)
+    proc = ProcessCentral(*_args(World(cfg), cfg))
+    try:
+        os.kill(proc._proc.pid, signal.SIGSTOP)
+        fed = threading.Event()
+
+        def feed():
+            for s in steps:
+                proc.add_step(*s)
+            proc.request(19)
+            fed.set()
+
+        threading.Thread(target=feed, daemon=True).start()
+        # A send that waited for the child would hang here until SIGCONT.
+        assert fed.wait(30.0), "a send blocked on the stopped child"
+    finally:
+        os.kill(proc._proc.pid, signal.SIGCONT)
+    try:
+        assert proc.take(19, wait=True) == expected and math.isfinite(expected)
+    finally:
+        proc.close()
+
+
+def test_the_child_runs_at_the_lowest_priority():
+    """Scoring only: the child yields the CPU to the world and the agents."""
+    import os
+
+    cfg = cfgmod.load(None, {"run.steps": 1})
+    proc = ProcessCentral(*_args(World(cfg), cfg))
+    try:
+        ws = World(cfg).step()
+        proc.add_step(ws.step, [(r, ws.odometry[r], ws.measurements[r], ws.truth_ids[r])
+                                for r in range(cfg.robots.count)])
+        proc.request(0)
+        assert math.isfinite(proc.take(0, wait=True))  # nice is set before the first answer
+        ours = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, proc._proc.pid) == min(19, ours + 19)
+    finally:
+        proc.close()

@@ -13,8 +13,14 @@ inputs in the same order, so they give identical numbers. Where the reference it
 (gtsam raises), inline ends the run, as it always did; in a child it costs only the
 reference (NaN, and a warning with the error).
 
-The child is the world's own (``multiprocessing``, spawn): its pipe carries the world's
-per-step truth and sensing to it, and RMSEs and landmarks back, never a mesh message.
+The child is the world's own (``multiprocessing``, spawn): one pipe carries the world's
+per-step truth and sensing to it, another RMSEs and landmarks back, never a mesh message.
+Two things keep it off the agents' critical path. The world never waits to hand it a step:
+a sender thread writes to the pipe, so a child busy with a checkpoint (seconds) no longer
+blocks the world once the pipe's 64 KB buffer is full (four steps of paper_50, 16 KB each),
+which had held every agent waiting for its next input. And the child runs at the lowest CPU
+priority (``CHILD_NICE``): its work can wait, and takes the cores when the lockstep loop
+leaves one idle (a pool done with its robots while the other finishes, the world gating).
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import os
+import queue
+import threading
 import time
 from collections.abc import Sequence
 
@@ -76,13 +85,23 @@ class InlineCentral:
         pass
 
 
-def _serve(conn, args: tuple) -> None:
-    """The child's loop: the messages of :class:`ProcessCentral`, in order. An error in
-    the reference is sent back (the world says so and goes on without it)."""
+# The child's niceness (0 normal, 19 lowest): scoring only, it yields the CPU to the agents
+# and the world and runs in the time the lockstep loop leaves idle (module docstring).
+CHILD_NICE = 19
+
+
+def _serve(requests, replies, args: tuple, nice: int = CHILD_NICE) -> None:
+    """The child's loop: the messages of :class:`ProcessCentral` from ``requests``, in
+    order, answers on ``replies``. An error in the reference is sent back (the world says so
+    and goes on without it)."""
+    try:
+        os.nice(nice)
+    except (AttributeError, OSError):  # no nice on this platform: normal priority
+        pass
     central = InlineCentral(*args)
     while True:
         try:
-            msg = conn.recv()
+            msg = requests.recv()
         except (EOFError, KeyboardInterrupt):
             return  # the world is gone (or interrupted with it: it cleans up)
         kind = msg[0]
@@ -91,13 +110,13 @@ def _serve(conn, args: tuple) -> None:
                 central.add_step(msg[1], msg[2])
             elif kind == "update":
                 central.request(msg[1])
-                conn.send(("rmse", msg[1], central.take(msg[1])))
+                replies.send(("rmse", msg[1], central.take(msg[1])))
             elif kind == "solve":
-                conn.send(("landmarks", -1, central.solve()))
+                replies.send(("landmarks", -1, central.solve()))
             else:
                 return
         except Exception as exc:  # noqa: BLE001 - reported to the world, which goes on
-            conn.send(("error", -1, f"{type(exc).__name__}: {exc}"))
+            replies.send(("error", -1, f"{type(exc).__name__}: {exc}"))
             return
 
 
@@ -107,24 +126,33 @@ class ProcessCentral:
     Requests are answered in order; :meth:`take` returns what has arrived. If the child
     dies, fails (its error is in the warning) or stays silent for ``WAIT_S`` while waited
     for, the reference is lost, not the run: every RMSE still to come is NaN and the final
-    landmarks are empty (a warning says why). A full pipe blocks a send: the world then
-    waits for the child, as it did with the reference in its own loop.
+    landmarks are empty (a warning says why). Sends never block the caller: a thread writes
+    them to the pipe in order, holding what the child has not read yet (at most the run's
+    truth and sensing, 16 KB a step at paper_50). ``nice``: the child's niceness
+    (``CHILD_NICE``).
     """
 
     # s; how long finish waits for a checkpoint or the final solve before giving up on it.
     # Paper scale: a checkpoint takes seconds, the final solve of 20,000 poses ~20 s.
     WAIT_S = 3600.0
 
-    def __init__(self, *args) -> None:
+    def __init__(self, *args, nice: int = CHILD_NICE) -> None:
         ctx = mp.get_context("spawn")  # the world runs Zenoh threads: never fork it
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, args), name="ddfsim-central",
-                                 daemon=True)
+        child_in, self._out = ctx.Pipe(duplex=False)  # world -> child
+        self._conn, child_out = ctx.Pipe(duplex=False)  # child -> world
+        self._proc = ctx.Process(target=_serve, args=(child_in, child_out, args, nice),
+                                 name="ddfsim-central", daemon=True)
         self._proc.start()
-        child.close()
+        child_in.close()
+        child_out.close()
         self._ready: dict[int, float] = {}
         self._landmarks: dict[int, np.ndarray] | None = None
         self._failed: str | None = None
+        # The sender thread's queue; None ends it.
+        self._outbox: queue.SimpleQueue[tuple | None] = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_loop, name="ddfsim-central-send",
+                                        daemon=True)
+        self._sender.start()
 
     def _fail(self, why: str) -> None:
         if self._failed is None:
@@ -132,12 +160,18 @@ class ProcessCentral:
             log.warning("centralized reference lost (%s): its RMSEs are NaN from here", why)
 
     def _send(self, msg: tuple) -> None:
-        if self._failed is not None:
-            return
-        try:
-            self._conn.send(msg)
-        except (BrokenPipeError, OSError) as exc:
-            self._fail(f"pipe: {exc}")
+        if self._failed is None:
+            self._outbox.put(msg)
+
+    def _send_loop(self) -> None:
+        """The sender thread: the queued messages to the child, in order, until None."""
+        while (msg := self._outbox.get()) is not None:
+            if self._failed is not None:
+                continue  # lost: drain the queue, send nothing more
+            try:
+                self._out.send(msg)
+            except (BrokenPipeError, OSError) as exc:
+                self._fail(f"pipe: {exc}")
 
     def _receive(self, timeout: float) -> bool:
         """Take one reply within ``timeout`` s; False when none came (or the child died)."""
@@ -196,8 +230,14 @@ class ProcessCentral:
             return
         if self._proc.is_alive():
             self._send(("stop",))
-            self._proc.join(5.0)
+        self._outbox.put(None)
+        # A stopped or hung child leaves the sender blocked in a full pipe; ending the
+        # child below breaks the pipe and so ends the sender too.
+        self._sender.join(5.0)
+        self._proc.join(5.0)
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(5.0)
+        self._sender.join(5.0)
+        self._out.close()
         self._conn.close()
