@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 
+from common import gc_policy
 from common.config import ConfigError
 
 # name -> (module, one-line help)
@@ -88,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     only = argv[0] if argv and argv[0] in COMMANDS else None
     parser = build_parser(only)
     args = parser.parse_args(argv)
+    gc_policy.tune()  # every command runs long enough for it to matter (common/gc_policy.py)
     try:
         return int(args._module.run(args) or 0)
     except ConfigError as exc:

@@ -36,6 +36,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from common import gc_policy
 from world_server.scoring import CentralizedReference, landmark_rmse
 
 log = logging.getLogger("ddfsim.world")
@@ -98,6 +99,7 @@ def _serve(requests, replies, args: tuple, nice: int = CHILD_NICE) -> None:
         os.nice(nice)
     except (AttributeError, OSError):  # no nice on this platform: normal priority
         pass
+    gc_policy.tune()  # a spawned child does not run the command line's main
     central = InlineCentral(*args)
     while True:
         try:
