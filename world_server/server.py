@@ -284,6 +284,11 @@ class WorldServer:
         wall_start = time.perf_counter()
         ws = self.world.step() if steps > 0 else None
         inbound = self._send_inputs(ws) if ws is not None else {}
+        # Pipelined, the ground truth of the step after the agents' is made while they
+        # work (it depends on nothing they send), not between their barrier and the next
+        # inputs, where every agent waits for it. The world steps in the same order either
+        # way, so its random streams do too.
+        ahead = self.world.step() if pipelined and steps > 1 else None
         for i in range(steps):
             k = ws.step
             if self.opt.pump is not None:
@@ -299,8 +304,8 @@ class WorldServer:
                     self.counters.messages_dropped += nmsgs
             live = set(self.live)
             nxt = nxt_inbound = None
-            if pipelined and i + 1 < steps:
-                nxt = self.world.step()
+            if ahead is not None:
+                nxt, ahead = ahead, None
                 nxt_inbound = self._send_inputs(nxt)
             self.recorder.record_step(ws, reports, inbound, live)
             if self.opt.on_step is not None:
@@ -309,6 +314,8 @@ class WorldServer:
                 if nxt is None:
                     nxt = self.world.step()
                     nxt_inbound = self._send_inputs(nxt)
+                if pipelined and i + 2 < steps:
+                    ahead = self.world.step()
                 ws, inbound = nxt, nxt_inbound
         wall = time.perf_counter() - wall_start
         self.recorder.extra["agent_messages_rejected"] = sum(self.agent_rejected.values())
