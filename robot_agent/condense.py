@@ -349,23 +349,32 @@ class LaggedCondenser:
         self._folded = 0  # steps folded into the marginal (self._ranges[:folded])
         self._marginal = gtsam.NonlinearFactorGraph()  # LinearContainerFactors
         self._boundary: int | None = None  # pose key kept by the marginal
+        # The window's steps, each its own small graph of the local graph's factors (the
+        # same objects), so a window is a push_back per step, not a call per factor.
+        self._step_graphs: dict[int, gtsam.NonlinearFactorGraph] = {}
 
     def observe(self, graph: gtsam.NonlinearFactorGraph, step: int) -> None:
         first = self._ranges[-1][2] if self._ranges else 0
-        self._ranges.append((int(step), first, int(graph.size())))
+        end = int(graph.size())
+        g = gtsam.NonlinearFactorGraph()
+        for i in range(first, end):
+            g.add(graph.at(i))
+        self._step_graphs[len(self._ranges)] = g
+        self._ranges.append((int(step), first, end))
 
-    def _window(self, graph: gtsam.NonlinearFactorGraph, upto: int | None = None):
+    def _window(self, upto: int | None = None) -> gtsam.NonlinearFactorGraph:
+        """The marginal and the factors of the window's steps (up to ``upto``), in order."""
         g = gtsam.NonlinearFactorGraph()
         g.push_back(self._marginal)
-        for _, a, b in self._ranges[self._folded : upto]:
-            for i in range(a, b):
-                g.add(graph.at(i))
+        end = len(self._ranges) if upto is None else upto
+        for j in range(self._folded, end):
+            g.push_back(self._step_graphs[j])
         return g
 
-    def _fold(self, graph: gtsam.NonlinearFactorGraph, estimate: gtsam.Values, pose_key) -> None:
+    def _fold(self, estimate: gtsam.Values, pose_key) -> None:
         """Fold the oldest step of the window into the marginal."""
         step = self._ranges[self._folded][0]
-        g = self._window(graph, self._folded + 1)
+        g = self._window(self._folded + 1)
         lin = g.linearize(estimate)
         if self._boundary is not None:
             _, lin = lin.eliminatePartialSequential(gtsam.KeyVector([self._boundary]))
@@ -381,6 +390,7 @@ class LaggedCondenser:
             marginal.add(gtsam.LinearContainerFactor(f, point))
         self._marginal = marginal
         self._boundary = pose_key(step)
+        del self._step_graphs[self._folded]  # in the marginal now
         self._folded += 1
 
     def condense(
@@ -397,14 +407,15 @@ class LaggedCondenser:
     ) -> Condensed:
         """As :func:`condense` of the whole local graph, with the older steps folded.
 
+        ``graph``: the local graph :meth:`observe` was fed (its factors were taken there).
         ``pose_key``: step -> the pose's key (``local_sam.pose_key``); ``keep_pose`` as in
         :func:`condense` (a pose of the window)."""
         while len(self._ranges) - self._folded > self.lag:
-            self._fold(graph, estimate, pose_key)
+            self._fold(estimate, pose_key)
         poses = ([] if self._boundary is None else [self._boundary]) + [
             pose_key(s) for s, _, _ in self._ranges[self._folded :]
         ]
         return condense(
-            self._window(graph), estimate, landmark_keys, poses, ids=ids, robot=robot,
+            self._window(), estimate, landmark_keys, poses, ids=ids, robot=robot,
             version=version, keep_pose=keep_pose,
         )
