@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from common import gc_policy
 from common.config import Config, ConfigError
 from ddfsim.figures import GROUP_KEYS, format_value
 
@@ -121,6 +122,7 @@ def plan(base: Config, vary: dict[str, list[Any]], seeds: int = 1) -> list[RunSp
 def _run_one(base: Config, spec: RunSpec, out_dir: str, run_fn: Callable | None) -> dict:
     """Worker: one run; never raises (a failure comes back as text)."""
     t0 = time.perf_counter()
+    gc_policy.tune()  # a worker process does not run the command line's main
     try:
         cfg = base.with_overrides(spec.overrides)
         if run_fn is None:

@@ -120,6 +120,7 @@ def test_an_error_in_the_child_is_reported_and_costs_only_the_reference(caplog):
 def test_a_failed_run_keeps_every_scored_row(tmp_path, monkeypatch):
     """Rows of a checkpoint wait for the child's RMSE; a run that fails while they wait
     still writes them (the unanswered RMSE left empty), and every step before."""
+    import contextlib
     import csv
     import os
     import signal
@@ -152,7 +153,9 @@ def test_a_failed_run_keeps_every_scored_row(tmp_path, monkeypatch):
         with pytest.raises(RuntimeError, match="stop here"):
             runner.run_memory(cfg, tmp_path, on_step=on_step)
     finally:
-        os.kill(made[0].central._proc.pid, signal.SIGCONT)
+        # The aborted run's close has killed the stopped child (ProcessCentral.close).
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(made[0].central._proc.pid, signal.SIGCONT)
         made[0].central.close()
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -221,5 +224,49 @@ def test_the_child_runs_at_the_lowest_priority():
         assert math.isfinite(proc.take(0, wait=True))  # nice is set before the first answer
         ours = os.getpriority(os.PRIO_PROCESS, 0)
         assert os.getpriority(os.PRIO_PROCESS, proc._proc.pid) == min(19, ours + 19)
+    finally:
+        proc.close()
+
+
+def test_close_ends_a_stopped_child_and_its_blocked_write():
+    """A child that never reads (stopped) with more queued than its pipe holds: close kills
+    it within its bound and the sender's blocked write ends with it."""
+    import os
+    import signal
+    import time
+
+    cfg = cfgmod.load("launch_configs/paper_50.yaml", {"run.steps": 20})
+    world = World(cfg)
+    proc = ProcessCentral(*_args(world, cfg))
+    bound = proc.CLOSE_S = 1.0
+    os.kill(proc._proc.pid, signal.SIGSTOP)
+    for _ in range(cfg.run.steps):  # about 330 KB: the sender blocks in a full pipe
+        ws = world.step()
+        proc.add_step(ws.step, [(r, ws.odometry[r], ws.measurements[r], ws.truth_ids[r])
+                                for r in range(cfg.robots.count)])
+    t0 = time.monotonic()
+    proc.close()
+    assert time.monotonic() - t0 < 3 * bound + 2.0
+    assert not proc._proc.is_alive() and not proc._sender.is_alive()
+
+
+def test_a_step_that_cannot_be_sent_loses_the_reference_at_once(caplog):
+    """An entry the pipe cannot carry (here: not picklable) fails the reference with the
+    reason; the world does not wait WAIT_S for an answer that cannot come."""
+    import threading
+    import time
+
+    cfg = cfgmod.load(None, {"run.steps": 2})
+    world = World(cfg)
+    proc = ProcessCentral(*_args(world, cfg))
+    try:
+        ws = world.step()
+        proc.add_step(ws.step, [(0, threading.Lock(), ws.measurements[0], ws.truth_ids[0])])
+        proc.request(ws.step)
+        t0 = time.monotonic()
+        with caplog.at_level("WARNING", logger="ddfsim.world"):
+            assert math.isnan(proc.take(ws.step, wait=True))
+        assert time.monotonic() - t0 < 30.0
+        assert "sending to the child: TypeError" in caplog.text
     finally:
         proc.close()

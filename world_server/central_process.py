@@ -17,10 +17,11 @@ The child is the world's own (``multiprocessing``, spawn): one pipe carries the 
 per-step truth and sensing to it, another RMSEs and landmarks back, never a mesh message.
 Two things keep it off the agents' critical path. The world never waits to hand it a step:
 a sender thread writes to the pipe, so a child busy with a checkpoint (seconds) no longer
-blocks the world once the pipe's 64 KB buffer is full (four steps of paper_50, 16 KB each),
-which had held every agent waiting for its next input. And the child runs at the lowest CPU
-priority (``CHILD_NICE``): its work can wait, and takes the cores when the lockstep loop
-leaves one idle (a pool done with its robots while the other finishes, the world gating).
+blocks the world once the pipe is full (it was a socket pair holding 176 KB, eleven steps of
+paper_50 at 16 KB each), which had held every agent waiting for its next input. And the
+child runs at the lowest CPU priority (``CHILD_NICE``): its work can wait, and takes the
+cores when the lockstep loop leaves one idle (a pool done with its robots while the other
+finishes, the world gating).
 """
 
 from __future__ import annotations
@@ -150,8 +151,11 @@ class ProcessCentral:
         self._ready: dict[int, float] = {}
         self._landmarks: dict[int, np.ndarray] | None = None
         self._failed: str | None = None
-        # The sender thread's queue; None ends it.
+        self._closing = False
+        # The sender thread's queue; None ends it. A write that found the child gone sets
+        # _broken (the receiving side then reads why: its error reply, or the pipe's end).
         self._outbox: queue.SimpleQueue[tuple | None] = queue.SimpleQueue()
+        self._broken = False
         self._sender = threading.Thread(target=self._send_loop, name="ddfsim-central-send",
                                         daemon=True)
         self._sender.start()
@@ -159,21 +163,27 @@ class ProcessCentral:
     def _fail(self, why: str) -> None:
         if self._failed is None:
             self._failed = why
-            log.warning("centralized reference lost (%s): its RMSEs are NaN from here", why)
+            if not self._closing:  # a child ended by close is no news
+                log.warning("centralized reference lost (%s): its RMSEs are NaN from here",
+                            why)
 
     def _send(self, msg: tuple) -> None:
         if self._failed is None:
             self._outbox.put(msg)
 
     def _send_loop(self) -> None:
-        """The sender thread: the queued messages to the child, in order, until None."""
+        """The sender thread: the queued messages to the child, in order, until None. After
+        a failed write it sends nothing more (the child would miss a step)."""
         while (msg := self._outbox.get()) is not None:
-            if self._failed is not None:
-                continue  # lost: drain the queue, send nothing more
+            if self._broken or self._failed is not None:
+                continue  # lost: drain the queue
             try:
                 self._out.send(msg)
-            except (BrokenPipeError, OSError) as exc:
-                self._fail(f"pipe: {exc}")
+            except OSError:  # EPIPE and the like: the child has gone
+                self._broken = True
+            except Exception as exc:  # noqa: BLE001 - e.g. an entry that cannot be pickled
+                self._broken = True
+                self._fail(f"sending to the child: {type(exc).__name__}: {exc}")
 
     def _receive(self, timeout: float) -> bool:
         """Take one reply within ``timeout`` s; False when none came (or the child died)."""
@@ -204,6 +214,9 @@ class ProcessCentral:
             if time.monotonic() > deadline:
                 self._fail(f"no answer within {self.WAIT_S:.0f} s")
                 return
+            if not self._sender.is_alive():
+                self._fail("the sender thread ended")  # nothing more reaches the child
+                return
             self._receive(1.0)
 
     def add_step(self, step: int, entries: Sequence[Entry]) -> None:
@@ -226,20 +239,25 @@ class ProcessCentral:
         self._wait(lambda: self._landmarks is not None)
         return self._landmarks if self._landmarks is not None else {}
 
+    # s; how long close waits for the child to take what is queued and stop.
+    CLOSE_S = 5.0
+
     def close(self) -> None:
-        """Stop the child (idempotent)."""
+        """Stop the child (idempotent): it takes what is queued, then "stop"; one that does
+        not within ``CLOSE_S`` (hung, stopped, busy) is killed (SIGKILL: SIGTERM would wait
+        for a stopped child to be continued), which also frees a write blocked on it."""
         if self._conn.closed:
             return
-        if self._proc.is_alive():
-            self._send(("stop",))
+        self._closing = True
+        self._send(("stop",))
         self._outbox.put(None)
-        # A stopped or hung child leaves the sender blocked in a full pipe; ending the
-        # child below breaks the pipe and so ends the sender too.
-        self._sender.join(5.0)
-        self._proc.join(5.0)
+        deadline = time.monotonic() + self.CLOSE_S
+        self._sender.join(max(0.0, deadline - time.monotonic()))
+        self._proc.join(max(0.0, deadline - time.monotonic()))
         if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(5.0)
-        self._sender.join(5.0)
-        self._out.close()
+            self._proc.kill()
+            self._proc.join(self.CLOSE_S)
+        self._sender.join(self.CLOSE_S)  # the child gone, a blocked write fails at once
+        if not self._sender.is_alive():
+            self._out.close()  # never under a write still in progress
         self._conn.close()
