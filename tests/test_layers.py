@@ -13,6 +13,7 @@ PURE = [
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
     "common/geometry.py", "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
     "robot_agent/kernels.py", "world_server/scoring_kernels.py", "robot_agent/decoded_maps.py",
+    "common/gc_policy.py",
 ]
 FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm"}
 
