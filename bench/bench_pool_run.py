@@ -24,14 +24,13 @@ import argparse
 import csv
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import psutil
+from _watched import run_watched
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,15 +84,8 @@ def run_once(checkout: Path, args: argparse.Namespace, out: Path) -> dict:
         cmd += ["--steps", str(args.steps)]
     env = dict(os.environ, PYTHONPATH=str(checkout))
     idle0 = psutil.cpu_times().idle
-    t0 = time.perf_counter()
-    proc = psutil.Popen(cmd, cwd=checkout, env=env, stdout=subprocess.DEVNULL)
-    stop, cpu = threading.Event(), {}
-    th = threading.Thread(target=sample, args=(proc, stop, cpu))
-    th.start()
-    rc = proc.wait()
-    stop.set()
-    th.join()
-    wall = time.perf_counter() - t0
+    cpu: dict[int, tuple[str, float]] = {}
+    rc, wall = run_watched(cmd, sample, cpu, cwd=checkout, env=env)
     idle = psutil.cpu_times().idle - idle0
     if rc != 0:
         raise SystemExit(f"bench_pool_run: {checkout}: ddfsim run failed (exit code {rc})")

@@ -25,14 +25,13 @@ import _one_thread  # noqa: F401  # one BLAS thread, before numpy loads (bench/_
 import argparse
 import json
 import math
-import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import psutil
+from _watched import run_watched
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -104,15 +103,8 @@ def run(args: argparse.Namespace, n: int) -> tuple[float, dict, int] | None:
             cmd += ["--pools", str(args.pools)]
         for s in scaled(args.config, n):
             cmd += ["--set", s]
-        t0 = time.perf_counter()
-        proc = psutil.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
-        stop, peak = threading.Event(), []
-        th = threading.Thread(target=peak_rss, args=(proc, stop, peak))
-        th.start()
-        rc = proc.wait()
-        stop.set()
-        th.join()
-        wall = time.perf_counter() - t0
+        peak: list[int] = []
+        rc, wall = run_watched(cmd, peak_rss, peak, cwd=ROOT)
         if rc != 0:
             print(f"{n} robots: run failed with exit code {rc}")
             return None

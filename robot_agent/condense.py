@@ -16,6 +16,8 @@ Pure module.
 
 from __future__ import annotations
 
+import itertools
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -345,36 +347,35 @@ class LaggedCondenser:
         if lag < 1:
             raise ValueError(f"lag must be >= 1 step, got {lag}")
         self.lag = int(lag)
-        self._ranges: list[tuple[int, int, int]] = []  # (step, first, end) factor indices
-        self._folded = 0  # steps folded into the marginal (self._ranges[:folded])
+        self._taken = 0  # factors of the local graph observed so far
+        # The steps not folded yet, oldest first, each with its own small graph of the
+        # local graph's factors (the same objects): a window is a push_back per step, not
+        # a call per factor.
+        self._steps: deque[tuple[int, gtsam.NonlinearFactorGraph]] = deque()
         self._marginal = gtsam.NonlinearFactorGraph()  # LinearContainerFactors
         self._boundary: int | None = None  # pose key kept by the marginal
-        # The window's steps, each its own small graph of the local graph's factors (the
-        # same objects), so a window is a push_back per step, not a call per factor.
-        self._step_graphs: dict[int, gtsam.NonlinearFactorGraph] = {}
 
     def observe(self, graph: gtsam.NonlinearFactorGraph, step: int) -> None:
-        first = self._ranges[-1][2] if self._ranges else 0
         end = int(graph.size())
         g = gtsam.NonlinearFactorGraph()
-        for i in range(first, end):
+        for i in range(self._taken, end):
             g.add(graph.at(i))
-        self._step_graphs[len(self._ranges)] = g
-        self._ranges.append((int(step), first, end))
+        self._taken = end
+        self._steps.append((int(step), g))
 
     def _window(self, upto: int | None = None) -> gtsam.NonlinearFactorGraph:
-        """The marginal and the factors of the window's steps (up to ``upto``), in order."""
+        """The marginal and the factors of the window's first ``upto`` steps (default all),
+        in order."""
         g = gtsam.NonlinearFactorGraph()
         g.push_back(self._marginal)
-        end = len(self._ranges) if upto is None else upto
-        for j in range(self._folded, end):
-            g.push_back(self._step_graphs[j])
+        for _, sg in itertools.islice(self._steps, upto):
+            g.push_back(sg)
         return g
 
     def _fold(self, estimate: gtsam.Values, pose_key) -> None:
         """Fold the oldest step of the window into the marginal."""
-        step = self._ranges[self._folded][0]
-        g = self._window(self._folded + 1)
+        step = self._steps[0][0]
+        g = self._window(1)
         lin = g.linearize(estimate)
         if self._boundary is not None:
             _, lin = lin.eliminatePartialSequential(gtsam.KeyVector([self._boundary]))
@@ -390,8 +391,7 @@ class LaggedCondenser:
             marginal.add(gtsam.LinearContainerFactor(f, point))
         self._marginal = marginal
         self._boundary = pose_key(step)
-        del self._step_graphs[self._folded]  # in the marginal now
-        self._folded += 1
+        self._steps.popleft()  # in the marginal now
 
     def condense(
         self,
@@ -410,10 +410,10 @@ class LaggedCondenser:
         ``graph``: the local graph :meth:`observe` was fed (its factors were taken there).
         ``pose_key``: step -> the pose's key (``local_sam.pose_key``); ``keep_pose`` as in
         :func:`condense` (a pose of the window)."""
-        while len(self._ranges) - self._folded > self.lag:
+        while len(self._steps) > self.lag:
             self._fold(estimate, pose_key)
         poses = ([] if self._boundary is None else [self._boundary]) + [
-            pose_key(s) for s, _, _ in self._ranges[self._folded :]
+            pose_key(s) for s, _ in self._steps
         ]
         return condense(
             self._window(), estimate, landmark_keys, poses, ids=ids, robot=robot,
