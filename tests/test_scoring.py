@@ -342,3 +342,16 @@ def test_qr_only_where_cholesky_gave_up_without_progress(progress, solvers):
     assert used == solvers
     qr = real("MULTIFRONTAL_QR", start)[0].values()
     assert ref.graph.error(est) == pytest.approx(ref.graph.error(qr), rel=1e-7)
+
+
+def test_scoring_shortcuts_equal_numpy_bit_for_bit():
+    """The scorer's cheap forms of ``np.unique(v).size >= 3`` and of an RMSE from squared
+    components give numpy's own answers, exactly, over many random inputs."""
+    from world_server.scoring import _distinct_at_least_three, _rms
+
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        v = rng.integers(0, rng.integers(1, 5), size=rng.integers(0, 8))
+        assert _distinct_at_least_three(v) == (np.unique(v).size >= 3)
+        sq = rng.random((int(rng.integers(1, 40)), 2)) ** 2
+        assert _rms(sq) == float(np.sqrt(np.mean(np.sum(sq, axis=1))))

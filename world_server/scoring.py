@@ -63,7 +63,9 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     dst = np.asarray(dst, float)
     if len(src) < 2:
         return np.eye(2), (dst - src).mean(axis=0) if len(src) else np.zeros(2)
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    # Sums over the count: np.mean's own arithmetic, without its per-call overhead (the
+    # world fits two maps of every robot at every step).
+    ms, md = src.sum(axis=0) / len(src), dst.sum(axis=0) / len(dst)
     a, b = src - ms, dst - md
     dot = float(a[:, 0] @ b[:, 0] + a[:, 1] @ b[:, 1])
     cross = float(a[:, 0] @ b[:, 1] - a[:, 1] @ b[:, 0])
@@ -71,6 +73,21 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     c, s = math.cos(th), math.sin(th)
     r = np.array([[c, -s], [s, c]])
     return r, md - r @ ms
+
+
+def _rms(sq: np.ndarray) -> float:
+    """Root mean over rows of ``sq`` (m, 2) of their sums: an RMSE from squared
+    components. The same arithmetic as ``np.sqrt(np.mean(np.sum(sq, axis=1)))``."""
+    return math.sqrt(float(sq.sum(axis=1).sum() / sq.shape[0]))
+
+
+def _distinct_at_least_three(v: np.ndarray) -> bool:
+    """Whether ``v`` holds three distinct values (``np.unique(v).size >= 3`` without the
+    sort)."""
+    if v.size < 3:
+        return False
+    rest = v[v != v[0]]
+    return bool(rest.size) and bool((rest != rest[0]).any())
 
 
 def pose_of(r: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
@@ -302,16 +319,16 @@ class Scorer:
         if sel.size:
             tru = self.landmarks[sel_truth]
             rot_l, trans_l = rot, trans
-            if not self.known_start and np.unique(sel_truth).size >= 3:
+            if not self.known_start and _distinct_at_least_three(sel_truth):
                 rot_l, trans_l = rigid_fit(xy[sel], tru)
             out.local_transform = pose_of(rot_l, trans_l)
             est = xy[sel] @ rot_l.T + trans_l
-            out.rmse_local_m = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
+            out.rmse_local_m = _rms((est - tru) ** 2)
         if n_truth:
             nxy = np.asarray(n_xy)
             tru = self.landmarks[np.asarray(n_truth)]
             err_w = nxy @ rot.T + trans - tru
-            out.rmse_neighborhood_m = float(np.sqrt(np.mean(np.sum(err_w**2, axis=1))))
+            out.rmse_neighborhood_m = _rms(err_w**2)
             # Error in the robot's frame, where the covariance is expressed.
             err_r = err_w @ rot
             cov = np.asarray(n_cov).reshape(-1, 2, 2)
@@ -319,7 +336,8 @@ class Scorer:
             pd = (cov[:, 0, 0] > 0) & (np.linalg.det(cov) > 0)
             if pd.any():
                 sol = np.linalg.solve(cov[pd], err_r[pd][:, :, None])[:, :, 0]
-                out.nees_neighborhood = float(np.mean(np.sum(err_r[pd] * sol, axis=1)))
+                per = (err_r[pd] * sol).sum(axis=1)
+                out.nees_neighborhood = float(per.sum() / per.shape[0])
         self.last[robot] = out
         self.last_corr[robot] = self.correspondence_counts(report, members)
         return out
