@@ -688,3 +688,53 @@ def test_a_centroid_whose_targets_are_not_in_the_solve_is_marginalized_out():
     assert tied.robots == dropped.robots == [0] and tied.members == dropped.members
     np.testing.assert_allclose(tied.xy, dropped.xy, atol=1e-9)
     np.testing.assert_allclose(tied.cov, dropped.cov, rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_landmarks_one_map_holds_alone_are_marginalized_out_exactly(seed):
+    """Four maps in unknown frames (correlated random Gaussians), sharing landmarks 0-5,
+    each with three that only it holds. The solve marginalizes those out of their maps
+    and puts them back after Levenberg-Marquardt (neighborhood._solve_shared); the oracle
+    for the estimate is scipy's least squares over the whole problem (every landmark and
+    frame), for the covariances gtsam.Marginals of the whole graph at the solution."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(seed)
+    world = rng.uniform(0, 8, (18, 2))
+    frames = {0: gtsam.Pose2(), 1: gtsam.Pose2(0.7, -1.0, 0.4), 2: gtsam.Pose2(-1.2, 0.3, -0.6),
+              3: gtsam.Pose2(0.1, 1.1, 1.3)}
+    seen = {r: np.r_[np.arange(6), 6 + 3 * r + np.arange(3)] for r in frames}
+    cms = {r: _random_gaussian_map(rng, r, f.transformTo(world[seen[r]].T).T)
+           for r, f in frames.items()}
+    shared = np.column_stack([np.arange(6)] * 2)
+    links = [FrameLink(0, r, shared, frames[r]) for r in (1, 2, 3)]
+    links.append(FrameLink(1, 2, shared, frames[1].between(frames[2])))
+    res = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links, k=4)
+    assert res.robots == [0, 1, 2, 3] and res.landmarks == 18
+    assert sum(len(ms) == 1 for ms in res.members) == 12  # three alone in each map
+
+    def residuals(v):
+        z = v[:36].reshape(18, 2)
+        out = []
+        for r, cm in cms.items():
+            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[36 + 3 * (r - 1):39 + 3 * (r - 1)]
+            rot_t = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+            q = (z[seen[r]] - (x, y)) @ rot_t.T
+            rr, b = cm.sqrt_information
+            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
+        return np.concatenate(out)
+
+    v0 = np.concatenate([world.reshape(-1)] + [[f.x(), f.y(), f.theta()]
+                                                for r, f in frames.items() if r])
+    sol = least_squares(residuals, v0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    truth_of = {(r, lid): int(seen[r][lid]) for r in frames for lid in range(9)}
+    order = [truth_of[ms[0]] for ms in res.members]
+    np.testing.assert_allclose(res.xy, sol[:36].reshape(18, 2)[order], atol=1e-5)
+    for r in (1, 2, 3):
+        t = res.transforms[r]
+        np.testing.assert_allclose([t.x(), t.y(), t.theta()], sol[33 + 3 * r:36 + 3 * r],
+                                   atol=1e-5)
+    marg = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links, k=4,
+                              covariance_method="marginals")
+    np.testing.assert_array_equal(marg.xy, res.xy)
+    np.testing.assert_allclose(res.cov, marg.cov, rtol=1e-8, atol=1e-14)
