@@ -30,11 +30,6 @@ Design (exact, and light on Python callbacks):
 * Levenberg-Marquardt (gtsam) solves it, started from the match transforms or a previous
   solution; landmark marginal covariances (i's frame) come from the dense information
   at the solution (or ``gtsam.Marginals``, which the tests hold equal).
-* The landmarks that one map alone holds (half of a paper-scale neighborhood's) enter
-  only that map's factor, so they are marginalized out of it exactly before the solve
-  (its Schur complement, in its own frame) and put back after it at their conditional
-  optimum, with covariances from the reduced solve's (:func:`_solve_shared`; not with
-  ties, which join landmarks of several maps).
 
 Keys of the neighborhood graph (distinct from the local graph's ``x``/``l``):
 
@@ -60,7 +55,7 @@ import gtsam
 import numpy as np
 from scipy.linalg import lapack
 
-from common.messages import NeighborhoodMap, mirror_triangle
+from common.messages import NeighborhoodMap
 
 from .association import FrameLink
 from .condense import Condensed
@@ -104,8 +99,7 @@ class NeighborhoodResult:
     only as their centroids, by a second solve (:func:`resolve_outvoted`). ``iterations``:
     LM iterations; ``time_s``: the whole solve (build, optimize, covariances),
     ``optimize_time_s`` LM only, wall seconds measured with perf_counter. Errors: gtsam
-    graph error (0.5 chi2) of the graph solved (with landmarks that one map alone holds
-    marginalized out, their constant terms are not in it).
+    graph error (0.5 chi2).
     """
 
     owner: int
@@ -366,227 +360,6 @@ def _transform_factor(cm: Condensed, tkey: int, layout: _Layout) -> gtsam.Custom
         return e
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * n), keys, error)
-
-
-# Per map and set of kept rows, :func:`_split`'s arrays (weakly keyed, as _PARTS).
-_SPLITS: weakref.WeakKeyDictionary[Condensed, dict[bytes, tuple]] = weakref.WeakKeyDictionary()
-
-
-def _split(cm: Condensed, keep: np.ndarray) -> tuple:
-    """Map ``cm`` with the landmarks of rows ``keep`` kept and the others marginalized
-    out, and what puts those back: ``(kept map, alone coords, K, m, A^-1 blocks)``.
-
-    Over offsets ``d`` from the linearization point (own frame, coords ``[x0, y0, x1,
-    ...]``) the map is ``exp(-d'Hd/2 + eta'd)``; with ``A = H[alone, alone]``, the alone
-    landmarks' conditional mean given the kept ones' offsets ``d_k`` is ``m - K d_k``
-    (``K = A^-1 H[alone, kept]``, ``m = A^-1 eta[alone]``) and their conditional
-    covariance ``A^-1`` (its 2x2 diagonal blocks here). The kept map is the Schur
-    complement, as :meth:`Condensed.marginal`. Cached per map and rows: a neighbour's
-    map and what it shares with the owner's usually stay for many solves."""
-    memo = _SPLITS.get(cm)
-    if memo is None:
-        memo = _SPLITS[cm] = {}
-    tag = keep.tobytes()
-    out = memo.get(tag)
-    if out is None:
-        k = np.stack([2 * keep, 2 * keep + 1], 1).reshape(-1)
-        mask = np.ones(2 * cm.size, dtype=bool)
-        mask[k] = False
-        d = np.flatnonzero(mask)
-        h, eta = cm.information, cm.vector
-        low, info = lapack.dpotrf(h[np.ix_(d, d)], lower=1, clean=1)
-        if info != 0:
-            raise np.linalg.LinAlgError("a map's own landmarks are not positive definite")
-        hkd = h[np.ix_(k, d)]
-        sol = lapack.dpotrs(low, np.column_stack([hkd.T, eta[d]]), lower=1)[0]
-        inv = lapack.dtrtri(low, lower=1)[0].T  # L^-T: A^-1 = (L^-T)(L^-T)'
-        schur = h[np.ix_(k, k)] - hkd @ sol[:, :-1]
-        kept = Condensed(cm.ids[keep].copy(), cm.lin_point[keep].copy(),
-                         0.5 * (schur + schur.T), eta[k] - hkd @ sol[:, -1], cm.robot,
-                         cm.version)
-        out = (kept, d, sol[:, :-1], sol[:, -1], _pair_blocks(inv, inv))
-        if len(memo) >= _PARTS_PER_MAP:
-            del memo[next(iter(memo))]
-        memo[tag] = out
-    return out
-
-
-def _pair_blocks(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(k, 2, 2): block i of the product ``a b'`` on rows ``2i, 2i + 1`` of both (2k x m
-    each), without forming the rest of the product."""
-    ax, ay, bx, by = a[0::2], a[1::2], b[0::2], b[1::2]
-    out = np.empty((ax.shape[0], 2, 2))
-    out[:, 0, 0] = np.einsum("ij,ij->i", ax, bx)
-    out[:, 0, 1] = np.einsum("ij,ij->i", ax, by)
-    out[:, 1, 0] = np.einsum("ij,ij->i", ay, bx)
-    out[:, 1, 1] = np.einsum("ij,ij->i", ay, by)
-    return out
-
-
-def _frame_jacobian(q: np.ndarray) -> np.ndarray:
-    """(2m, 3): d(T^-1 l)/dT at points ``q = T^-1 l`` (m, 2), gtsam's body-frame Pose2
-    tangent (rows per point ``[[-1, 0, qy], [0, -1, -qx]]``)."""
-    g = np.zeros((2 * q.shape[0], 3))
-    g[0::2, 0] = -1.0
-    g[1::2, 1] = -1.0
-    g[0::2, 2] = q[:, 1]
-    g[1::2, 2] = -q[:, 0]
-    return g
-
-
-def _solve_shared(
-    maps: Mapping[int, Condensed],
-    robots: Sequence[int],
-    owner: int,
-    fixed: Mapping[int, gtsam.Pose2],
-    alone: Mapping[int, int],
-    slot: Mapping[Member, tuple[int, int]],
-    values: gtsam.Values,
-    params: gtsam.LevenbergMarquardtParams | None,
-    max_iterations: int,
-    covariances: bool,
-) -> tuple | None:
-    """The neighborhood solve with the landmarks that one map alone holds marginalized
-    out first: ``(solution, iterations, initial error, final error, covariances)``.
-
-    Such a landmark enters only its map's factor, as ``x = T_j^-1 l`` with ``l`` free, so
-    minimizing it out is exact: the map's Schur complement in its own frame
-    (:func:`_split`). Levenberg-Marquardt then runs over the frames and the shared
-    landmarks only (half the unknowns of a paper-scale neighborhood); the others are put
-    back at their conditional optimum, ``x = m - K d_k`` mapped by ``T_j``. The same
-    optimum as the whole graph, to gtsam's tolerance (the errors are the reduced graph's:
-    the marginalized landmarks' constant terms are not in them). Covariances (``block key
-    -> (points, 2, 2)``, None when not asked): the reduced graph's dense information at
-    the solution is the Schur complement of the whole one (exactly, in Gauss-Newton
-    form), so its inverse gives the shared landmarks' and frames' joint covariance; an
-    alone landmark's is ``P^-1 A^-1 P^-T + V S V'`` with ``P = d x / d l`` (the map's
-    rotation transposed), ``V = P^-1 (K M + G)``, ``M = d x_kept / d (T_j, l_kept)``,
-    ``G = d x_alone / d T_j`` and ``S`` the covariance of ``(T_j, l_kept)``.
-    None when this does not apply: an unknown frame with no shared landmark, or an
-    information matrix that is not positive definite (the whole graph is solved then)."""
-    graph = gtsam.NonlinearFactorGraph()
-    reduced = gtsam.Values()
-    parts = {}  # robot -> (its alone block, kept rows, alone rows, _split's arrays, layout)
-    try:
-        for r in robots:
-            cm = maps[r]
-            if cm.size == 0:
-                continue
-            mine = alone.get(r)
-            kept = cm
-            if mine is not None:
-                lids = cm.ids.tolist()
-                keep = np.array([i for i, lid in enumerate(lids) if slot[(r, lid)][0] != mine],
-                                dtype=np.int64)
-                if keep.size == 0 and r != owner and r not in fixed:
-                    return None
-                kept, dc, gain, base, own_cov = _split(cm, keep)
-                rows = dc[0::2] // 2
-                pos = np.array([slot[(r, lids[i])][1] for i in rows.tolist()], np.int64)
-                alone_rows = rows
-            layout = _layout([slot[(r, lid)] for lid in kept.ids.tolist()])
-            if mine is not None:
-                parts[r] = (mine, keep, pos, gain, base, own_cov, layout, alone_rows)
-            if kept.size == 0:
-                continue
-            for key in layout.keys:
-                if not reduced.exists(key):
-                    reduced.insert(key, values.atVector(key))
-            if r == owner:
-                graph.add(_linear_factor(kept, layout, None))
-            elif r in fixed:
-                graph.add(_linear_factor(kept, layout, fixed[r]))
-            else:
-                tkey = nb_transform_key(r)
-                if not reduced.exists(tkey):
-                    reduced.insert(tkey, values.atPose2(tkey))
-                graph.add(_transform_factor(kept, tkey, layout))
-    except np.linalg.LinAlgError:
-        return None
-    iterations, init_err, final_err = 0, 0.0, 0.0
-    if graph.size():
-        reduced, iterations, init_err, final_err = _optimize(graph, reduced, params,
-                                                             max_iterations)
-    result = gtsam.Values(reduced)
-    vectors = {int(k): reduced.atVector(k) for k in reduced.keys()
-               if gtsam.Symbol(k).chr() != ord("t")}
-
-    def moving(r: int) -> bool:  # whether robot r's frame is a variable
-        return r != owner and r not in fixed
-
-    back = {}  # robot -> (rotation, alone points, kept points: both in its own frame)
-    for r, (mine, keep, pos, gain, base, _, layout, alone_rows) in parts.items():
-        cm = maps[r]
-        frame = result.atPose2(nb_transform_key(r)) if moving(r) else (
-            fixed[r] if r in fixed else gtsam.Pose2())
-        rot = np.asarray(frame.rotation().matrix())
-        t = np.array([frame.x(), frame.y()])
-        q_kept = np.empty((keep.size, 2))
-        if keep.size:
-            q_kept[layout.points] = (np.concatenate([vectors[k] for k in layout.keys])
-                                     .reshape(-1, 2) - t) @ rot
-        q_alone = cm.lin_point[alone_rows] + (
-            base - gain @ (q_kept - cm.lin_point[keep]).reshape(-1)).reshape(-1, 2)
-        block = np.empty((pos.size, 2))
-        block[pos] = q_alone @ rot.T + t
-        result.insert(mine, block.reshape(-1))
-        back[r] = (rot, q_alone, q_kept)
-    if not covariances:
-        return result, iterations, init_err, final_err, None
-
-    # The reduced graph's dense information at the solution, then its whole inverse.
-    order = gtsam.Ordering()
-    start: dict[int, int] = {}
-    at = 0
-    for k in reduced.keys():
-        order.push_back(int(k))
-        start[int(k)] = at
-        at += vectors[int(k)].shape[0] if int(k) in vectors else 3
-    sigma = np.zeros((0, 0))
-    if at:
-        h, _ = graph.linearize(reduced).hessian(order)
-        low, info = lapack.dpotrf(h, lower=1, clean=0)
-        if info == 0:
-            inv, info = lapack.dpotri(low, lower=1)
-        if info != 0:
-            return None
-        sigma = mirror_triangle(np.tril(inv))
-    out = {}
-    for k, vec in vectors.items():
-        lo, npts = start[k], vec.shape[0] // 2
-        idx = np.arange(npts)
-        sub = sigma[lo : lo + 2 * npts, lo : lo + 2 * npts].reshape(npts, 2, npts, 2)
-        out[k] = np.ascontiguousarray(sub[idx, :, idx, :])
-    for r, (mine, keep, pos, gain, _, own_cov, layout, _) in parts.items():
-        rot, q_alone, q_kept = back[r]
-        ne, nk = q_alone.shape[0], keep.size
-        # P^-1 A^-1 P^-T, point by point (P = d x / d l = the map's rotation transposed).
-        blocks = rot @ own_cov @ rot.T
-        if nk:
-            # Rows of S (the covariance of T_j and the kept points), as M's columns.
-            pts = np.empty(nk, np.int64)
-            pts[layout.points] = np.concatenate(
-                [start[int(k)] + 2 * np.arange(c.size) for k, c in
-                 zip(layout.keys, layout.cols, strict=True)])
-            rows = np.stack([pts, pts + 1], 1).reshape(-1)
-            # K M: K's columns per kept point times d x_kept / d l_kept = Rot'.
-            km = (gain.reshape(2 * ne, nk, 2) @ rot.T).reshape(2 * ne, 2 * nk)
-            if moving(r):
-                t0 = start[int(nb_transform_key(r))]
-                rows = np.concatenate([[t0, t0 + 1, t0 + 2], rows])
-                km = np.hstack([gain @ _frame_jacobian(q_kept) + _frame_jacobian(q_alone),
-                                km])
-            # V = P^-1 (K M + G): each alone point's two rows turned by Rot.
-            v = (rot @ km.reshape(ne, 2, -1)).reshape(2 * ne, -1)
-            blocks = blocks + _pair_blocks(v @ sigma[np.ix_(rows, rows)], v)
-        elif moving(r):
-            t0 = start[int(nb_transform_key(r))]
-            v = (rot @ _frame_jacobian(q_alone).reshape(ne, 2, 3)).reshape(2 * ne, 3)
-            blocks = blocks + _pair_blocks(v @ sigma[t0 : t0 + 3, t0 : t0 + 3], v)
-        full = np.empty((ne, 2, 2))
-        full[pos] = blocks
-        out[int(mine)] = full
-    return result, iterations, init_err, final_err, out
 
 
 def _dense_marginals(
@@ -1018,42 +791,28 @@ def solve_neighborhood(
             time_s=time.perf_counter() - t_start,
         )
 
-    # --- factors and optimize -----------------------------------------------------------
-    def whole_graph() -> gtsam.NonlinearFactorGraph:
-        graph = gtsam.NonlinearFactorGraph()
-        for r in robots:
-            cm = maps[r]
-            if cm.size == 0:
-                continue
-            layout = _layout([slot[(r, lid)] for lid in cm.ids.tolist()])
-            if r == owner:
-                graph.add(_linear_factor(cm, layout, None))
-            elif r in fixed:
-                graph.add(_linear_factor(cm, layout, fixed[r]))
-            else:
-                graph.add(_transform_factor(cm, nb_transform_key(r), layout))
-        for f in tie_factors:
-            graph.add(f)
-        return graph
+    # --- factors --------------------------------------------------------------------------
+    graph = gtsam.NonlinearFactorGraph()
+    for r in robots:
+        cm = maps[r]
+        if cm.size == 0:
+            continue
+        layout = _layout([slot[(r, lid)] for lid in cm.ids.tolist()])
+        if r == owner:
+            graph.add(_linear_factor(cm, layout, None))
+        elif r in fixed:
+            graph.add(_linear_factor(cm, layout, fixed[r]))
+        else:
+            graph.add(_transform_factor(cm, nb_transform_key(r), layout))
 
+    for f in tie_factors:
+        graph.add(f)
+
+    # --- optimize ---------------------------------------------------------------------------
     t_opt = time.perf_counter()
-    # The landmarks one map holds alone (blocks of one robot) are marginalized out of the
-    # solve and put back after it (_solve_shared), unless ties join maps' landmarks.
-    alone = {rs[0]: key for rs, key in zip(sorted(by_robots), block_keys, strict=True)
-             if len(rs) == 1}
-    shared = None
-    if alone and not tie_factors and not tie_keys:
-        shared = _solve_shared(maps, robots, owner, fixed, alone, slot, values, params,
-                               int(max_iterations),
-                               covariances and covariance_method == "dense")
-    graph = None
-    if shared is not None:
-        result, iterations, init_err, final_err, block_cov = shared
-    else:
-        graph = whole_graph()
-        result, iterations, init_err, final_err = _optimize(
-            graph, values, params, int(max_iterations)
-        )
+    result, iterations, init_err, final_err = _optimize(
+        graph, values, params, int(max_iterations)
+    )
     optimize_time = time.perf_counter() - t_opt
 
     xy = np.zeros((len(member_lists), 2))
@@ -1061,17 +820,15 @@ def solve_neighborhood(
         xy[lands] = result.atVector(key).reshape(-1, 2)
     cov = None
     if covariances and member_lists:
-        cov = np.zeros((len(member_lists), 2, 2))
         if covariance_method == "marginals":
-            marg = gtsam.Marginals(graph if graph is not None else whole_graph(), result)
+            marg = gtsam.Marginals(graph, result)
+            cov = np.zeros((len(member_lists), 2, 2))
             for key, lands in zip(block_keys, block_lands, strict=True):
                 c = np.asarray(marg.marginalCovariance(key))
                 idx = np.arange(len(lands))
                 cov[lands] = c.reshape(len(lands), 2, len(lands), 2)[idx, :, idx, :]
-        elif shared is not None:
-            for key, lands in zip(block_keys, block_lands, strict=True):
-                cov[lands] = block_cov[key]
         else:
+            cov = np.zeros((len(member_lists), 2, 2))
             cov[np.concatenate(block_lands)] = _dense_marginals(
                 graph,
                 result,
