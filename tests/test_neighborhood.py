@@ -688,3 +688,72 @@ def test_a_centroid_whose_targets_are_not_in_the_solve_is_marginalized_out():
     assert tied.robots == dropped.robots == [0] and tied.members == dropped.members
     np.testing.assert_allclose(tied.xy, dropped.xy, atol=1e-9)
     np.testing.assert_allclose(tied.cov, dropped.cov, rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_four_correlated_maps_in_unknown_frames_equal_least_squares_and_marginals(seed):
+    """Four maps in unknown frames (correlated random Gaussians, means off their
+    linearization points), sharing landmarks 0-5, each with three that only it holds. The
+    oracle for the estimate is scipy's least squares over every landmark and frame; for
+    the dense covariances, gtsam.Marginals of the same graph at the same solution."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(seed)
+    world = rng.uniform(0, 8, (18, 2))
+    frames = {0: gtsam.Pose2(), 1: gtsam.Pose2(0.7, -1.0, 0.4), 2: gtsam.Pose2(-1.2, 0.3, -0.6),
+              3: gtsam.Pose2(0.1, 1.1, 1.3)}
+    seen = {r: np.r_[np.arange(6), 6 + 3 * r + np.arange(3)] for r in frames}
+    cms = {r: _random_gaussian_map(rng, r, f.transformTo(world[seen[r]].T).T)
+           for r, f in frames.items()}
+    shared = np.column_stack([np.arange(6)] * 2)
+    links = [FrameLink(0, r, shared, frames[r]) for r in (1, 2, 3)]
+    links.append(FrameLink(1, 2, shared, frames[1].between(frames[2])))
+    res = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links, k=4)
+    assert res.robots == [0, 1, 2, 3] and res.landmarks == 18
+    assert sum(len(ms) == 1 for ms in res.members) == 12  # three alone in each map
+
+    def residuals(v):
+        z = v[:36].reshape(18, 2)
+        out = []
+        for r, cm in cms.items():
+            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[36 + 3 * (r - 1):39 + 3 * (r - 1)]
+            rot_t = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+            q = (z[seen[r]] - (x, y)) @ rot_t.T
+            rr, b = cm.sqrt_information
+            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
+        return np.concatenate(out)
+
+    v0 = np.concatenate([world.reshape(-1)] + [[f.x(), f.y(), f.theta()]
+                                                for r, f in frames.items() if r])
+    sol = least_squares(residuals, v0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    truth_of = {(r, lid): int(seen[r][lid]) for r in frames for lid in range(9)}
+    order = [truth_of[ms[0]] for ms in res.members]
+    np.testing.assert_allclose(res.xy, sol[:36].reshape(18, 2)[order], atol=1e-5)
+    for r in (1, 2, 3):
+        t = res.transforms[r]
+        np.testing.assert_allclose([t.x(), t.y(), t.theta()], sol[33 + 3 * r:36 + 3 * r],
+                                   atol=1e-5)
+    marg = solve_neighborhood(cms[0], [cms[1], cms[2], cms[3]], links, k=4,
+                              covariance_method="marginals")
+    np.testing.assert_array_equal(marg.xy, res.xy)
+    np.testing.assert_allclose(res.cov, marg.cov, rtol=1e-8, atol=1e-14)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_owners_map_alone_is_its_own_gaussian_with_no_solve(seed):
+    """No other map: the neighborhood is the owner's condensed map itself, its mean
+    ``lin_point + H^-1 eta`` and marginal covariances (numpy's inverse as the oracle), with
+    no Levenberg-Marquardt; gtsam's solve and Marginals of the same factor agree."""
+    rng = np.random.default_rng(seed)
+    cm = _random_gaussian_map(rng, 0, rng.uniform(0, 8, (7, 2)))
+    res = solve_neighborhood(cm, [], [])
+    cov = np.linalg.inv(cm.information)
+    mean = cm.lin_point + (cov @ cm.vector).reshape(-1, 2)
+    idx = np.arange(7)
+    assert res.iterations == 0 and res.members == [[(0, i)] for i in range(7)]
+    np.testing.assert_allclose(res.xy, mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.cov, cov.reshape(7, 2, 7, 2)[idx, :, idx, :], rtol=1e-10)
+    solved = solve_neighborhood(cm, [], [], covariance_method="marginals")
+    assert solved.iterations >= 1
+    np.testing.assert_allclose(solved.xy, res.xy, atol=1e-6)
+    np.testing.assert_allclose(solved.cov, res.cov, rtol=1e-8)
