@@ -61,7 +61,11 @@ def sample(proc: psutil.Process, stop: threading.Event, cpu: dict[int, tuple[str
         for p in procs:
             try:
                 t = p.cpu_times()
-                cpu[p.pid] = (role(p.cmdline()), t.user + t.system)
+                # A role once known is kept: an exited child not yet reaped (a zombie) has
+                # an empty command line, which read as the launcher's.
+                known = cpu.get(p.pid, ("launcher", 0.0))[0]
+                name = known if known != "launcher" else role(p.cmdline())
+                cpu[p.pid] = (name, t.user + t.system)
             except psutil.Error:
                 pass
         stop.wait(0.25)
