@@ -61,10 +61,10 @@ def sample(proc: psutil.Process, stop: threading.Event, cpu: dict[int, tuple[str
         for p in procs:
             try:
                 t = p.cpu_times()
-                # A role once known is kept: an exited child not yet reaped (a zombie) has
-                # an empty command line, which read as the launcher's.
-                known = cpu.get(p.pid, ("launcher", 0.0))[0]
-                name = known if known != "launcher" else role(p.cmdline())
+                # An exiting process (its memory gone, not yet a zombie) reads an empty
+                # command line: it keeps the role it had, not the launcher's.
+                cmd = p.cmdline()
+                name = role(cmd) if cmd else cpu.get(p.pid, ("launcher", 0.0))[0]
                 cpu[p.pid] = (name, t.user + t.system)
             except psutil.Error:
                 pass

@@ -97,7 +97,8 @@ class NeighborhoodResult:
     two landmarks of one robot); ``dropped``: robots given but not anchored to the owner's
     frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out, or kept
     only as their centroids, by a second solve (:func:`resolve_outvoted`). ``iterations``:
-    LM iterations (0 for the owner's map alone: its own mean and marginals, no solve);
+    LM iterations (0 for the owner's map alone with dense covariances: its own mean and
+    marginals, no solve);
     ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
     only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2;
     0 where nothing was solved).
@@ -792,11 +793,15 @@ def solve_neighborhood(
             time_s=time.perf_counter() - t_start,
         )
 
-    if robots == [owner] and not tie_factors and not tie_keys and covariance_method == "dense":
+    if (robots == [owner] and not tie_factors and not tie_keys
+            and covariance_method == "dense" and own.cholesky is not None):
         # The owner's map alone: the neighborhood is its own Gaussian, whose mean and
         # marginals the map already holds (matching reads them too), so there is nothing
         # to solve (Levenberg-Marquardt took two iterations, about 1 ms, to find that
         # mean to its tolerance; a fifth of paper_50's refreshes are of a lone map).
+        # Only for a positive definite information: otherwise the solve's factor is an
+        # eigen square root with negative eigenvalues clipped, which the plain inverse
+        # is not.
         rows = [own.index[ms[0][1]] for ms in member_lists]
         return NeighborhoodResult(
             owner, robots, {owner: int(own.version)}, member_lists, own.mean[rows],

@@ -745,15 +745,22 @@ def test_the_owners_map_alone_is_its_own_gaussian_with_no_solve(seed):
     ``lin_point + H^-1 eta`` and marginal covariances (numpy's inverse as the oracle), with
     no Levenberg-Marquardt; gtsam's solve and Marginals of the same factor agree."""
     rng = np.random.default_rng(seed)
-    cm = _random_gaussian_map(rng, 0, rng.uniform(0, 8, (7, 2)))
-    res = solve_neighborhood(cm, [], [])
+    g = _random_gaussian_map(rng, 0, rng.uniform(0, 8, (7, 2)))
+    ids = np.array([40, 7, 19, 3, 88, 12, 5])  # unsorted: results are in members' order
+    cm = Condensed(ids, g.lin_point, g.information, g.vector, 0, 0)
+    # Robot 1 shares one landmark only: dropped, so the owner's map is alone.
+    other = _synthetic(1, [0, 1], [(1.0, 1.0), (2.0, 0.0)])
+    links = [FrameLink(0, 1, np.array([[7, 0]]), gtsam.Pose2())]
+    res = solve_neighborhood(cm, [other], links)
+    assert res.dropped == [1] and res.robots == [0]
     cov = np.linalg.inv(cm.information)
     mean = cm.lin_point + (cov @ cm.vector).reshape(-1, 2)
-    idx = np.arange(7)
-    assert res.iterations == 0 and res.members == [[(0, i)] for i in range(7)]
-    np.testing.assert_allclose(res.xy, mean, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(res.cov, cov.reshape(7, 2, 7, 2)[idx, :, idx, :], rtol=1e-10)
-    solved = solve_neighborhood(cm, [], [], covariance_method="marginals")
+    order = np.argsort(ids)
+    assert res.iterations == 0 and res.members == [[(0, int(i))] for i in ids[order]]
+    np.testing.assert_allclose(res.xy, mean[order], rtol=0, atol=1e-12)
+    blocks = cov.reshape(7, 2, 7, 2)[np.arange(7), :, np.arange(7), :]
+    np.testing.assert_allclose(res.cov, blocks[order], rtol=1e-10)
+    solved = solve_neighborhood(cm, [other], links, covariance_method="marginals")
     assert solved.iterations >= 1
     np.testing.assert_allclose(solved.xy, res.xy, atol=1e-6)
     np.testing.assert_allclose(solved.cov, res.cov, rtol=1e-8)

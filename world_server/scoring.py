@@ -82,8 +82,8 @@ def _rms(sq: np.ndarray) -> float:
 
 
 def _distinct_at_least_three(v: np.ndarray) -> bool:
-    """Whether ``v`` holds three distinct values (``np.unique(v).size >= 3`` without the
-    sort)."""
+    """Whether 1-D integer ``v`` holds three distinct values (``np.unique(v).size >= 3``
+    without the sort)."""
     if v.size < 3:
         return False
     rest = v[v != v[0]]
