@@ -98,10 +98,9 @@ class NeighborhoodResult:
     frame by >= 2 shared landmarks (nor fixed). ``outvoted``: landmarks left out, or kept
     only as their centroids, by a second solve (:func:`resolve_outvoted`). ``iterations``:
     LM iterations (0 for the owner's map alone with dense covariances: its own mean and
-    marginals, no solve);
-    ``time_s``: the whole solve (build, optimize, covariances), ``optimize_time_s`` LM
-    only, wall seconds measured with perf_counter. Errors: gtsam graph error (0.5 chi2;
-    0 where nothing was solved).
+    marginals, no solve); ``time_s``: the whole solve (build, optimize, covariances),
+    ``optimize_time_s`` LM only, wall seconds measured with perf_counter. Errors: gtsam
+    graph error (0.5 chi2; 0 where nothing was solved).
     """
 
     owner: int

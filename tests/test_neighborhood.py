@@ -609,6 +609,27 @@ def test_outvoted_copies_kept_as_their_centroid():
     np.testing.assert_allclose(ref.xy, tied.xy, atol=1e-12)
 
 
+def _whole_problem(cms, n, points):
+    """The whitened residuals of condensed maps ``cms`` (robot -> map; robot 0 the owner,
+    frame fixed at the origin) over ``v = [n landmarks x, y (owner's frame), then x, y,
+    theta of robot 1's frame, robot 2's, ...]``: a scipy least-squares oracle.
+    ``points(r, z)``: robot r's map points in the owner's frame, from the landmarks ``z``
+    (n, 2), in its map's order."""
+
+    def residuals(v):
+        z = v[: 2 * n].reshape(n, 2)
+        out = []
+        for r, cm in cms.items():
+            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[2 * n + 3 * (r - 1):2 * n + 3 * r]
+            rot_t = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
+            q = (points(r, z) - (x, y)) @ rot_t.T
+            rr, b = cm.sqrt_information
+            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
+        return np.concatenate(out)
+
+    return residuals
+
+
 def test_ties_with_unknown_frames_equal_a_scipy_least_squares_oracle():
     """Frames unknown, the owner's map and robot 3's each hold one centroid of landmarks 4
     and 5, both tied to robot 1's (the targets name two members of each landmark: the
@@ -639,17 +660,7 @@ def test_ties_with_unknown_frames_equal_a_scipy_least_squares_oracle():
     assert res.robots == [0, 1, 2, 3] and res.landmarks == 6
     assert all(m[1] != c for ms in res.members for m in ms)
 
-    def residuals(v):
-        z = v[:12].reshape(6, 2)
-        out = []
-        for r, cm in cms.items():
-            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[12 + 3 * (r - 1):15 + 3 * (r - 1)]
-            pts = np.array([z[s].mean(0) for s in src[r]])
-            rot = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])  # Rot^T
-            q = (pts - (x, y)) @ rot.T
-            rr, b = cm.sqrt_information
-            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
-        return np.concatenate(out)
+    residuals = _whole_problem(cms, 6, lambda r, z: np.array([z[s].mean(0) for s in src[r]]))
 
     v0 = np.concatenate([world.reshape(-1)] + [[f.x(), f.y(), f.theta()]
                                                 for r, f in frames.items() if r])
@@ -712,16 +723,7 @@ def test_four_correlated_maps_in_unknown_frames_equal_least_squares_and_marginal
     assert res.robots == [0, 1, 2, 3] and res.landmarks == 18
     assert sum(len(ms) == 1 for ms in res.members) == 12  # three alone in each map
 
-    def residuals(v):
-        z = v[:36].reshape(18, 2)
-        out = []
-        for r, cm in cms.items():
-            x, y, th = (0.0, 0.0, 0.0) if r == 0 else v[36 + 3 * (r - 1):39 + 3 * (r - 1)]
-            rot_t = np.array([[np.cos(th), np.sin(th)], [-np.sin(th), np.cos(th)]])
-            q = (z[seen[r]] - (x, y)) @ rot_t.T
-            rr, b = cm.sqrt_information
-            out.append(rr @ (q.reshape(-1) - cm.lin_point.reshape(-1)) - b)
-        return np.concatenate(out)
+    residuals = _whole_problem(cms, 18, lambda r, z: z[seen[r]])
 
     v0 = np.concatenate([world.reshape(-1)] + [[f.x(), f.y(), f.theta()]
                                                 for r, f in frames.items() if r])

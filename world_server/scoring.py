@@ -590,4 +590,4 @@ def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> f
     if fit and len(ids) >= 3:
         rot, trans = rigid_fit(xy, tru)
         xy = xy @ rot.T + trans
-    return float(np.sqrt(np.mean(np.sum((xy - tru) ** 2, axis=1))))
+    return _rms((xy - tru) ** 2)
