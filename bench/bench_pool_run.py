@@ -6,11 +6,12 @@
 Runs ``ddfsim run CONFIG --mode pool`` and prints the loop's wall time (summary.json
 ``wall_s``, the number README's "Speed at paper scale" tables), the whole run's, the CPU
 seconds of each process (router, world, each pool, the centralized reference's child;
-sampled from psutil every 0.25 s, so a process's last quarter second may be missed) and
-the loop seconds per CPU second (the CPU of the whole run: set-up and the final solve are
-in it, so short runs read low). The machine's speed drifts by 5-40 % within an hour here,
-and the CPU drifts with it; that last ratio moves much less, so it is what tells a change
-in how the cores are kept busy from a change in the machine.
+sampled from psutil every 0.25 s, so a process's last quarter second may be missed),
+the peak resident memory of the whole process tree (the sum over its processes at one
+sample), and the loop seconds per CPU second (the CPU of the whole run: set-up and the
+final solve are in it, so short runs read low). The machine's speed drifts by 5-40 %
+within an hour here, and the CPU drifts with it; that last ratio moves much less, so it is
+what tells a change in how the cores are kept busy from a change in the machine.
 
 ``--against CHECKOUT``: the same run from another checkout (e.g. ``git worktree add
 /tmp/base COMMIT``), the two taking turns ``--runs`` times each, this tree first; each
@@ -51,15 +52,20 @@ def role(cmdline: list[str]) -> str:
     return "launcher"
 
 
-def sample(proc: psutil.Process, stop: threading.Event, cpu: dict[int, tuple[str, float]]):
-    """Every process of the run's tree: pid -> (role, CPU s), the last value seen."""
+def sample(proc: psutil.Process, stop: threading.Event, seen: dict):
+    """Every process of the run's tree: ``seen["cpu"]``: pid -> (role, CPU s), the last
+    value seen; ``seen["peak_rss"]``: the largest sum of the tree's resident bytes at one
+    sample."""
+    cpu: dict[int, tuple[str, float]] = seen["cpu"]
     while not stop.is_set():
         try:
             procs = [proc] + proc.children(recursive=True)
         except psutil.Error:
             procs = []
+        rss = 0
         for p in procs:
             try:
+                rss += p.memory_info().rss
                 t = p.cpu_times()
                 # An exiting process (its memory gone, not yet a zombie) reads an empty
                 # command line: it keeps the role it had, not the launcher's.
@@ -68,6 +74,7 @@ def sample(proc: psutil.Process, stop: threading.Event, cpu: dict[int, tuple[str
                 cpu[p.pid] = (name, t.user + t.system)
             except psutil.Error:
                 pass
+        seen["peak_rss"] = max(seen["peak_rss"], rss)
         stop.wait(0.25)
 
 
@@ -88,24 +95,25 @@ def run_once(checkout: Path, args: argparse.Namespace, out: Path) -> dict:
         cmd += ["--steps", str(args.steps)]
     env = dict(os.environ, PYTHONPATH=str(checkout))
     idle0 = psutil.cpu_times().idle
-    cpu: dict[int, tuple[str, float]] = {}
-    rc, wall = run_watched(cmd, sample, cpu, cwd=checkout, env=env)
+    seen: dict = {"cpu": {}, "peak_rss": 0}
+    rc, wall = run_watched(cmd, sample, seen, cwd=checkout, env=env)
     idle = psutil.cpu_times().idle - idle0
     if rc != 0:
         raise SystemExit(f"bench_pool_run: {checkout}: ddfsim run failed (exit code {rc})")
     by_role: dict[str, float] = {}
-    for r, s in cpu.values():
+    for r, s in seen["cpu"].values():
         by_role[r] = by_role.get(r, 0.0) + s
     loop = json.loads((out / "summary.json").read_text())["wall_s"]
     return {"loop": loop, "wall": wall, "cpu": by_role, "total": sum(by_role.values()),
-            "idle": idle / (psutil.cpu_count() * wall)}
+            "idle": idle / (psutil.cpu_count() * wall),
+            "peak_gb": seen["peak_rss"] / 2**30}  # GB of 2^30 bytes, as bench_scaling
 
 
 def report(name: str, r: dict) -> None:
     parts = ", ".join(f"{k} {v:.1f} s" for k, v in sorted(r["cpu"].items()) if v >= 0.05)
     print(f"{name}: loop {r['loop']:.1f} s (run {r['wall']:.1f} s), CPU {r['total']:.1f} s "
           f"({parts}); {r['loop'] / r['total']:.3f} loop s per CPU s; machine idle "
-          f"{100 * r['idle']:.1f} %", flush=True)
+          f"{100 * r['idle']:.1f} %; peak memory {r['peak_gb']:.2f} GB", flush=True)
 
 
 def main() -> int:
