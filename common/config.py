@@ -414,10 +414,13 @@ def dump(cfg: Config, path: Path) -> None:
     Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
-def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+         overrides_source: str = "--set") -> Config:
     """Load a launch config (default: ``launch_configs/default.yaml``), apply overrides.
 
-    Raises ConfigError with a one-line message naming the file and the key.
+    Raises ConfigError with a one-line message naming the file and the key, and
+    ``overrides_source`` (the command-line flags they came from) when the overrides made
+    a valid file invalid.
     """
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.exists() and not path.is_absolute() and (LAUNCH_DIR / path).exists():
@@ -439,8 +442,9 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
     cfg = from_dict(raw, str(path))
     if overrides:
         raw = to_dict(cfg)
-        _apply_overrides(raw, overrides, f"{path} --set")
-        cfg = from_dict(raw, str(path))
+        # The file alone was valid: whatever fails now came from the overrides.
+        _apply_overrides(raw, overrides, f"{path} {overrides_source}")
+        cfg = from_dict(raw, f"{path} {overrides_source}")
     return cfg
 
 

@@ -56,6 +56,15 @@ def add_rerun_arguments(p: argparse.ArgumentParser) -> None:
                    help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
 
 
+def override_flags(args: argparse.Namespace) -> str:
+    """The command-line flags that override the config file, e.g. ``"--set/--seed"``
+    (empty when none was given)."""
+    flags = [f for f, given in (("--set", bool(getattr(args, "set", None))),
+                                ("--seed", getattr(args, "seed", None) is not None),
+                                ("--steps", getattr(args, "steps", None) is not None)) if given]
+    return "/".join(flags)
+
+
 def load_config(args: argparse.Namespace):
     """The resolved config of a command: file, then --set, then --seed / --steps."""
     from common import config as cfgmod
@@ -65,7 +74,22 @@ def load_config(args: argparse.Namespace):
         overrides["run.seed"] = args.seed
     if getattr(args, "steps", None) is not None:
         overrides["run.steps"] = args.steps
-    return cfgmod.load(args.config, overrides)
+    return cfgmod.load(args.config, overrides, override_flags(args) or "--set")
+
+
+def config_file(args: argparse.Namespace) -> str:
+    """The config file a command read, as given (the default's path when none was)."""
+    from common.config import DEFAULT_CONFIG
+
+    return str(args.config or DEFAULT_CONFIG)
+
+
+def config_source(args: argparse.Namespace, cfg) -> str:
+    """What a message about this command's world names: the config file
+    (:func:`config_file`), the flags that overrode it, and the seed, e.g.
+    ``"launch_configs/paper_50.yaml --set (seed 0)"``."""
+    flags = override_flags(args)
+    return f"{config_file(args)}{' ' + flags if flags else ''} (seed {cfg.run.seed})"
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

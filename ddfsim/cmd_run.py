@@ -29,7 +29,7 @@ import signal
 import sys
 from pathlib import Path
 
-from ddfsim.cli import add_rerun_arguments, add_world_arguments, load_config
+from ddfsim.cli import add_rerun_arguments, add_world_arguments, config_source, load_config
 
 MODES = ("pool", "processes", "memory")
 DEFAULT_MODE = "pool"
@@ -92,7 +92,7 @@ def _run_memory(args: argparse.Namespace, cfg, out: Path) -> dict:
     from world_server.world import World
 
     bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
-    world = World(cfg, source=args.config)
+    world = World(cfg, source=config_source(args, cfg))
     run_id = new_run_id()
     sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
                      viewer=args.rerun, url=args.rerun_url, recording_id=run_id)
@@ -111,6 +111,12 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 
 def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
+    from world_server.scenario import make_scenario
+
+    # The world process draws the scenario once it has started, after the router: a world
+    # that cannot be placed (PlacementError, a ConfigError: exit code 2) is found here
+    # first, before anything starts. Deterministic from the seed, so it is the world's.
+    make_scenario(cfg, source=config_source(args, cfg))
     return launch(
         "ddfsim run", cfg=cfg, mode=args.mode, out=out, config=args.config,
         overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,

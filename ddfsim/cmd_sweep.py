@@ -18,7 +18,7 @@ import argparse
 import os
 from pathlib import Path
 
-from ddfsim.cli import add_world_arguments, load_config
+from ddfsim.cli import add_world_arguments, config_file, load_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,11 +36,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ddfsim.sweep import parse_vary, plan, run_sweep
+    from ddfsim.sweep import check_worlds, parse_vary, plan, run_sweep
 
     base = load_config(args)
     vary = parse_vary(args.vary)
-    specs = plan(base, vary, args.seeds)  # every override checked before anything runs
+    source = config_file(args)
+    specs = plan(base, vary, args.seeds, source)  # every override checked before anything runs
+    check_worlds(base, specs, source)  # and every world placed
     if args.jobs is not None and args.jobs < 1:
         from common.config import ConfigError
 

@@ -39,6 +39,7 @@ import yaml
 from common import gc_policy
 from common.config import Config, ConfigError
 from ddfsim.figures import GROUP_KEYS, format_value
+from world_server.scenario import PlacementError, make_scenario
 
 
 @dataclass
@@ -87,15 +88,19 @@ def _name(cells: dict[str, str]) -> str:
     return "__".join(f"{k}={v}" for k, v in cells.items()).replace("/", "_")
 
 
-def plan(base: Config, vary: dict[str, list[Any]], seeds: int = 1) -> list[RunSpec]:
-    """Every (grid point, seed), each validated against ``base``; ConfigError if not."""
+def plan(base: Config, vary: dict[str, list[Any]], seeds: int = 1,
+         source: str | None = None) -> list[RunSpec]:
+    """Every (grid point, seed), each validated against ``base``; ConfigError if not.
+
+    ``source`` (the base config's file) starts every message."""
+    pre = f"{source} " if source else ""
     if seeds < 1:
         raise ConfigError(f"--seeds: must be >= 1, got {seeds}")
     if "run.seed" in vary and seeds != 1:
         raise ConfigError("--vary run.seed and --seeds > 1 both set the seed: use one")
     for key, values in vary.items():
         for v in values:
-            base.with_overrides({key: v}, source=f"--vary {key}={format_value(v)}")
+            base.with_overrides({key: v}, source=f"{pre}--vary {key}={format_value(v)}")
     keys = list(vary)
     specs = []
     for combo in itertools.product(*(vary[k] for k in keys)) if keys else [()]:
@@ -106,7 +111,7 @@ def plan(base: Config, vary: dict[str, list[Any]], seeds: int = 1) -> list[RunSp
         for seed in seed_list:
             overrides = {**point, "run.seed": seed}
             # Whole combination (keys may interact, e.g. bounds checked against each other).
-            cfg = base.with_overrides(overrides, source="--vary " + ", ".join(
+            cfg = base.with_overrides(overrides, source=f"{pre}--vary " + ", ".join(
                 f"{k}={format_value(v)}" for k, v in point.items()))
             cells = {k: format_value(v) for k, v in point.items() if k != "run.seed"}
             name_cells = dict(cells)
@@ -117,6 +122,23 @@ def plan(base: Config, vary: dict[str, list[Any]], seeds: int = 1) -> list[RunSp
             specs.append(RunSpec(_name({**name_cells, "seed": str(seed)}), overrides, seed,
                                  cells))
     return specs
+
+
+def check_worlds(base: Config, specs: Sequence[RunSpec], source: str | None = None) -> None:
+    """Draw every run's world as the run will (deterministic from its seed): a
+    PlacementError (a ConfigError) naming every run whose world cannot be placed, and why
+    for the first, before any run starts. ``source``: the base config's file."""
+    bad: list[tuple[RunSpec, PlacementError]] = []
+    for spec in specs:
+        try:
+            make_scenario(base.with_overrides(spec.overrides))
+        except PlacementError as exc:
+            bad.append((spec, exc))
+    if bad:
+        names = ", ".join(sp.name for sp, _ in bad[:3]) + (", ..." if len(bad) > 3 else "")
+        raise PlacementError(
+            f"{source + ' ' if source else ''}--vary: the world of {len(bad)} of {len(specs)} "
+            f"runs cannot be placed ({names}); {bad[0][0].name}: {bad[0][1]}")
 
 
 def _run_one(base: Config, spec: RunSpec, out_dir: str, run_fn: Callable | None) -> dict:

@@ -164,6 +164,28 @@ def test_bad_set_override_exits_2(tmp_path, capsys):
     assert "sensing.rnage" in err and "did you mean 'range'" in err
 
 
+@pytest.mark.parametrize(
+    ("over", "key"),
+    [({"neighborhood.kk": 3}, "neighborhood.kk"), ({"neighborhood.k": 0}, "neighborhood.k")],
+)
+def test_set_override_error_names_set_not_only_the_file(tmp_path, over, key):
+    # The file is valid; the override is not: the message must say it came from --set.
+    path = tmp_path / "ok.yaml"
+    path.write_text("robots: {count: 2}\n")
+    with pytest.raises(cfgmod.ConfigError) as info:
+        cfgmod.load(path, over)
+    msg = str(info.value)
+    assert msg.startswith(f"{path} --set: ") and key in msg and "\n" not in msg, msg
+
+
+def test_bad_seed_names_seed_not_set(tmp_path, capsys):
+    path = tmp_path / "ok.yaml"
+    path.write_text("robots: {count: 2}\n")
+    assert main(["scenario", str(path), "--out", str(tmp_path / "o"), "--seed", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{path} --seed: run.seed" in err and "--set" not in err, err
+
+
 def test_python_m_ddfsim_scenario_exit_code_2(tmp_path):
     path = _write(tmp_path, "unknown_key")
     proc = subprocess.run(

@@ -1,6 +1,8 @@
 """The layering rule of DESIGN.md: pure modules import no transport, viewer or plotting."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -10,35 +12,74 @@ PURE = [
     "world_server/replay.py", "world_server/mrclam.py", "world_server/trajectory.py",
     "robot_agent/agent.py", "robot_agent/local_sam.py", "robot_agent/association.py",
     "robot_agent/condense.py", "robot_agent/cache.py", "robot_agent/neighborhood.py",
+    "robot_agent/relocalize.py", "robot_agent/members.py", "robot_agent/reassociate.py",
+    "robot_agent/cluster_pairs.py",
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
-    "common/geometry.py", "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
+    "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
     "robot_agent/kernels.py", "world_server/scoring_kernels.py", "robot_agent/decoded_maps.py",
     "common/gc_policy.py",
 ]
-FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm"}
+FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm", "ddfsim"}  # ddfsim: the application
+# The repository's own adapters: a pure module reaching them would reach zenoh or rerun.
+ADAPTERS = {"common.transport", "common.viz", "robot_agent.pool", "world_server.server",
+            "world_server.recorder", "world_server.central_process"}
 
 
 def _imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text())
+    """Every module ``path`` imports, dotted in full (see :func:`_imports_of`)."""
+    return _imports_of(path.read_text(), path.relative_to(ROOT).parent.parts)
+
+
+def _imports_of(text: str, package: tuple[str, ...]) -> set[str]:
+    """Every module the source ``text`` of a module in ``package`` imports, dotted in full;
+    relative imports resolved against the package (``from .pool import X`` in robot_agent
+    is ``robot_agent.pool``), and each imported name as a possible submodule."""
     names = set()
-    for node in ast.walk(tree):
+    for node in ast.walk(ast.parse(text)):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join(package[: len(package) - node.level + 1])
+                module = f"{base}.{node.module}" if node.module else base
+            else:
+                module = node.module
+            names.add(module)
+            names |= {f"{module}.{a.name}" for a in node.names}
     return names
 
 
+def test_the_checker_resolves_relative_and_from_imports():
+    got = _imports_of("from .pool import AgentPool\nfrom . import cache\nimport zenoh.x\n"
+                      "from common import viz\n", ("robot_agent",))
+    assert {"robot_agent.pool", "robot_agent.cache", "zenoh.x", "common.viz"} <= got
+    assert got & ADAPTERS == {"robot_agent.pool", "common.viz"}
+
+
 def test_pure_modules_import_no_adapters():
-    checked = 0
+    # Every module named must exist: a renamed one must not drop out of the check unseen.
+    missing = [rel for rel in PURE if not (ROOT / rel).is_file()]
+    assert not missing, f"PURE names modules that do not exist: {missing}"
     for rel in PURE:
-        path = ROOT / rel
-        if not path.exists():
-            continue
-        checked += 1
-        bad = _imports(path) & FORBIDDEN
+        names = _imports(ROOT / rel)
+        bad = {n.split(".")[0] for n in names} & FORBIDDEN
         assert not bad, f"{rel} imports {sorted(bad)}"
-    assert checked >= 8
+        reached = names & ADAPTERS
+        assert not reached, f"{rel} imports the adapter(s) {sorted(reached)}"
+
+
+def test_pure_modules_reach_no_adapter_through_others():
+    # Transitively: every pure module imported in a fresh interpreter, and what it pulled in.
+    mods = [rel[:-3].replace("/", ".") for rel in PURE]
+    code = "import sys\n" + "".join(f"import {m}\n" for m in mods) + (
+        "print(' '.join(sorted(sys.modules)))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    loaded = set(proc.stdout.split())
+    assert "robot_agent.neighborhood" in loaded  # the probe imported what it was given
+    bad = {m for m in loaded if m.split(".")[0] in FORBIDDEN} | (loaded & ADAPTERS)
+    assert not bad, f"pure modules load {sorted(bad)}"
 
 
 def test_no_global_rng():

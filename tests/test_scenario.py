@@ -273,3 +273,32 @@ def test_cmd_scenario_placement_error_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert str(cfg) in err and "world.landmarks" in err
+
+
+@pytest.mark.parametrize("mode", ["pool", "processes"])
+def test_cmd_run_placement_error_exits_2_before_anything_starts(tmp_path, capsys,
+                                                                monkeypatch, mode):
+    # In the process modes the world draws the scenario after the router has started; the
+    # launcher must find an unplaceable world first and start nothing.
+    import ddfsim.cmd_run as cmd_run
+    from ddfsim.cli import main
+
+    def no_launch(*args, **kwargs):
+        raise AssertionError("a process was launched for an unplaceable world")
+
+    monkeypatch.setattr(cmd_run, "launch", no_launch)
+    cfg = _write_cfg(tmp_path, "world: {size: 10.0, obstacles: 0, landmarks: 100, "
+                     "placement_tries: 200}\n")
+    out = tmp_path / "o"
+    assert main(["run", str(cfg), "--mode", mode, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert f"{cfg} (seed 0): world.landmarks: placed" in err, err
+    assert not out.exists()
+    # With no file given: the default's path, the flags that made the world, the seed.
+    assert main(["run", "--mode", mode, "--out", str(out), "--quiet", "--seed", "3",
+                 "--set", "world.size=10", "--set", "world.obstacles=0",
+                 "--set", "world.landmarks=100", "--set", "world.placement_tries=200"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "launch_configs/default.yaml --set/--seed (seed 3): world.landmarks" in err, err
+    assert not out.exists()

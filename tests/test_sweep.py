@@ -221,6 +221,26 @@ def test_bad_vary_is_exit_2_before_anything_runs(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "config error" in err[0] and "neighborhood.kk" in err[0]
+    assert "default.yaml --vary neighborhood.kk" in err[0]  # the base file, then the flag
+    assert not out.exists()
+
+
+def test_unplaceable_world_stops_the_sweep_before_anything_runs(tmp_path, capsys):
+    # Each point passes the config's packing bound; at 10 m random placement cannot reach
+    # 100 landmarks 1 m apart (tests/test_scenario.py), so that point's world cannot be drawn.
+    from ddfsim.cli import main
+
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("world: {size: 10.0, obstacles: 0, min_landmark_separation: 1.0, "
+                   "placement_tries: 300}\nrobots: {count: 2}\n")
+    out = tmp_path / "sw"
+    rc = main(["sweep", str(cfg), "--vary", "world.landmarks=5,100", "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"ddfsim sweep: config error: {cfg} --vary: the world of 1 of 2 "
+                             "runs cannot be placed (world.landmarks=100__seed=0)"), err[0]
+    assert "world.landmarks: placed" in err[0]
     assert not out.exists()
 
 
