@@ -74,7 +74,7 @@ def load_config(args: argparse.Namespace):
         overrides["run.seed"] = args.seed
     if getattr(args, "steps", None) is not None:
         overrides["run.steps"] = args.steps
-    return cfgmod.load(args.config, overrides, override_flags(args) or "--set")
+    return cfgmod.load(args.config, overrides, override_flags(args))
 
 
 def config_file(args: argparse.Namespace) -> str:
