@@ -42,6 +42,15 @@ def _k(default: Any, doc: str) -> Any:
 
 @dataclass(frozen=True)
 class WorldConfig:
+    """The simulated area: a square with polygonal obstacles and point landmarks.
+
+    The landmarks are the 4 area corners, every obstacle corner and ``landmarks`` free
+    ones, placed at random from ``run.seed`` at least ``min_landmark_separation`` apart;
+    obstacles block sensing and links where the ``line_of_sight`` keys say so. A replay
+    (``ddfsim replay``) takes its area and landmarks from the dataset and ignores this
+    section.
+    """
+
     size: float = _k(20.0, "m; side length of the square area [0, size]^2")
     obstacles: int = _k(4, "count; polygonal obstacles (triangles and rectangles)")
     rectangle_fraction: float = _k(
@@ -54,11 +63,21 @@ class WorldConfig:
     )
     landmarks: int = _k(30, "count; extra free landmarks beyond area and obstacle corners")
     min_landmark_separation: float = _k(1.0, "m; minimum distance between any two landmarks")
-    placement_tries: int = _k(2000, "count; attempts per object before placement fails")
+    placement_tries: int = _k(
+        2000, "count; random attempts per obstacle, landmark or start before the scenario is "
+        "refused with an error naming the key that over-fills the area"
+    )
 
 
 @dataclass(frozen=True)
 class RobotsConfig:
+    """The team: how many robots, how fast they drive and where they start.
+
+    Starts are drawn from ``run.seed`` in free space, within ``start_distance_max`` of the
+    first start, so the robots begin near each other.
+    A replay uses ``count`` only (robots 1..count of the dataset).
+    """
+
     count: int = _k(5, "count; robots in the team")
     speed: float = _k(0.5, "m/s; constant forward speed of every robot")
     start_distance_min: float = _k(
@@ -72,6 +91,15 @@ class RobotsConfig:
 
 @dataclass(frozen=True)
 class MotionConfig:
+    """Motion and odometry: a constant-speed unicycle steered by a random walk.
+
+    Each step of ``dt`` s a robot's steering rate takes a normal random-walk step and is
+    clipped to ``max_steering_rate``; walls and obstacles deflect it. Its odometry is the
+    true motion in the body frame plus independent normal noise of the ``odometry_sigma_*``
+    keys, and the agents use the same sigmas in their odometry factors (in a replay, set
+    them to the real odometry's error per ``replay.dt`` step).
+    """
+
     dt: float = _k(1.0, "s; duration of one step")
     steering_std: float = _k(0.3, "rad/s; std of the random-walk change of steering rate per step")
     max_steering_rate: float = _k(0.8, "rad/s; bound on |steering rate|")
@@ -81,6 +109,13 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class ExplorationConfig:
+    """How far the robots roam: the exploration bound of the paper's experiments.
+
+    A bounded robot stays inside a disc around its own start; with ``circle_bias`` it is
+    also steered along a circle of half that radius around the start. Unbounded robots
+    with no bias are a plain random walk over the whole area.
+    """
+
     radius: float | None = _k(
         None, "m or null; a robot never leaves this disc around its start (null = unbounded)"
     )
@@ -91,8 +126,19 @@ class ExplorationConfig:
 
 @dataclass(frozen=True)
 class SensingConfig:
+    """The landmark sensor: bearing and range to every landmark in view, with normal noise.
+
+    Detections carry no landmark identity (unless ``association.mode`` is ``known``) and
+    come in a random order. The agents use ``sigma_range`` and ``sigma_bearing`` in their
+    measurement factors. A replay applies ``range`` only (the dataset's camera had its own
+    field of view and occlusions).
+    """
+
     range: float = _k(5.0, "m; maximum range of landmark detection")
-    fov: float | None = _k(None, "rad or null; full field of view centred on heading (null = 360)")
+    fov: float | None = _k(
+        None, "rad or null; full field of view centred on the heading, at most 2 pi "
+        "(null = all around)"
+    )
     sigma_range: float = _k(0.05, "m; std of range noise")
     sigma_bearing: float = _k(0.02, "rad; std of bearing noise")
     line_of_sight: bool = _k(True, "bool; obstacles block detection")
@@ -100,6 +146,14 @@ class SensingConfig:
 
 @dataclass(frozen=True)
 class CommsConfig:
+    """The links between robots and what happens to a message on them.
+
+    Two robots are linked at a step when they are within ``range`` (and, with
+    ``line_of_sight``, no obstacle lies between them); only linked robots exchange maps.
+    A message is checked against the link once, when sent, then may be dropped, delayed
+    and held back by the byte budget (world_server/comms.py). A replay has no obstacles.
+    """
+
     range: float = _k(10.0, "m; maximum distance of a link")
     line_of_sight: bool = _k(True, "bool; obstacles cut links")
     drop_probability: float = _k(0.0, "probability in [0, 1); each message dropped independently")
@@ -114,6 +168,16 @@ class CommsConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
+    """One robot's own estimation: local SLAM, data association, condensing and gossip.
+
+    Each agent runs ISAM2 over its odometry and detections in its own frame (its first
+    pose; the world frame only with ``known_start``), associates each detection to a
+    landmark of its map or makes a new one (the gates and the re-localization and
+    re-association keys), condenses its map to the landmarks' joint marginal every
+    ``condense_every`` steps, and sends each robot it is linked to the condensed maps it
+    holds that this robot has not sent it yet (multi-hop gossip).
+    """
+
     known_start: bool = _k(
         False, "bool; prior of the first pose at the true start (all frames = world frame)"
     )
@@ -126,10 +190,16 @@ class AgentConfig:
     prior_sigma_xy: float = _k(1e-3, "m; std of the prior on the first pose")
     prior_sigma_theta: float = _k(1e-3, "rad; std of the prior on the first pose")
     association_gate: float = _k(
-        9.21, "chi2 (2 dof); Mahalanobis gate of local nearest-neighbour association"
+        9.21,
+        "chi2 (2 dof); a detection is associated to its nearest landmark (one detection per "
+        "landmark and step) when their squared Mahalanobis distance is below this "
+        "(9.21 = 99 % of true pairs)",
     )
     new_landmark_gate: float = _k(
-        25.0, "chi2 (2 dof); a detection this far from every landmark makes a new one"
+        25.0,
+        "chi2 (2 dof); an unassociated detection whose squared Mahalanobis distance to every "
+        "landmark exceeds this starts a new landmark; one between association_gate and this "
+        "is ambiguous and discarded",
     )
     association_max_range: float | None = _k(
         None,
@@ -139,8 +209,8 @@ class AgentConfig:
     range_sigma_per_m: float | None = _k(
         None,
         "m per m or null; unlabeled association: the range std of a detection is this times "
-        "its range (at least this times 1 m), in gating and in its factor, instead of "
-        "sensing.sigma_range (null)",
+        "its range (at least this times 1 m), in gating and in its factor (null = "
+        "sensing.sigma_range at every range)",
     )
     split_same_step: bool = _k(
         False,
@@ -192,19 +262,31 @@ class AgentConfig:
         "(branch and bound, shared pose error) instead of greedy nearest neighbour",
     )
     republish_shift: float = _k(
-        0.01, "m; a condensed map is a new version once a landmark moved this far ..."
+        0.01,
+        "m; a fresh condensed map is published as a new version when a landmark coordinate "
+        "moved more than this since the published one (or its landmarks changed, or "
+        "republish_information); an unchanged map keeps its version, so nobody re-sends or "
+        "re-matches it",
     )
     republish_information: float = _k(
-        0.1, "fraction; ... or a landmark's information grew by this much (0 = always)"
+        0.1,
+        "fraction; a fresh condensed map is also a new version when a landmark's "
+        "information (the diagonal of the condensed information matrix) changed by more "
+        "than this fraction of the published one (0 = any change)",
     )
     robust_kernel: float | None = _k(
-        None, "whitened units or null; Huber threshold k on bearing-range factors (real data)"
+        None,
+        "whitened units or null; Huber threshold k on the bearing-range factors, in "
+        "standard deviations of the whitened residual: larger residuals weigh linearly, "
+        "not quadratically (for real data with outliers; null = plain Gaussian)",
     )
     gate_covariance: str = _k(
         "condensed",
-        "condensed | isam2; local association's joint covariance of pose and landmarks: "
-        "the last condense's pose joint while it is current (0.2 ms) or ISAM2's joint "
-        "marginal (1-2.5 ms)",
+        "condensed | isam2; where local association takes the joint covariance of the "
+        "predicted pose and the landmarks: the last condensed map's while it is of the "
+        "current estimate, else ISAM2's (condensed, the cheaper), or always ISAM2's joint "
+        "marginal (isam2, several times the cost, linearized where ISAM2 last "
+        "relinearized each variable)",
     )
     gossip_max_maps: int | None = _k(
         None,
@@ -215,13 +297,26 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class NeighborhoodConfig:
-    k: int = _k(4, "count; at most K robots' condensed maps in a neighborhood (own included)")
+    """The neighborhood map: each robot's fusion of its own and up to k-1 others' maps.
+
+    Every ``refresh_every`` steps a robot picks at most ``k`` condensed maps (its own
+    first) among those it holds and could align with its own (see ``association``), and
+    solves them together by Levenberg-Marquardt: the landmarks and the other maps' frames
+    in its own frame. ``k`` bounds each robot's work whatever the team's size.
+    """
+
+    k: int = _k(
+        4, "count; at most this many robots' condensed maps in a neighborhood, the own "
+        "included (1 = every robot alone)"
+    )
     refresh_every: int = _k(1, "steps; re-solve the neighborhood map every this many steps")
     max_iterations: int = _k(20, "count; Levenberg-Marquardt iterations per refresh")
     chain: bool = _k(
         False,
-        "unlabeled association: cached maps that match no own map but a chosen neighbour's "
-        "join through that neighbour, up to k (robot_agent/agent.py _chain)",
+        "bool; unlabeled association: a cached map that matches no own map but a chosen "
+        "neighbour's joins the neighborhood through that neighbour's frame, up to k maps "
+        "in all (a map too distorted to match this robot's own still fuses; "
+        "robot_agent/agent.py _chain)",
     )
     outvote: int | None = _k(
         None,
@@ -242,7 +337,21 @@ class NeighborhoodConfig:
 
 @dataclass(frozen=True)
 class AssociationConfig:
-    mode: str = _k("unlabeled", "unlabeled | known; known = truth ids (oracle, ablations only)")
+    """Map matching: which landmarks of two robots' maps are the same, and the frame between.
+
+    In the default ``unlabeled`` mode a robot matches its own condensed map against each
+    cached one by constellations of landmark triangles, fits a rigid transform and accepts
+    it only past the quality and consistency guards below; failed pairs are searched again
+    later with a back-off. The ``known`` mode uses the true landmark ids instead (an
+    oracle for ablations: no robot could do it).
+    """
+
+    mode: str = _k(
+        "unlabeled",
+        "unlabeled | known; how detections and maps are associated: from the estimates "
+        "alone (unlabeled, what a real robot can do) or by the world's true landmark ids "
+        "(known, an oracle for ablations only)",
+    )
     match_min_landmarks: int = _k(
         4, "count; correspondences needed before two robots' maps are fused"
     )
@@ -265,8 +374,8 @@ class AssociationConfig:
     )
     match_min_quality: int = _k(
         6,
-        "count; a match's quality (inliers - conflicts) must reach this (the false-match "
-        "guard; 6 measured on random constellations of 100-250 landmarks)",
+        "count; a match's quality (inliers - conflicts) must reach this before it is "
+        "accepted: the guard against false matches between unrelated constellations",
     )
     match_conflict_radius: float = _k(
         1.0,
@@ -274,7 +383,8 @@ class AssociationConfig:
         "a conflict (about the world's smallest landmark separation; 0 = no conflicts)",
     )
     match_min_side: float = _k(
-        0.5, "m; constellation triangles with a shorter side are not used (no orientation)"
+        0.5, "m; constellation triangles with a shorter side are not used (too short to fix "
+        "the rotation between the maps)"
     )
     match_cluster_radius: float | None = _k(
         None,
@@ -317,8 +427,20 @@ class AssociationConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    steps: int = _k(100, "steps; length of the run")
-    seed: int = _k(0, "integer; the scenario seed, fixes every estimate")
+    """The run: how many steps, the seed, and how often the centralized reference is scored.
+
+    The same config and seed give the same estimates bit for bit in every ``--mode``
+    (``memory``, ``pool``, ``processes``). ``--steps`` and ``--seed`` on the command line
+    set ``steps`` and ``seed``.
+    """
+
+    steps: int = _k(
+        100, "steps; length of the run (a replay: at most the steps the dataset holds)"
+    )
+    seed: int = _k(
+        0, "integer >= 0; seeds every random draw (scenario, motion, noise, drops, the "
+        "agents' hypothesis sampling): the same seed gives the same run"
+    )
     centralized_every: int = _k(
         10,
         "steps; the world's centralized reference (scoring only, never seen by the agents) "
@@ -328,6 +450,13 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
+    """How ``ddfsim replay`` turns a recorded dataset (UTIAS MRCLAM) into steps.
+
+    The replay cuts the dataset's time into steps of ``dt`` s, integrates the commanded
+    velocities into odometry and assigns each detection to the step whose window holds
+    it (world_server/replay.py). Ignored by simulated runs.
+    """
+
     dt: float = _k(0.2, "s; replay step: time between two steps of a dataset replay")
     robots_as: str = _k(
         "drop",

@@ -17,7 +17,7 @@ PURE = [
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
     "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
     "robot_agent/kernels.py", "world_server/scoring_kernels.py", "robot_agent/decoded_maps.py",
-    "common/gc_policy.py",
+    "common/gc_policy.py", "common/config_reference.py",
 ]
 FORBIDDEN = {"zenoh", "rerun", "matplotlib", "tqdm", "ddfsim"}  # ddfsim: the application
 # The repository's own adapters: a pure module reaching them would reach zenoh or rerun.
