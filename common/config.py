@@ -120,7 +120,9 @@ class ExplorationConfig:
         None, "m or null; a robot never leaves this disc around its start (null = unbounded)"
     )
     circle_bias: float = _k(
-        0.0, "1/s; steering gain toward the tangent of a circle around the start (0 = none)"
+        0.0, "1/s; steering rate added per radian of heading error toward the tangent of "
+        "a circle of half exploration.radius around the start (0 = none; unbounded: the "
+        "circle through the robot's current distance, a slow outward spiral)"
     )
 
 
@@ -162,7 +164,9 @@ class CommsConfig:
         None, "bytes or null; per link and step, messages beyond it wait (null = unlimited)"
     )
     max_message_bytes: int = _k(
-        16_000_000, "bytes; any message larger than this is rejected on decode"
+        16_000_000, "bytes; a transport message (agent output, report, step input) larger "
+        "than this is rejected and counted when it is decoded, never stored: a guard "
+        "against malformed input, not a link budget (that is byte_budget)"
     )
 
 
