@@ -1,5 +1,5 @@
 # The embedded default: 5 robots in a 20 m square, 100 steps of 1 s.
-# Every key and its unit: common/config.py. Override any key with --set section.key=value.
+# Every key, its unit and default: docs/configuration.md. Override any key with --set section.key=value.
 world:
   size: 20.0                  # m
   obstacles: 4
