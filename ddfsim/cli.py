@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
               "run one robot's agent, or a pool of them, over Zenoh until the world stops"),
     "replay": ("ddfsim.cmd_replay",
                "replay a real multi-robot dataset (UTIAS MRCLAM) through the same agents"),
+    "calibrate": ("ddfsim.cmd_calibrate", "fit an MRCLAM run's noise and odometry lag to Vicon"),
     "view": ("ddfsim.cmd_view", "open a run's Rerun recording (DIR/recording.rrd) in the viewer"),
     "sweep": ("ddfsim.cmd_sweep", "run a parameter grid x seeds in parallel; table and figures"),
     "plot": ("ddfsim.cmd_plot", "redraw the sweep figures (paper Fig. 3-6, accuracy) from DIR"),

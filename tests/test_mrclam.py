@@ -223,13 +223,12 @@ def test_turn_calibration_scales_and_biases_the_turn_rate():
 
 @needs_data
 def test_turn_calibration_removes_the_heading_bias(run):
-    """mrclam.yaml's replay.turn_scale / turn_rate_bias are the fit bench/
-    measure_mrclam_noise.py prints, and with them the per-step heading error of every
-    robot's odometry against Vicon has no systematic part left (before: +0.0012 rad per
-    0.4 s step on average, robot 3 +0.0024: its map bent by over a metre)."""
-    import sys
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-    from measure_mrclam_noise import fit_turn, odometry_residuals
+    """mrclam.yaml's replay.turn_scale / turn_rate_bias are the fit ``ddfsim calibrate
+    mrclam`` prints (world_server/mrclam_calibration.py), and with them the per-step heading
+    error of every robot's odometry against Vicon has no systematic part left (uncalibrated:
+    +0.0012 rad per 0.4 s step on average, robot 3 +0.0024: its map bent by over a
+    metre)."""
+    from world_server.mrclam_calibration import fit_turn, odometry_residuals
 
     cfg = cfgmod.load("mrclam.yaml", {"run.steps": 0})
     lag = cfg.replay.odometry_lag
