@@ -1,6 +1,8 @@
 """Launch configs: YAML files in ``launch_configs/`` loaded into frozen dataclasses.
 
-Every key carries its unit in ``metadata["doc"]``. Frames: the world frame is the square
+Every key carries its documentation in ``metadata["doc"]`` as ``"unit; what it does"``;
+``docs/configuration.md`` is generated from it (``python3 -m common.config_reference
+--write``, held equal by ``tests/test_config_reference.py``). Frames: the world frame is the square
 area ``[0, size] x [0, size]`` with x east, y north, angles in radians counter-clockwise from
 x. Loading rejects unknown keys (with a "did you mean" suggestion), wrong types and bad
 values with a one-line :class:`ConfigError` naming the file and the key; the CLI turns that
@@ -34,7 +36,9 @@ class ConfigError(ValueError):
 
 
 def _k(default: Any, doc: str) -> Any:
-    """A config key with its default and its documentation (unit first)."""
+    """A config key with its default and its documentation, ``"unit; what it does"`` (the
+    unit may be ``-`` or a type such as ``bool``; the reference generator splits at the
+    first ``;`` and refuses a doc without both parts)."""
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: default, metadata={"doc": doc})
     return field(default=default, metadata={"doc": doc})
@@ -475,17 +479,18 @@ class ReplayConfig:
     odometry_lag: float = _k(
         0.0,
         "s; commanded velocities take effect this long after their time stamp (actuation "
-        "lag of the robots; fit against Vicon: bench/measure_mrclam_noise.py)",
+        "lag of the robots; fit against Vicon: ddfsim calibrate mrclam PATH)",
     )
     turn_scale: float = _k(
         1.0,
         "ratio; the commanded turn rate is scaled by this before integration (a systematic "
-        "turn calibration, fit against Vicon: bench/measure_mrclam_noise.py)",
+        "turn calibration, fit against Vicon: ddfsim calibrate mrclam PATH)",
     )
     turn_rate_bias: float = _k(
         0.0,
         "rad/s; added to the commanded turn rate after turn_scale, in records commanding "
-        "motion only (a robot standing still does not turn; the same fit)",
+        "motion only (a robot standing still does not turn; fit with turn_scale: ddfsim "
+        "calibrate mrclam PATH)",
     )
     repeats: str = _k(
         "nearest",
@@ -553,7 +558,9 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
 
     Raises ConfigError with a one-line message naming the file and the key, and
     ``overrides_source`` (the command-line flags they came from) when the overrides made
-    a valid file invalid.
+    a valid file invalid. An empty or comment-only file (or ``base:`` file) is refused: a
+    file that says nothing is a mistake (a wrong or truncated file), not a request for
+    every default.
     """
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.exists() and not path.is_absolute() and (LAUNCH_DIR / path).exists():
@@ -568,7 +575,9 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
         line = getattr(getattr(exc, "problem_mark", None), "line", None)
         where = f" (line {line + 1})" if line is not None else ""
         raise ConfigError(f"{path}: not valid YAML{where}") from None
-    raw = {} if raw is None else raw
+    if raw is None:
+        # An empty (or comment-only) file is a mistake, not a request for every default.
+        raise ConfigError(f"{path}: empty config (no sections, only comments or nothing)")
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: top level must be a mapping of sections")
     raw = _resolve_base(raw, path, seen=(path.resolve(),))
@@ -592,11 +601,13 @@ def _resolve_base(raw: dict, path: Path, seen: tuple[Path, ...]) -> dict:
     if bpath in seen:
         raise ConfigError(f"{path}: base: {base} includes itself")
     try:
-        braw = yaml.safe_load(bpath.read_text()) or {}
+        braw = yaml.safe_load(bpath.read_text())
     except OSError:
         raise ConfigError(f"{path}: base: cannot read {bpath}") from None
     except yaml.YAMLError:
         raise ConfigError(f"{path}: base: {bpath} is not valid YAML") from None
+    if braw is None:
+        raise ConfigError(f"{path}: base: {bpath} is an empty config (no sections)")
     if not isinstance(braw, dict):
         raise ConfigError(f"{bpath}: top level must be a mapping of sections")
     braw = _resolve_base(braw, bpath, seen + (bpath,))

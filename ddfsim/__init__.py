@@ -14,3 +14,7 @@ import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+# The fallback of ``ddfsim --version`` when the package is not installed (pyproject.toml's
+# version is the one importlib.metadata reports; a test keeps the two equal).
+__version__ = "0.1.0"

@@ -2,7 +2,9 @@
 
 Each sub-command lives in its own module ``ddfsim/cmd_<name>.py`` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``. Known errors map to exit codes here and
-only here: a bad config is exit code 2 with its one-line message, before anything starts.
+only here: a bad config (:class:`~common.config.ConfigError`) or another bad input
+(:class:`UsageError`: a flag, a path) is exit code 2 with its one-line message, before
+anything starts.
 """
 
 from __future__ import annotations
@@ -33,6 +35,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_CONFIG = 2
+
+
+class UsageError(ValueError):
+    """Bad user input that is not a config key (a flag, an output path, no display): its
+    one-line message, prefixed ``ddfsim COMMAND:`` by :func:`main`, and exit code 2."""
+
+
+def version() -> str:
+    """The installed distribution's version (``ddfsim.__version__`` when not installed)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("ddfsim")
+    except metadata.PackageNotFoundError:
+        from ddfsim import __version__
+
+        return __version__
 
 
 def add_world_arguments(p: argparse.ArgumentParser, config_optional: bool = False) -> None:
@@ -78,6 +97,29 @@ def load_config(args: argparse.Namespace):
     return cfgmod.load(args.config, overrides, override_flags(args))
 
 
+def load_run_config(args: argparse.Namespace):
+    """:func:`load_config` of a command that runs a world, checked by :func:`require_steps`;
+    a ``--steps`` below 1 is refused naming the flag before the file is read."""
+    steps = getattr(args, "steps", None)
+    if steps is not None and steps < 1:
+        raise ConfigError(f"--steps: must be >= 1 to run, got {steps}")
+    cfg = load_config(args)
+    require_steps(args, cfg)
+    return cfg
+
+
+def require_steps(args: argparse.Namespace, cfg) -> None:
+    """ConfigError unless ``cfg`` runs at least one step. ``run.steps`` may be 0 in a
+    config (a world built and never stepped, e.g. to read a dataset's length); a run of 0
+    steps has nothing to score and would print empty results. The message names the file
+    and the flags that overrode it."""
+    if cfg.run.steps >= 1:
+        return
+    flags = override_flags(args)
+    raise ConfigError(f"{config_file(args)}{' ' + flags if flags else ''}: run.steps: must "
+                      f"be >= 1 to run, got {cfg.run.steps}")
+
+
 def config_file(args: argparse.Namespace) -> str:
     """The config file a command read, as given (the default's path when none was)."""
     from common.config import DEFAULT_CONFIG
@@ -99,6 +141,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ddfsim", description="Decentralized SLAM (DDF-SAM) experiments over Zenoh."
     )
+    parser.add_argument("--version", action="version", version=f"ddfsim {version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -119,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._module.run(args) or 0)
     except ConfigError as exc:
         print(f"ddfsim {args.command}: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except UsageError as exc:
+        print(f"ddfsim {args.command}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except KeyboardInterrupt:
         print(f"ddfsim {args.command}: interrupted", file=sys.stderr)

@@ -44,8 +44,11 @@ at every step is a quarter of a full replay's time (1890 steps x 5 robots: 44 s)
 scores, metrics.csv and the recording's metric plots are unaffected (the plots get the
 drawn steps' values).
 
-Exit codes: 0 done; 2 bad config, arguments, or a missing / malformed dataset file (one
-line naming the file); 130 interrupted.
+The run folder must be writable and hold no previous run unless ``--force`` is given (as
+for ``ddfsim run``); ``--steps`` must be at least 1.
+
+Exit codes: 0 done; 2 bad config, arguments, ``--out``, or a missing / malformed dataset
+file (one line naming the file); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -56,7 +59,8 @@ import sys
 import time
 from pathlib import Path
 
-from ddfsim.cli import add_rerun_arguments
+from ddfsim import outdir
+from ddfsim.cli import UsageError, add_rerun_arguments
 
 KINDS = ("mrclam",)
 MODES = ("memory", "pool", "processes")
@@ -83,6 +87,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="pool mode: agent processes (default 2)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/replay_<kind>_<folder>_<association>)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite a previous run in the run folder (refused without it)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     add_rerun_arguments(p)
     p.add_argument("--rerun-every", type=int, default=None, metavar="N",
@@ -107,6 +113,8 @@ def load_replay_config(args: argparse.Namespace):
             overrides["run.steps"] = int(args.steps)
         except ValueError:
             raise ConfigError(f"--steps {args.steps}: expected an integer or 'all'") from None
+        if overrides["run.steps"] < 1:
+            raise ConfigError(f"--steps: must be >= 1 to run, got {args.steps}")
     return cfgmod.load(args.config or DEFAULT_CONFIG, overrides)
 
 
@@ -261,19 +269,27 @@ def summary_rows(summary: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from common.config import ConfigError
     from world_server.mrclam import DatasetError
 
     if args.rerun_every is not None and args.rerun_every < 1:
-        print("ddfsim replay: --rerun-every must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError(f"--rerun-every: must be >= 1, got {args.rerun_every}")
+    if args.rerun_every is not None and args.mode != "memory":
+        raise UsageError("--rerun-every is for --mode memory (the world process draws its "
+                         "default)")
     cfg = load_replay_config(args)
     every = args.rerun_every or default_rerun_every(cfg)
+    out = args.out or default_out(args.kind, args.path, cfg)
+    outdir.check(out, args.force)
     try:
         cfg, world = build_world(args.kind, cfg, args.path, all_steps=args.steps == "all")
     except DatasetError as exc:
         print(f"ddfsim replay: dataset error: {exc}", file=sys.stderr)
         return 2
-    out = args.out or default_out(args.kind, args.path, cfg)
+    if cfg.run.steps < 1:
+        raise ConfigError(f"{args.config or DEFAULT_CONFIG}: run.steps: must be >= 1 to "
+                          f"run, got {cfg.run.steps}")
+    outdir.prepare(out, "ddfsim replay", force=args.force)
     from world_server.server import summary_table
 
     if args.mode != "memory":
@@ -302,13 +318,10 @@ def _replay_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
     same config (file, --set, --seed, and the resolved step count)."""
     from ddfsim.cmd_run import launch
 
-    if args.rerun_every is not None:
-        print("ddfsim replay: --rerun-every is for --mode memory (the world process draws "
-              "its default)", file=sys.stderr)
-        sys.exit(2)
     return launch(
         "ddfsim replay", cfg=cfg, mode=args.mode, out=out,
         config=args.config or DEFAULT_CONFIG, overrides=args.set, seed=args.seed,
         steps=cfg.run.steps, pools=args.pools, rerun=args.rerun, rerun_url=args.rerun_url,
-        quiet=args.quiet, world_extra=["--replay", args.kind, str(Path(args.path).resolve())],
+        quiet=args.quiet, force=args.force,
+        world_extra=["--replay", args.kind, str(Path(args.path).resolve())],
     )

@@ -17,8 +17,14 @@ prints the command that runs it (with ``--debug``) in another terminal; see
 :mod:`ddfsim.launcher`. summary.json then also has ``processes``: role, pid and exit code
 of every OS process of the run.
 
-Exit codes: 0 done; 1 a process of the run failed (named on stderr); 2 bad config or
-arguments; 130 interrupted.
+A folder that holds a previous run (any of config.yaml, metrics.csv, summary.json,
+final_estimates.json, recording.rrd) is refused unless ``--force`` is given; then its run
+files are removed first and one output line says so. An ``--out`` that cannot be written
+(a file, a path under a file, a folder without write permission) is refused too, before
+any process starts.
+
+Exit codes: 0 done; 1 a process of the run failed (named on stderr); 2 bad config,
+arguments or ``--out``; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -29,7 +35,15 @@ import signal
 import sys
 from pathlib import Path
 
-from ddfsim.cli import add_rerun_arguments, add_world_arguments, config_source, load_config
+from common.config import ConfigError
+from ddfsim import outdir
+from ddfsim.cli import (
+    UsageError,
+    add_rerun_arguments,
+    add_world_arguments,
+    config_source,
+    load_run_config,
+)
 
 MODES = ("pool", "processes", "memory")
 DEFAULT_MODE = "pool"
@@ -58,17 +72,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "dead (default 30; 600 with --detach-robot)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/<config>_s<seed>)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite a previous run in the run folder (refused without it)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     add_rerun_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args)
+    cfg = load_run_config(args)
     out = args.out or default_out(args, cfg)
+    if args.mode == "memory" and args.detach_robot is not None:
+        raise UsageError("--detach-robot needs --mode pool or processes")
+    outdir.check(out, args.force)
     if args.mode == "memory":
-        if args.detach_robot is not None:
-            print("ddfsim run: --detach-robot needs --mode pool or processes", file=sys.stderr)
-            return 2
         summary = _run_memory(args, cfg, out)
     else:
         summary = _run_processes(args, cfg, out)
@@ -91,8 +107,9 @@ def _run_memory(args: argparse.Namespace, cfg, out: Path) -> dict:
     from world_server.recorder import METRIC_COLUMNS
     from world_server.world import World
 
-    bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
     world = World(cfg, source=config_source(args, cfg))
+    outdir.prepare(out, "ddfsim run", force=args.force)
+    bar = tqdm(total=cfg.run.steps, unit="step", disable=args.quiet, leave=False)
     run_id = new_run_id()
     sink = RerunSink(out, cfg, columns=METRIC_COLUMNS, scenario=world.scenario,
                      viewer=args.rerun, url=args.rerun_url, recording_id=run_id)
@@ -117,27 +134,30 @@ def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
     # that cannot be placed (PlacementError, a ConfigError: exit code 2) is found here
     # first, before anything starts. Deterministic from the seed, so it is the world's.
     make_scenario(cfg, source=config_source(args, cfg))
+    outdir.prepare(out, "ddfsim run", force=args.force)
     return launch(
         "ddfsim run", cfg=cfg, mode=args.mode, out=out, config=args.config,
         overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
         detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
-        rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet,
+        rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet, force=args.force,
     )
 
 
 def launch(command: str, **launcher_args) -> dict | None:
     """Run a :class:`~ddfsim.launcher.Launcher` (a fresh run id, ``launcher_args`` as
     given) and return the world's summary; None when the launch failed (said on stderr).
-    A launcher argument that does not fit the config exits 2; SIGTERM stops every child
+    A launcher argument that does not fit the config, or an ``--out`` that cannot be
+    used, is a UsageError (exit code 2) before any process starts; SIGTERM stops every child
     like Ctrl-C. ``command``: the name the messages start with."""
     from ddfsim.launcher import Launcher, LaunchError
     from ddfsim.runner import new_run_id
 
     try:
         launcher = Launcher(run_id=new_run_id(), **launcher_args)
-    except ValueError as exc:
-        print(f"{command}: {exc}", file=sys.stderr)
-        sys.exit(2)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # an argument that does not fit, or --out (before any start)
+        raise UsageError(str(exc)) from None
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return launcher.run()

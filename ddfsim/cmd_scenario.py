@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ddfsim import outdir
 from ddfsim.cli import add_world_arguments, load_config
 
 
@@ -39,18 +40,19 @@ def run(args: argparse.Namespace) -> int:
     # --steps draws trajectories here; it must not also be applied as run.steps.
     steps = args.steps
     args.steps = None
+    if steps is not None and steps < 0:
+        raise cfgmod.ConfigError(f"--steps: must be >= 0, got {steps}")
     cfg = load_config(args)
+    out: Path = args.out
+    outdir.check_writable(out)
     world = World(cfg, source=str(args.config))
     scen = world.scenario
-    out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     cfgmod.dump(cfg, out / "config.yaml")
 
     traj = None
     last_links = None
     if steps is not None:
-        if steps < 0:
-            raise cfgmod.ConfigError(f"--steps: must be >= 0, got {steps}")
         poses = []
         for _ in range(steps + 1):
             ws = world.step()

@@ -12,8 +12,12 @@ about 2 s and a killed one at once. An agent that holds its token but stays sile
 marked dead by ``--report-timeout``. Either way the robot is dead from that step on
 (summary.json ``dead_robots`` / ``dead_since``) and the run goes on without it.
 
-Exit codes: 0 done; 1 cannot connect; 2 bad config; 3 agents did not join in time;
-130 / 143 interrupted (SIGINT / SIGTERM).
+The run folder is checked before connecting: it must be writable and hold no previous run
+(config.yaml, metrics.csv, summary.json, final_estimates.json, recording.rrd) unless
+``--force`` is given (then those files are removed first; one line says so).
+
+Exit codes: 0 done; 1 cannot connect; 2 bad config, arguments or ``--out``; 3 agents did
+not join in time; 130 / 143 interrupted (SIGINT / SIGTERM).
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-from ddfsim.cli import add_rerun_arguments, add_world_arguments, load_config
+from ddfsim import outdir
+from ddfsim.cli import UsageError, add_rerun_arguments, add_world_arguments, load_run_config
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONNECT = 1
@@ -42,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run id (key prefix ddf/ID/...); every agent of the run uses the same")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<config>_s<seed>)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite a previous run in the run folder (refused without it)")
     p.add_argument("--report-timeout", type=float, default=30.0, metavar="S",
                    help="a live agent that sends no report for S seconds is marked dead from "
                    "that step on; the run goes on (default 30)")
@@ -91,9 +98,13 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("ddfsim").setLevel(logging.INFO)
-    cfg = load_config(args)
-    keys.check_run(args.run_id)
+    cfg = load_run_config(args)
+    try:
+        keys.check_run(args.run_id)
+    except ValueError as exc:
+        raise UsageError(f"--run-id: {exc}") from None
     out = args.out or default_out(args, cfg)
+    outdir.check(out, args.force)
     signal.signal(signal.SIGTERM, _on_sigterm)
     replay = None
     if args.replay:
@@ -109,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         replay = (kind, path)
     else:
         world = World(cfg, source=args.config)
+    outdir.prepare(out, "ddfsim world", force=args.force)
     try:
         bus = ZenohBus.connect(args.connect)
     except (zenoh.ZError, ValueError) as exc:

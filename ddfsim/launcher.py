@@ -22,10 +22,13 @@ router outlives its run.
 Children get ``OPENBLAS_NUM_THREADS=1`` / ``OMP_NUM_THREADS=1``: with dozens of processes
 on a few cores, numpy's BLAS threads would only starve each other.
 
-The world writes the run folder; the launcher then adds ``processes`` (role, pid, exit
-code of each OS process it ran) to summary.json. ``detach_robot``: that robot's agent is
-not started; :meth:`Launcher.detached_command` is the command to run it by hand (the world
-waits ``DETACH_TIMEOUT_S`` for it to join and for each of its reports).
+The run folder is checked when the launcher is made, before any process starts
+(:mod:`ddfsim.outdir`: writable, and no previous run there unless ``force``, which the
+world is then given as ``--force``). The world writes the run folder; the launcher then
+adds ``processes`` (role, pid, exit code of each OS process it ran) to summary.json.
+``detach_robot``: that robot's agent is not started; :meth:`Launcher.detached_command` is
+the command to run it by hand (the world waits ``DETACH_TIMEOUT_S`` for it to join and for
+each of its reports).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from pathlib import Path
 from typing import TextIO
 
 from common.config import DEFAULT_CONFIG, LAUNCH_DIR, Config
+from ddfsim import outdir
 from ddfsim.cmd_agent import format_robots
 
 ROUTER_READY = "router listening on "
@@ -163,7 +167,8 @@ class Launcher:
     ``config`` / ``overrides`` (the ``--set`` items) / ``seed`` / ``steps``: passed as
     given to the world and to every agent, so all load the same config; ``cfg`` is that
     config already loaded by the caller (robot count; a bad config fails before anything
-    starts). ``out``: the run folder. ``tolerate_agent_exit``: an agent process that dies
+    starts). ``out``: the run folder; ``force``: it may hold a previous run (the world
+    overwrites it). ``tolerate_agent_exit``: an agent process that dies
     does not stop the run (the world marks its robots dead and goes on), for failure
     experiments. ``stream``: where the prefixed output goes.
 
@@ -192,6 +197,7 @@ class Launcher:
     python: str = sys.executable
     endpoint: str | None = None
     world_extra: Sequence[str] = ()  # more arguments of the world only (e.g. --replay)
+    force: bool = False
     children: list[Child] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -204,6 +210,9 @@ class Launcher:
         if self.pools < 1:
             raise ValueError(f"--pools {self.pools}: must be >= 1")
         self.out = Path(self.out).resolve()
+        # A UsageError is a ValueError: the caller's one-line message and exit code 2.
+        outdir.check_writable(self.out)
+        outdir.check_previous(self.out, self.force)
         self.config_file = config_path(self.config)
         self._lock = threading.Lock()
         self._ready = threading.Event()
@@ -256,6 +265,8 @@ class Launcher:
             cmd += ["--rerun-url", self.rerun_url]
         if self.quiet:
             cmd.append("--quiet")
+        if self.force:
+            cmd.append("--force")
         return cmd
 
     def agent_command(self, robots: list[int], *, python: str | None = None,

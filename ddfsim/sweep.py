@@ -10,7 +10,9 @@ ConfigError). ``run_sweep`` runs each point with ``ddfsim.runner.run_memory`` in
 - ``OUT/metrics.csv``: the tidy table, every run's metrics.csv rows with columns ``run``,
   one per varied key (plus ``neighborhood.k`` and ``exploration.radius`` always, which the
   figures group by), ``seed``, then the metric columns; a null value is written ``none``;
-- ``OUT/sweep.json``: the plan and each run's status, wall time and summary;
+- ``OUT/sweep.json``: the plan, each run's status, wall time and summary, and ``points``:
+  per grid point the means over its seeds (:func:`point_rows`; ``ddfsim sweep`` prints
+  them as its results table, :func:`format_points`);
 - the figures (``ddfsim.figures``), redrawn later with ``ddfsim plot OUT``.
 
 A run that raises is reported (sweep.json, stderr) and left out of the table; the others
@@ -256,9 +258,77 @@ def run_sweep(
                  for s in specs],
         "failed": sorted(set(results) - ok),
     }
+    report["points"] = point_rows(report)
     (out / "sweep.json").write_text(json.dumps(report, indent=2, default=str))
     if figures and ok:
         from ddfsim.figures import write_figures
 
         report["figures"] = [str(p) for p in write_figures(out)]
     return report
+
+
+# The mean columns of the results table: (header, field of point_rows, number format).
+POINT_COLUMNS = (
+    ("RMSE local m", "rmse_local_m", "{:.3f}"),
+    ("RMSE neighborhood m", "rmse_neighborhood_m", "{:.3f}"),
+    ("RMSE centralized m", "rmse_centralized_m", "{:.3f}"),
+    ("bytes delivered", "bytes_delivered", "{:,.0f}"),
+    ("wall s/run", "wall_s", "{:.1f}"),
+)
+
+
+def _mean(values: list) -> float | None:
+    vals = [float(v) for v in values if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def point_rows(report: dict) -> list[dict]:
+    """One row per grid point of a sweep report (:func:`run_sweep`'s dict), in plan order:
+    ``cells`` (the varied keys' values, as in the table; ``run.seed`` is not a point key),
+    ``seeds`` (runs that finished), ``failed`` (runs that did not), the means over the
+    finished runs of the landmark RMSEs ``rmse_local_m`` / ``rmse_neighborhood_m`` /
+    ``rmse_centralized_m`` (m; None when no run had one), ``bytes_delivered`` (bytes) and
+    ``wall_s`` (s per run, the run's whole time in its worker process)."""
+    keys = [k for k in report["vary"] if k != "run.seed"]
+    groups: dict[tuple, list[dict]] = {}
+    for r in report["runs"]:
+        groups.setdefault(tuple(r["cells"].get(k, "") for k in keys), []).append(r)
+    rows = []
+    for point, runs in groups.items():
+        ok = [r for r in runs if r["status"] == "ok"]
+        sums = [r["summary"] for r in ok]
+        rmse = {k: _mean([(s.get("landmark_rmse_m") or {}).get(k) for s in sums])
+                for k in ("local", "neighborhood", "centralized")}
+        rows.append({
+            "cells": dict(zip(keys, point, strict=True)),
+            "seeds": len(ok),
+            "failed": len(runs) - len(ok),
+            "rmse_local_m": rmse["local"],
+            "rmse_neighborhood_m": rmse["neighborhood"],
+            "rmse_centralized_m": rmse["centralized"],
+            "bytes_delivered": _mean([s.get("bytes_delivered") for s in sums]),
+            "wall_s": _mean([r["wall_s"] for r in ok]),
+        })
+    return rows
+
+
+def format_points(rows: Sequence[dict]) -> str:
+    """The results table of :func:`point_rows`: a header line, then one line per point
+    (the varied keys, seeds, mean RMSEs in m, mean bytes delivered, wall s per run);
+    columns separated by two spaces, numbers right-aligned, ``n/a`` where a mean has no
+    value."""
+    keys = list(rows[0]["cells"]) if rows else []
+    header = [*(keys or ["point"]), "seeds", *(c for c, _, _ in POINT_COLUMNS)]
+    lines = []
+    for r in rows:
+        seeds = str(r["seeds"]) + (f" ({r['failed']} failed)" if r["failed"] else "")
+        nums = ["n/a" if r[f] is None else fmt.format(r[f]) for _, f, fmt in POINT_COLUMNS]
+        lines.append([*(r["cells"].values() if keys else ["all runs"]), seeds, *nums])
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *lines, strict=True)]
+    nkeys = len(keys or ["point"])
+
+    def fmt_line(cells: Sequence[str]) -> str:
+        return "  ".join(str(c).ljust(w) if i < nkeys else str(c).rjust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths, strict=True))).rstrip()
+
+    return "\n".join([fmt_line(header), *(fmt_line(c) for c in lines)])
