@@ -29,8 +29,28 @@ def plot_scenario(
     links: np.ndarray | None = None,
     title: str | None = None,
 ) -> Path:
-    """Write ``path`` (PNG). ``trajectories``: (T, N, 3) true poses per step (world frame);
-    ``links``: (L, 2) robot pairs drawn between the last poses of ``trajectories``."""
+    """Write ``path`` (PNG) of :func:`scenario_figure`."""
+    fig = scenario_figure(scenario, trajectories, links, title)
+    path = Path(path)
+    fig.savefig(path)
+    return path
+
+
+# Up to this many robots each gets a legend entry of its own; more get a colorbar of ids.
+ROBOT_LEGEND_MAX = 10
+
+
+def scenario_figure(
+    scenario: Scenario,
+    trajectories: np.ndarray | None = None,
+    links: np.ndarray | None = None,
+    title: str | None = None,
+) -> Figure:
+    """The world drawn: area, obstacles, landmarks by kind, starts (heading arrows) and
+    exploration bounds; ``trajectories``: (T, N, 3) true poses per step (world frame, m,
+    rad); ``links``: (L, 2) robot pairs drawn between the last poses of ``trajectories``.
+    Each robot has a colour: a legend names it (robot 0, 1, ...) for up to
+    ``ROBOT_LEGEND_MAX`` robots, a colorbar of robot ids for more."""
     n = scenario.robots
     size = scenario.size
     inches = 8.0 if n <= 10 else 11.0
@@ -109,16 +129,32 @@ def plot_scenario(
     labels.append("robot start (heading)")
     if trajectories is not None:
         handles.append(Line2D([], [], color="tab:purple", linewidth=1.0))
-        labels.append("true trajectory (color = robot)")
+        labels.append("true trajectory")
         handles.append(Line2D([], [], color="tab:purple", marker="o", markeredgecolor="black",
                               linestyle=""))
         labels.append("robot at the last step")
-    ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
-              framealpha=0.9)
+    legend = ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                       fontsize=8, framealpha=0.9)
+    if n <= ROBOT_LEGEND_MAX:
+        ax.add_artist(legend)  # a second legend would replace the first otherwise
+        robots = [Line2D([], [], color=colors[i], linewidth=2.0) for i in range(n)]
+        ax.legend(robots, [f"robot {i}" for i in range(n)], loc="lower left",
+                  bbox_to_anchor=(1.01, 0.0), fontsize=8, framealpha=0.9, title="colour",
+                  title_fontsize=8)
+    else:
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import ListedColormap, Normalize
+
+        # The robots' own colours, one band per id.
+        mappable = ScalarMappable(norm=Normalize(vmin=-0.5, vmax=n - 0.5),
+                                  cmap=ListedColormap(colors))
+        bar = fig.colorbar(mappable, ax=ax, location="right", fraction=0.03, pad=0.01,
+                           shrink=0.45, anchor=(0.0, 0.0),
+                           ticks=np.unique(np.linspace(0, n - 1, 6).round()))
+        bar.set_label("robot id (colour)", fontsize=8)
+        bar.ax.tick_params(labelsize=8)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def _robot_colors(n: int) -> np.ndarray:

@@ -302,3 +302,33 @@ def test_cmd_run_placement_error_exits_2_before_anything_starts(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert "launch_configs/default.yaml --set/--seed (seed 3): world.landmarks" in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("robots", [3, 10, 11, 30])
+def test_scenario_figure_says_which_colour_is_which_robot(robots):
+    from matplotlib.colors import to_rgba
+
+    from ddfsim.plot_scenario import ROBOT_LEGEND_MAX, scenario_figure
+
+    cfg = Config().with_overrides({"robots.count": robots, "world.size": 40.0})
+    sc = make_scenario(cfg)
+    traj = np.repeat(sc.starts[None], 4, axis=0)
+    fig = scenario_figure(sc, traj)
+    ax = fig.axes[0]
+    # The colour of robot i's trajectory line (the lines drawn first, one per robot).
+    drawn = [to_rgba(line.get_color()) for line in ax.get_lines()[:robots]]
+    if robots <= ROBOT_LEGEND_MAX:
+        legend = ax.get_legend()
+        names = [t.get_text() for t in legend.get_texts()]
+        assert names == [f"robot {i}" for i in range(robots)]
+        key = [to_rgba(h.get_color()) for h in legend.legend_handles]
+        assert key == drawn
+        assert len(fig.axes) == 1  # no colorbar
+    else:
+        assert len(fig.axes) == 2, "a colorbar of robot ids"
+        # The colorbar's solids: the robots' colours, one band per id.
+        (solids,) = [c for c in fig.axes[1].collections if c.get_cmap().N == robots]
+        cmap, norm = solids.get_cmap(), solids.norm
+        for i in (0, robots // 2, robots - 1):
+            assert to_rgba(cmap(norm(i))) == drawn[i], i
+        assert norm(-0.5) == 0.0 and norm(robots - 0.5) == 1.0
