@@ -26,7 +26,9 @@ from typing import Any, TypeVar
 import msgspec
 import numpy as np
 
-# 2: Outgoing carries each map once (Outgoing.maps, MapRef).
+# The wire schema's version, in every message's ``v``: decode refuses any other, so two
+# processes built from different schemas fail loudly instead of misreading each other.
+# Raised whenever a message's fields or their meaning change.
 SCHEMA_VERSION = 3
 
 _DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
@@ -222,10 +224,11 @@ class NeighborhoodMap(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     ``xy`` (n, 2) float64 m and ``cov`` (n, 4) float64 m^2 (each landmark's 2x2 covariance,
     row major); ``members`` (M, 3) int64 rows ``[landmark row, robot, local id]``, the
-    correspondences fused into each landmark, rows ascending by landmark. Why columns: a
-    report of 150 landmarks as :class:`NeighborhoodLandmark` structs took 200 us to decode
-    and the world decodes 50 reports a step; arrays decode at memcpy speed and the scorer
-    works on arrays anyway.
+    correspondences fused into each landmark, rows ascending by landmark. Why columns: the
+    world decodes every robot's report every step, and a struct per landmark
+    (:class:`NeighborhoodLandmark`) costs a Python object each to decode, where arrays
+    decode at memcpy speed; the scorer works on arrays anyway (docs/decisions.md, "The
+    neighborhood report by column").
     """
 
     xy: Array
@@ -333,8 +336,8 @@ def _check_arrays(obj: Any, path: str) -> None:
     """Walk a decoded message and validate every Array and float on the way.
 
     Dispatch is on the exact type, and leaves are skipped before a path is formatted:
-    a message holds dozens of integers (ids, steps, contacts) and the walk of every
-    message twice (world and agent) was 2 % of a paper_50 run."""
+    a message holds dozens of integers (ids, steps, contacts), and every message is walked
+    twice (by the world and by an agent), so this walk is on every step's path."""
     t = type(obj)
     if t in _LEAVES:
         return
@@ -474,7 +477,8 @@ def decode(
 
 @functools.lru_cache(maxsize=256)
 def _triu(m: int) -> tuple[np.ndarray, np.ndarray]:
-    # np.triu_indices builds two m x m masks per call: it was 7 % of a 50-robot run.
+    # np.triu_indices builds two m x m masks per call, and every map packed or unpacked
+    # needs them: cached per size.
     iu = np.triu_indices(m)
     for a in iu:
         a.setflags(write=False)
@@ -507,9 +511,9 @@ def mirror_triangle(t: np.ndarray) -> np.ndarray:
 def unpack_upper(u: np.ndarray, m: int) -> np.ndarray:
     """The symmetric m x m matrix from :func:`pack_upper`'s output.
 
-    One scatter into the upper triangle, then :func:`mirror_triangle`: the scatter into
-    the transposed view it replaced wrote across rows, and was most of a received map's
-    decoding (218 -> 32 us at 60 landmarks)."""
+    One scatter into the upper triangle (row-major, contiguous writes), then
+    :func:`mirror_triangle`; a scatter into the transposed view would write across rows
+    (docs/decisions.md, "A received map's information unpacked by one scatter")."""
     h = np.zeros(m * m)
     h[_triu_flat(m)] = u
     return mirror_triangle(h.reshape(m, m))

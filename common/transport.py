@@ -298,8 +298,8 @@ class _Hub:
         self.watches: list[_MemWatch] = []
         self.tokens: dict[str, int] = {}
         # concrete key -> the subscriptions it matches, in subscription order; cleared on
-        # every (un)subscribe. Matching every publication against every subscription was
-        # 5 % of a 50-robot run.
+        # every (un)subscribe, so a publication is matched against every subscription only
+        # the first time its key is seen.
         self.routes: dict[str, list[_MemSubscription]] = {}
 
 

@@ -360,9 +360,10 @@ class _RowBuffer:
     """Per-step rows of the high-volume entities, sent as one ``send_columns`` call per
     entity and archetype instead of one ``log`` call per entity and step.
 
-    Why: a 50-robot run logged about 250 entities a step, and the per-call cost of
-    ``log`` (archetype construction, Arrow conversion, one chunk each) was most of the
-    world's recording time. The recording holds the same components at the same steps.
+    Why: a 50-robot run has about 250 such entities, and the per-call cost of ``log``
+    (archetype construction, Arrow conversion, one chunk each) would dominate the world's
+    recording time at one call per entity and step. The recording holds the same
+    components at the same steps.
     A ``Clear`` logged directly at a later step still wins over these rows (the store
     orders by step, not by arrival), so rows may go out after it.
 
@@ -435,8 +436,6 @@ class RerunSink:
     synthetic 50 robots x 100 steps: 8.6 MB). Metric series are sent as columns: every
     step when live, else at the end (or every 500 steps); so are the truth and estimate
     points (:class:`_RowBuffer`: every step when live, else every ``ROWS_FLUSH_STEPS``).
-    Cost here (a synthetic 50 robots x 60 steps, file only): 0.48 ms per robot and step,
-    1.38 ms when each row was its own ``log`` call.
     """
 
     def __init__(
@@ -565,9 +564,8 @@ class RerunSink:
 
     def _log_styles(self, n_robots: int) -> None:
         """Static styling, logged once: each robot's truth colour, size and label (so each
-        step sends only positions: a robot's truth and trail logged 2.5x faster; these
-        entities are never cleared, and a clear may hide static data too), and the metric
-        series' names and colours per robot."""
+        step sends only positions; these entities are never cleared, since a clear may
+        hide static data too), and the metric series' names and colours per robot."""
         rec = self.rec
         for r in range(n_robots):
             color = self._color(r)

@@ -196,7 +196,7 @@ class Agent:
         if prior is None and self._unchanged(entry, a, b):
             # Incremental tracking: the same landmarks on both sides, barely moved since the
             # verification, give the same pairs; at paper scale most new versions only
-            # refine the means, and re-verifying them was most of the tracking time.
+            # refine the means, and re-verifying each would be most of the tracking time.
             entry.key = versions
             return entry.match
         failures = 0
@@ -204,9 +204,9 @@ class Agent:
             # A full search that failed is only worth repeating when an overlap became
             # likely: the other robot is in contact now (robots in comms range see the
             # same landmarks) and the maps gained landmarks; otherwise after a wait. Both
-            # the growth and the wait double with every failure: at paper scale 98 % of
-            # the full searches failed (pairs in range whose maps do not overlap, re-tried
-            # at every new landmark) and they were most of the agents' time.
+            # the growth and the wait double with every failure: at paper scale most pairs
+            # in range have maps that do not overlap, and re-trying their searches at every
+            # new landmark would be most of the agents' time.
             failures = entry.failures
             asc = self.cfg.association
             backoff = 2 ** min(failures - 1, 4)
@@ -311,7 +311,8 @@ class Agent:
             ):
                 # A match of older versions, to robots outside the neighborhood: good
                 # enough to rank them (re-tracking every matched robot at every new
-                # version was a third of the matching time); re-tracked once chosen.
+                # version would cost a large share of the matching time); re-tracked once
+                # chosen.
                 matches[r] = e.match
                 stale.add(r)
                 continue

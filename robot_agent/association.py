@@ -345,18 +345,22 @@ class MatchParams:
     margin: int = 2  # count; quality (inliers - conflicts) over the best different hypothesis
     # ratio; ... and at least this many times its quality (cfg.association.
     # match_runner_ratio). At paper scale (thousands of searches a run) a chance alignment
-    # of 7 with a runner-up of 5 passed the margin and corrupted a neighborhood for the
-    # rest of the run (paper_50.yaml, robot 42 at step 172: 7 inliers, all wrong).
+    # can pass the margin alone: on paper_50.yaml without the ratio, robot 42 at step 172
+    # accepted 7 inliers, all wrong, over a runner-up of 5, and its neighborhood stayed
+    # corrupted for the rest of the run (docs/decisions.md, "Chance alignments refused at
+    # paper scale").
     runner_ratio: float = 1.0
     # m; inlier fit RMS above this is refused (cfg.association.match_max_rms; inf = none).
-    # Traced on paper_50.yaml (bench/trace_matches.py): true matches 0.02-0.074 m, the
-    # chance alignments that still passed 0.187-0.303 m (7-8 inliers, runner-up 2-3).
+    # On paper_50.yaml, every match checked against truth: true matches fit at 0.02-0.074
+    # m, the chance alignments that passed the other gates at 0.187-0.303 m (7-8 inliers,
+    # runner-up 2-3).
     max_rms: float = float("inf")
     # chi2 (2 dof) per inlier; a larger mean is refused (cfg.association.match_max_chi2).
-    # bench/judge_matches.py on paper_bound_r10.yaml, 260 steps: 198 true matches at mean
-    # chi2 0.06-2.76 (median 0.50), the 6 chance alignments (6 inliers each, all wrong,
-    # RMS 0.12-0.14 m: under max_rms) at 3.07-5.76. The covariances scale the test with the
-    # maps (an RMS limit cannot: far landmarks of a large map are honestly that uncertain).
+    # Every match accepted on paper_bound_r10.yaml in 260 steps, judged against truth: 198
+    # true matches at mean chi2 0.06-2.76 (median 0.50), the 6 chance alignments (6
+    # inliers each, all wrong, RMS 0.12-0.14 m: under max_rms) at 3.07-5.76. The
+    # covariances scale the test with the maps (an RMS limit cannot: far landmarks of a
+    # large map are honestly that uncertain).
     max_chi2: float = float("inf")
     conflict_radius: float = 1.0  # m; a non-inlier this close to a landmark is a conflict
     # (about the world's minimum landmark separation: two true landmarks are never closer;
@@ -515,7 +519,7 @@ def _row_keys(rows: np.ndarray) -> np.ndarray:
     """One int64 key per row of a (k, c) integer array, ordered as the rows are
     lexicographically (mixed radix over each column's range), so ``np.unique`` over the
     keys gives the rows ``np.unique(axis=0)`` would, in its order: over rows it sorts
-    structured views and was slower. The ranges here (landmark rows, hypothesis cells)
+    structured views, which is slower. The ranges here (landmark rows, hypothesis cells)
     stay far below 2**63 in product."""
     if rows.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
@@ -570,7 +574,7 @@ class _Maps:
 
     The gate, its refinement and the batch score run compiled
     (:mod:`robot_agent.match_kernels`): at paper scale the maps hold tens of landmarks and
-    numpy's fixed cost per call was most of each verification.
+    numpy's fixed cost per call would be most of each verification.
     """
 
     def __init__(self, a, cov_a, b, cov_b, p: MatchParams) -> None:

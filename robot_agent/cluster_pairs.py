@@ -4,7 +4,7 @@ Where landmarks stand in tight clusters (MRCLAM run 6: 2-3 members 0.18-0.36 m a
 map-matching transform finds which cluster is which reliably, but gating each landmark
 against its nearest neighbour under that transform pairs the wrong members: each map is
 off by about 0.1 m, mostly as a smooth distortion that moves a whole cluster together. On
-run 6's re-associated maps (``agent.reassociate_every: 100``) 24 of 69 gated pairs were
+run 6's re-associated maps (``agent.reassociate_every: 100``) 24 of 69 gated pairs are
 wrong. Inside one cluster the members' *relative* positions are much better (0.01-0.07 m)
 than their absolute ones, so this module pairs members cluster by cluster with a free
 translation per cluster:

@@ -2,9 +2,9 @@
 
 The local graph is linearized at the current estimate and every pose is eliminated
 (Schur complement). gtsam does it: ``lin.eliminatePartialSequential(pose KeyVector)``
-(COLAMD ordering of the poses; measured here the fastest exact option: 12 ms against 44 ms
-for the chronological ordering and 14 ms for ``lin.marginal`` on 400 poses / 97 landmarks),
-then ``rest.hessian(landmark ordering)``. The result equals
+(COLAMD ordering of the poses, the fastest of the exact options measured, against the
+chronological ordering and ``lin.marginal``: docs/decisions.md, "Condensing by partial
+elimination"), then ``rest.hessian(landmark ordering)``. The result equals
 ``gtsam.Marginals(graph, estimate).jointMarginalInformation(landmarks)`` (the tests hold
 that to 1e-9 relative).
 
@@ -117,7 +117,7 @@ class Condensed:
             inv, info = lapack.dpotri(low, lower=1)
             if info == 0:
                 # dpotri writes the lower half; the upper is the factor's, zero. One sum
-                # instead of two np.tril masks, a third of this property's time.
+                # (mirror_triangle) makes it symmetric, cheaper than two np.tril masks.
                 return _read_only(mirror_triangle(inv))
         return _read_only(np.linalg.inv(self.information))
 

@@ -2,8 +2,8 @@
 
 gtsam calls the transform factor's Python callback (``neighborhood._transform_factor``) at
 every linearization and error evaluation of Levenberg-Marquardt, about ten times a solve;
-on maps of tens of landmarks its numpy expressions were mostly fixed cost per call. This
-does the same arithmetic in one compiled call.
+on maps of tens of landmarks the same arithmetic in numpy expressions is mostly fixed cost
+per call. This does it in one compiled call.
 
 Frames and units: ``flat`` holds the map's landmarks in the owner's frame (m), stacked
 ``[x0, y0, x1, y1, ...]`` in the variables' point order; ``(tx, ty, theta)`` (m, rad) is the

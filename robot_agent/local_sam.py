@@ -63,9 +63,9 @@ def measurement_points(pose: gtsam.Pose2, measurements: np.ndarray) -> np.ndarra
 def default_isam2_params() -> gtsam.ISAM2Params:
     """ISAM2 parameters of LocalSAM: relinearize every step, threshold 0.05.
 
-    gtsam's defaults (0.1, every 10th update) left landmark estimates up to 9 mm from the
-    batch optimum on a 400-step run (measured); these leave 4 mm for 1.5 ms instead of
-    1.3 ms per step. The condensed map is linearized at this estimate.
+    Why not gtsam's defaults (0.1, every 10th update): on a 400-step run they leave
+    landmark estimates up to 9 mm from the batch optimum, these 4 mm, for 1.5 ms per step
+    instead of 1.3 ms. The condensed map is linearized at this estimate.
     """
     p = gtsam.ISAM2Params()
     p.setRelinearizeThreshold(0.05)
@@ -194,13 +194,13 @@ class LocalSAM:
         [x, y, theta] in the body frame of the predicted pose, gtsam's Pose2 convention),
         then each landmark (x, y in the own frame) in the order given. The joint marginal of
         the newest pose and the landmarks comes from the pose joint of the condensed map
-        (:meth:`set_pose_joint`) when one is of the current estimate, else from ISAM2
-        (``jointMarginalCovariance``, about 1 ms at 15 landmarks and 2.4 ms at 30, where the
-        joint's Cholesky factor gives them in 0.2 ms). The two differ by linearization: the
-        condensed map's at the current estimate for its last ``condense_lag`` steps, ISAM2's
-        where each variable was last relinearized; against ``gtsam.Marginals`` of the
-        whole graph at the estimate (robot 0 of paper_50 at step 300, 15 landmarks) the
-        diagonal was within 1.1 % from the pose joint, 2.5 % from ISAM2. The pose block is
+        (:meth:`set_pose_joint`) when one is of the current estimate, since that joint's
+        Cholesky factor gives them several times cheaper, else from ISAM2
+        (``jointMarginalCovariance``). The two differ by linearization: the condensed map's
+        at the current estimate for its last ``condense_lag`` steps, ISAM2's where each
+        variable was last relinearized; against ``gtsam.Marginals`` of the whole graph at
+        the estimate the pose joint's diagonal is the closer of the two (docs/decisions.md,
+        "Local association gates with the condensed map's pose joint"). The pose block is
         propagated through the odometry: a body perturbation ``xi`` of ``x_{k-1}`` becomes
         ``Ad(u^-1) xi`` at ``x_k = x_{k-1} u``, plus the odometry noise. Cross covariances
         matter: pose and recently seen landmarks are strongly correlated, and ignoring that

@@ -2,8 +2,9 @@
 
 Map matching (:mod:`robot_agent.association`) verifies a transform hypothesis between two
 constellations thousands of times a run. At paper scale the maps hold tens of landmarks,
-so in numpy each verification was a few dozen calls of fixed cost on tiny arrays (about
-0.1 ms); these loops do the same arithmetic in one compiled call. Nearest neighbours are
+so in numpy each verification is a few dozen calls of fixed cost on tiny arrays; these
+loops do the same arithmetic in one compiled call (docs/decisions.md, "Map matching
+compiled"). Nearest neighbours are
 by brute force over A: a B landmark whose nearest A landmark is beyond the gate is no
 inlier and no conflict whichever A landmark that is, so no search radius is needed.
 

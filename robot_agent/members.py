@@ -13,13 +13,14 @@ there are. This module holds the pieces, each on plain arrays:
 - :func:`members_seen_at_once`: the number of members of a cluster as the most detections
   of it in one step (a sensor that reports each landmark at most once per step makes that
   a lower bound on the members; on run 6 it equals the true count on every robot and
-  cluster, ``bench/mrclam_member_ceiling.py``);
+  cluster: docs/decisions.md, "A cluster's member count");
 - :func:`split_cluster`: the two together, with one member per detection within a step;
 - :func:`clusters`: landmarks grouped by single linkage (which cluster a landmark is in).
 
 Used by the agents' re-association (``robot_agent/reassociate.py``), member pairing between
-maps (``robot_agent/cluster_pairs.py``) and the MRCLAM benches; :func:`point_covariances`
-also by re-localization. Pure module (numpy, scipy, gtsam).
+maps (``robot_agent/cluster_pairs.py``) and the neighborhood's clusters
+(``robot_agent/neighborhood.py``); :func:`point_covariances` also by re-localization. Pure
+module (numpy, scipy, gtsam).
 """
 
 from __future__ import annotations
@@ -72,6 +73,9 @@ def mixture(pts: np.ndarray, cov: np.ndarray, k: int, restarts: int = 8, seed: i
     """The best (highest likelihood) of ``restarts`` EM runs from k-means++ seeds drawn
     from ``seed``: ``(means (k, 2), responsibilities (n, k), log-likelihood)``. ``pts``
     (n, 2) m, ``cov`` (n, 2, 2) m^2."""
+    # A generator of its own, from a fixed seed, not a stream of the run's seed: the split
+    # is then a pure function of the detections (the same detections give the same members
+    # in every agent, pool and run); the re-association calls it with the default.
     rng = np.random.default_rng(seed)
     runs = []
     for _ in range(restarts if k > 1 else 1):

@@ -10,9 +10,9 @@ Design (exact, and light on Python callbacks):
   only i saw, those i and j share, ...) are one Vector variable ``[x0, y0, x1, y1, ...]``.
   Every landmark of a block is in every map of its robots, so a map's factor covers the
   blocks it touches whole. Why: gtsam eliminates variable by variable, and with one Point2
-  per landmark its bookkeeping of 2x2 blocks cost 3x the arithmetic (the same optimum;
-  a 94-landmark neighborhood of 4 maps: 1.1 ms to eliminate in 94 variables, 0.3 ms in 9
-  blocks; its whole LM 4.2 -> 2.1 ms).
+  per landmark its bookkeeping of 2x2 blocks costs more than the arithmetic; blocks give
+  the same optimum with a few variables instead of one per landmark (docs/decisions.md,
+  "Landmark blocks").
 * Each other robot j whose frame is unknown has a Pose2 variable ``T_j`` (pose of j's frame
   in i's frame). Its condensed map, a Gaussian on its landmarks in j's own frame, becomes
   ONE factor on ``(T_j, its landmarks)``: the whitened residual ``r = R (T_j^-1 l - x0)
@@ -242,8 +242,8 @@ def _layout(slots: Sequence[tuple[int, int]]) -> _Layout:
     key = table[:, 0]
     order = np.lexsort((table[:, 1], key))  # by variable, then by point in it
     sorted_keys = key[order]
-    # Where the variable changes; plain slices of one array per variable (np.split and
-    # one column_stack per variable were most of this function's time).
+    # Where the variable changes; plain slices of one array per variable (cheaper than
+    # np.split and one column_stack per variable, which would dominate this function).
     bounds = [0, *(np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1).tolist(), n]
     point_coords = np.empty(2 * n, dtype=np.int64)
     point_coords[0::2] = 2 * order
@@ -296,8 +296,8 @@ def _linear_factor(
     for k, c in zip(layout.keys, layout.cols, strict=True):
         values.insert(int(k), np.ascontiguousarray(lp[c].reshape(-1), dtype=float))
     # Held as a HessianFactor (A'A formed once here): the factor is linear, and as a
-    # JacobianFactor every elimination and information matrix of the solve formed A'A of
-    # its dense 2n x 2n block again (the largest cost inside gtsam's Levenberg-Marquardt).
+    # JacobianFactor every elimination and information matrix of the solve would form A'A
+    # of its dense 2n x 2n block again (the largest cost inside gtsam's LM).
     hessian = gtsam.HessianFactor(_jacobian_factor(layout.blocks(a), b))
     return gtsam.LinearContainerFactor(hessian, values)
 
@@ -379,8 +379,8 @@ def _dense_marginals(
     order = gtsam.Ordering()
     for key in list(landmark_keys) + list(other_keys):
         order.push_back(int(key))
-    # gtsam sums the factors' own Gram matrices (block-sparse; with landmark blocks it took
-    # 0.23 ms where the dense Jacobian and A'A took 0.43 ms at 94 landmarks).
+    # gtsam sums the factors' own Gram matrices (block-sparse with landmark blocks, so
+    # cheaper than the dense Jacobian's A'A).
     h, _ = graph.linearize(values).hessian(order)
     n = sum(values.atVector(int(k)).shape[0] for k in landmark_keys) // 2
     idx = np.arange(n)
@@ -796,8 +796,8 @@ def solve_neighborhood(
             and covariance_method == "dense" and own.cholesky is not None):
         # The owner's map alone: the neighborhood is its own Gaussian, whose mean and
         # marginals the map already holds (matching reads them too), so there is nothing
-        # to solve (Levenberg-Marquardt took two iterations, about 1 ms, to find that
-        # mean to its tolerance; a fifth of paper_50's refreshes are of a lone map).
+        # to solve (Levenberg-Marquardt would take two iterations to reach that mean to its
+        # tolerance; a fifth of paper_50's refreshes are of a lone map).
         # Only for a positive definite information: otherwise the solve's factor is an
         # eigen square root with negative eigenvalues clipped, which the plain inverse
         # is not.

@@ -45,8 +45,9 @@ def run():
 
 
 def _cfg(**over):
-    # These tests were written for (and their numbers measured at) 0.2 s steps, the
-    # dataset's native rhythm; mrclam.yaml replays at 0.4 s for run time (see its header).
+    # These tests replay at 0.2 s steps, the dataset's native rhythm, which their numbers
+    # are for; mrclam.yaml replays at 0.4 s for run time (docs/experiments.md, "How
+    # mrclam.yaml is set").
     base = {"sensing.range": 10.0, "run.steps": 0, "replay.dt": 0.2, "motion.dt": 0.2}
     base.update(over)
     return cfgmod.load("mrclam.yaml", base)
@@ -243,8 +244,8 @@ def test_turn_calibration_removes_the_heading_bias(run):
     ok_p, ok_c = np.abs(e_plain) < 0.1, np.abs(e_cal) < 0.1
     assert e_plain[ok_p].mean() > 0.001
     assert abs(e_cal[ok_c].mean()) < 0.0002
-    # The config's heading sigma is the calibrated per-step std (as the uncalibrated one
-    # was: every step, glitches included).
+    # The config's heading sigma is the calibrated per-step std over every step, glitches
+    # included.
     assert e_cal.std() == pytest.approx(cfg.motion.odometry_sigma_theta, abs=5e-4)
 
 

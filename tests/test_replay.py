@@ -153,11 +153,11 @@ def test_known_association_accuracy(known):
 @needs_data
 @pytest.mark.slow
 def test_unlabeled_association_accuracy(unlabeled):
-    """Measured with the agents of this writing (mrclam.yaml: relocalization,
-    re-association every 100 steps dropping rarely seen members, cluster-by-cluster member
-    pairs, outvoted copies kept as their centroids, chained neighbours): neighborhood
-    0.060 m against a centralized 0.033 m, so 1.79 x (0.069 m with the outvoted copies
-    dropped, 0.140 m before outvoting, 0.918 m with plain nearest neighbour)."""
+    """With mrclam.yaml's agents (relocalization, re-association every 100 steps dropping
+    rarely seen members, cluster-by-cluster member pairs, outvoted copies kept as their
+    centroids, chained neighbours) the neighborhood is within 2 x the centralized RMSE: it
+    reaches 0.060 m against 0.033 m, 1.79 x (docs/experiments.md; what each of those
+    settings contributes is in docs/decisions.md, "Fusion")."""
     summary, _, _ = unlabeled
     rm = summary["landmark_rmse_m"]
     assert rm["centralized"] <= 0.08, rm
@@ -171,8 +171,7 @@ def test_unlabeled_association_accuracy(unlabeled):
     reason="unlabeled: 0 of 94 (checkpoint, robot, landmark it never measured) held within "
     "0.3 m; no unlabeled map matched another before step 500 (every neighborhood is the own "
     "map alone until then), robot 0's not before step 1130: at step 700 its local map holds "
-    "6 landmarks 0.57 m off and matches no map even with every match gate loosened "
-    "(measured at a9ba2d8)"))])
+    "6 landmarks 0.57 m off and matches no map even with every match gate loosened"))])
 def test_landmarks_a_robot_never_saw_reach_its_map(mode, request):
     """Robots 0 and 3 first measure landmarks 0-7 140 to 540 s into the run: before that,
     the robots that did map them must have put them in their neighborhood maps."""

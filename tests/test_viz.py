@@ -380,10 +380,10 @@ def test_agent_debug_stream(tmp_path):
 def test_view_missing_recording(tmp_path, capsys):
     from ddfsim.cli import main
 
-    assert main(["view", str(tmp_path)]) == 1
+    assert main(["view", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no recording at" in err and RECORDING_FILE in err
-    assert main(["view", str(tmp_path / "nope")]) == 1
+    assert main(["view", str(tmp_path / "nope")]) == 2
     (tmp_path / RECORDING_FILE).write_bytes(b"")
     assert main(["view", str(tmp_path), "--print"]) == 0
     out = capsys.readouterr().out

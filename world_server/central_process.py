@@ -4,24 +4,26 @@ The reference (:class:`~world_server.scoring.CentralizedReference`: every robot'
 measurements with true ids, solved in batch at every checkpoint) is scoring only. Brought
 up to date every ``run.centralized_every`` steps, one checkpoint of paper_50 takes seconds
 (from 1 s at step 50 to about 10 s at step 399). gtsam holds the GIL, so in the world's
-loop such a solve stalled the agents: they finish the one step the pipelined loop gives
-them ahead and wait.
-:class:`ProcessCentral` runs the reference in a child process instead; the Recorder
-writes a checkpoint's rows once its RMSE arrives. :class:`InlineCentral` (memory mode,
-where nothing overlaps anyway) computes it at once. Both run the same code on the same
-inputs in the same order, so they give identical numbers. Where the reference itself fails
-(gtsam raises), inline ends the run, as it always did; in a child it costs only the
-reference (NaN, and a warning with the error).
+loop such a solve would stall the agents: they finish the one step the pipelined loop
+gives them ahead and wait.
+:class:`ProcessCentral` runs the reference in a child process; the Recorder writes a
+checkpoint's rows once its RMSE arrives. :class:`InlineCentral` (memory mode, where
+nothing overlaps anyway) computes it at once. Both run the same code on the same inputs in
+the same order, so they give identical numbers. Where the reference itself fails (gtsam
+raises), inline ends the run; in a child it costs only the reference (NaN, and a warning
+with the error).
 
 The child is the world's own (``multiprocessing``, spawn): one pipe carries the world's
 per-step truth and sensing to it, another RMSEs and landmarks back, never a mesh message.
 Two things keep it off the agents' critical path. The world never waits to hand it a step:
-a sender thread writes to the pipe, so a child busy with a checkpoint (seconds) no longer
-blocks the world once the pipe is full (it was a socket pair holding 176 KB, eleven steps of
-paper_50 at 16 KB each), which had held every agent waiting for its next input. And the
-child runs at the lowest CPU priority (``CHILD_NICE``): its work can wait, and takes the
-cores when the lockstep loop leaves one idle (a pool done with its robots while the other
-finishes, the world gating).
+a sender thread writes to the pipe and holds what the child has not read, so a child busy
+with a checkpoint (seconds) does not block the world when the pipe is full (a Linux pipe
+buffers 64 KB, four steps of paper_50 at 16 KB each), which would hold every
+agent waiting for its next input. And the child runs at the lowest CPU priority
+(``CHILD_NICE``): its work can wait, and takes the cores when the lockstep loop leaves one
+idle (a pool done with its robots while the other finishes, the world gating). The
+measurements are in docs/decisions.md, "The centralized reference in a niced child
+process".
 """
 
 from __future__ import annotations

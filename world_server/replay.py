@@ -26,7 +26,7 @@ and the unchanged agents run on real data. What it does with the dataset:
   the per-step heading error); see :class:`DeadReckoning`. The odometry of step k is the
   motion from ``t_{k-1}`` to ``t_k`` in the body frame at ``t_{k-1}``. Its sigmas are
   ``motion.odometry_sigma_xy`` / ``odometry_sigma_theta``, per step: fit them for
-  ``replay.dt`` (``bench/measure_mrclam_noise.py``).
+  ``replay.dt`` (``ddfsim calibrate mrclam PATH --dt S``).
 - *Measurements*: a detection at time t belongs to the step whose window
   ``[t_k - dt/2, t_k + dt/2)`` holds t. With ``replay.compensate`` it is re-expressed in
   the body frame at ``t_k`` through the dead-reckoned motion between t and ``t_k`` (the

@@ -99,9 +99,9 @@ def _pair_count(*cols: np.ndarray) -> int:
     """Pairs of rows equal in every column (the sum of C(count, 2) over groups).
 
     The integer columns are packed (offset by their minimum) into one int64 key per row, mixed
-    radix, and counted with a 1-D sort: ``np.unique(..., axis=0)`` sorts structured rows
-    and was most of the scorer's time (60 calls per step at paper scale). Columns whose
-    ranges would overflow 63 bits fall back to it.
+    radix, and counted with a 1-D sort: ``np.unique(..., axis=0)`` sorts structured rows,
+    which costs many times more, and the scorer counts pairs 60 times a step at paper
+    scale. Columns whose ranges would overflow 63 bits fall back to it.
     """
     if cols[0].size == 0:
         return 0
@@ -404,10 +404,11 @@ class CentralizedReference:
     :meth:`checkpoint` is one batch Levenberg-Marquardt solve of the whole graph so far,
     started from the last checkpoint's solution (the poses added since dead-reckoned from
     it, new landmarks placed from their first sighting): the centralized optimum at that
-    step. ISAM2, brought up to date every 50 steps with two extra relinearizations, had been
-    up to 4x that optimum's landmark RMSE in between (paper_50 at step 250: 0.112 m against
-    0.026 m), and its final batch solve cost as much as all the checkpoints. :meth:`solve`
-    is the checkpoint of everything added.
+    step. A batch solve, not ISAM2: ISAM2 brought up to date only at checkpoints lags the
+    optimum in between, so its curve would not be the centralized optimum, and its final
+    batch solve would cost as much as all the checkpoints (docs/decisions.md, "The
+    centralized reference: a batch solve at every checkpoint"). :meth:`solve` is the
+    checkpoint of everything added.
     """
 
     def __init__(
@@ -514,13 +515,11 @@ class CentralizedReference:
         return {t: np.asarray(est.atPoint2(self.landmark_key(t))) for t in sorted(self._seen)}
 
     SOLVE_MAX_ITERATIONS = 100
-    # Relative (and absolute) error decrease at which a solve stops: gtsam's default.
-    # At 1e-10 the paper_50 checkpoints took 102 s in all against 56 s (both with QR then
-    # re-solving every checkpoint, see _batch), to the same landmark RMSE at every
-    # checkpoint (5-6 digits; final 0.024496 m), and that tighter solve was no nearer the
-    # optimum: it ended where Levenberg-Marquardt's lambda had climbed to 1e3-1e5 on the
-    # ill-conditioned system (robots held only by their loose start priors), at step 399
-    # 0.78 higher in error (0.5 chi2 of 170,847) than this one.
+    # Relative (and absolute) error decrease at which a solve stops: gtsam's default. A
+    # tighter tolerance gives the same landmark RMSE at every checkpoint (5-6 digits) for
+    # about twice the time, and no nearer the optimum: it ends where Levenberg-Marquardt's
+    # lambda has climbed to 1e3-1e5 on the ill-conditioned system (robots held only by
+    # their loose start priors). docs/decisions.md, "The reference's tolerance and solver".
     SOLVE_TOLERANCE = 1e-5
 
     def solve(self) -> gtsam.Values:
@@ -548,17 +547,18 @@ class CentralizedReference:
 
         Cholesky first; QR where gtsam finds the normal equations indeterminate, or where
         Cholesky did not converge within ``SOLVE_MAX_ITERATIONS``, or gave up at LM's
-        largest lambda without lowering the error at all. paper_50 at 400 steps (20,000
-        poses): from an ISAM2 estimate it solved in 18.0 s with Cholesky against 28.7 s with
-        QR, both in 7 iterations to the same error and landmark RMSE (0.02449 m); from the
-        checkpoint 50 steps before, in 4 iterations.
+        largest lambda without lowering the error at all. Cholesky because it is the cheaper:
+        on paper_50 at 400 steps (20,000 poses) QR takes about 1.6 times as long to the same
+        error and landmark RMSE; from the checkpoint 50 steps before, the solve takes about
+        4 iterations.
 
         Giving up at the largest lambda after lowering the error is how these solves end
         once converged: the last iteration finds no smaller error at any damping (on a
         system this ill-conditioned, some Cholesky solves fail). Every paper_50 checkpoint
-        from step 100 on ended so, and QR from there changed neither the error nor the
-        landmark RMSE in their 6 digits while it doubled the checkpoints' time (41.7 ->
-        87.2 s, the world alone): it runs only when Cholesky made no progress."""
+        from step 100 on ends so, and QR from there changes neither the error nor the
+        landmark RMSE in their 6 digits while it doubles the checkpoints' time (the
+        measurement is in docs/decisions.md, "The reference's tolerance and solver"): it
+        runs only when Cholesky made no progress."""
         if self.graph.size() == 0:
             return gtsam.Values(start)
         try:

@@ -2,9 +2,9 @@
 
 The world scores every robot's neighborhood at every step (50 robots x 400 steps at paper
 scale). Its correspondence counts are six pair counts over the neighborhood's members;
-in numpy each was a sort of packed keys with a dozen calls of fixed cost around it, on
-arrays of a few hundred members, and the six were the largest part of the scorer's time.
-Here they are one compiled call.
+in numpy each is a sort of packed keys with a dozen calls of fixed cost around it, on
+arrays of a few hundred members, and the six together would be the largest part of the
+scorer's time. Here they are one compiled call.
 
 Each column is first replaced by its rank among the column's distinct values, so the
 packed key of up to three columns stays below ``n**3`` whatever values a report carries
