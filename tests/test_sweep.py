@@ -124,23 +124,31 @@ def check_figures(out: Path):
                     key=lambda v: (v == "none", float(v) if v != "none" else 0))
     assert len(ks) == 2 and len(bounds) == 2
 
+    # Every run config is its own line (nothing pooled): fig3 coloured by K, fig4-6 by bound.
     lines = lines_of(figs["fig3_neighborhood_time.png"].axes[0])
-    assert set(lines) == {k_label(k) for k in ks}
+    assert set(lines) == {f"{k_label(k)}, {bound_label(b)}" for k in ks for b in bounds}
     for k in ks:
-        sub = [r for r in rows if r["neighborhood.k"] == k]
-        assert_series(lines[k_label(k)], mean_by_step(sub, "neighborhood_time_s", 1e3))
+        for b in bounds:
+            sub = [r for r in rows if r["neighborhood.k"] == k and r["exploration.radius"] == b]
+            assert_series(lines[f"{k_label(k)}, {bound_label(b)}"],
+                          mean_by_step(sub, "neighborhood_time_s", 1e3))
 
     for name, column, scale in (("fig4_neighborhood_size.png", "neighborhood_landmarks", 1.0),
                                 ("fig5_message_size.png", "bytes_in", 1e-3),
                                 ("fig6_correspondences.png", "correspondences", 1.0)):
         lines = lines_of(figs[name].axes[0])
-        assert set(lines) == {bound_label(b) for b in bounds}, name
+        assert set(lines) == {f"{bound_label(b)}, {k_label(k)}" for b in bounds for k in ks}, name
         for b in bounds:
-            sub = [r for r in rows if r["exploration.radius"] == b]
-            assert_series(lines[bound_label(b)], mean_by_step(sub, column, scale))
-        # The band is the 10-90th percentile: its extent matches the table's.
+            for k in ks:
+                sub = [r for r in rows
+                       if r["exploration.radius"] == b and r["neighborhood.k"] == k]
+                assert_series(lines[f"{bound_label(b)}, {k_label(k)}"],
+                              mean_by_step(sub, column, scale))
+        # The band is the 10-90th percentile: its extent matches the table's (the first
+        # line drawn: the first bound, the first K).
         band = figs[name].axes[0].collections[0].get_paths()[0].vertices[:, 1]
-        sub = [r for r in rows if r["exploration.radius"] == bounds[0]]
+        sub = [r for r in rows
+               if r["exploration.radius"] == bounds[0] and r["neighborhood.k"] == ks[0]]
         by_step = defaultdict(list)
         for r in sub:
             by_step[int(r["step"])].append(float(r[column]) * scale)
@@ -158,7 +166,7 @@ def check_figures(out: Path):
             assert_series(lines["neighborhood map"], mean_by_step(sub, "rmse_neighborhood_m"))
             central = mean_by_step(sub, "rmse_centralized_m")
             assert central, "centralized RMSE never filled"
-            assert_series(lines["centralized reference"], central)
+            assert_series(lines[F.CENTRAL_ALL], central)
             cfg_cnt += 1
     assert cfg_cnt == 4
 
@@ -273,7 +281,9 @@ def test_figures_say_when_the_grouping_key_was_not_varied(tmp_path):
     figs = F.make_figures(F.read_table(out))
     ax = figs["fig3_neighborhood_time.png"].axes[0]
     assert "neighborhood.k not varied" in ax.get_title()
-    assert list(lines_of(ax)) == [f"all runs (K={base.neighborhood.k})"]
+    # K was not varied, so the varied key (the bound) gives the lines.
+    assert list(lines_of(ax)) == [bound_label("5"), bound_label("none")]
+    assert f"K={base.neighborhood.k}" in ax.get_title()
     # A single run folder plots too (its config.yaml gives the keys).
     run_dir = next((out / "runs").iterdir())
     (run_dir / "config.yaml").write_text("neighborhood:\n  k: 4\nexploration:\n  radius: 5\n")
