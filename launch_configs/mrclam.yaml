@@ -49,3 +49,4 @@ replay:
   until: truth                # end where robot 1's Vicon truth ends (756 s)
 run:
   steps: 1890                 # every step of replay.until: truth at 0.4 s
+  centralized_every: 50       # steps; the reference (scoring only) solved in batch this often

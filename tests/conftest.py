@@ -9,3 +9,10 @@ thread.
 """
 
 import ddfsim  # noqa: F401  # sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS (ddfsim/__init__.py)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests of an xdist group first (in collection order otherwise): each group shares
+    one long fixture (a full MRCLAM replay, minutes), so started first they run beside the
+    rest of the suite on the other workers instead of after it."""
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)

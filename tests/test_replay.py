@@ -3,7 +3,7 @@
 The dataset is not committed: the tests that need it look for it at
 ``../shared/data/mrclam6`` relative to the repository and skip, saying where they looked,
 when it is absent. Each association mode is replayed once, in full (every step of
-``launch_configs/mrclam.yaml``: 1890 steps of 0.4 s x 5 robots, about 2.5 min each here),
+``launch_configs/mrclam.yaml``: 1890 steps of 0.4 s x 5 robots, about a minute each here),
 by a module-scoped fixture that the tests of that mode share; those runs are what makes
 these tests slow.
 
@@ -117,8 +117,15 @@ def unlabeled(tmp_path_factory):
 # --- the full replays (slow) ---------------------------------------------------------------
 
 
+# Each full replay is one xdist group, so one worker runs it once for all its tests (and
+# tests/conftest.py starts the groups first: they are the suite's longest).
+on_known = pytest.mark.xdist_group("mrclam_known")
+on_unlabeled = pytest.mark.xdist_group("mrclam_unlabeled")
+
+
 @needs_data
 @pytest.mark.slow
+@on_known
 def test_replay_completes_with_every_output(known):
     summary, out, _ = known
     for name in ("config.yaml", "summary.json", "metrics.csv", "final_estimates.json",
@@ -142,6 +149,7 @@ def test_replay_completes_with_every_output(known):
 
 @needs_data
 @pytest.mark.slow
+@on_known
 def test_known_association_accuracy(known):
     summary, _, _ = known
     rm = summary["landmark_rmse_m"]
@@ -152,6 +160,7 @@ def test_known_association_accuracy(known):
 
 @needs_data
 @pytest.mark.slow
+@on_unlabeled
 def test_unlabeled_association_accuracy(unlabeled):
     """With mrclam.yaml's agents (relocalization, re-association every 100 steps dropping
     rarely seen members, cluster-by-cluster member pairs, outvoted copies kept as their
@@ -166,12 +175,12 @@ def test_unlabeled_association_accuracy(unlabeled):
 
 @needs_data
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["known", pytest.param("unlabeled", marks=pytest.mark.xfail(
-    strict=True,
+@pytest.mark.parametrize("mode", [pytest.param("known", marks=on_known), pytest.param(
+    "unlabeled", marks=[on_unlabeled, pytest.mark.xfail(strict=True,
     reason="unlabeled: 0 of 94 (checkpoint, robot, landmark it never measured) held within "
     "0.3 m; no unlabeled map matched another before step 500 (every neighborhood is the own "
     "map alone until then), robot 0's not before step 1130: at step 700 its local map holds "
-    "6 landmarks 0.57 m off and matches no map even with every match gate loosened"))])
+    "6 landmarks 0.57 m off and matches no map even with every match gate loosened")])])
 def test_landmarks_a_robot_never_saw_reach_its_map(mode, request):
     """Robots 0 and 3 first measure landmarks 0-7 140 to 540 s into the run: before that,
     the robots that did map them must have put them in their neighborhood maps."""
