@@ -45,9 +45,11 @@ def table(rows, count_col: str, time_cols: list[str], bins: int = 6) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/default.yaml")
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--config", default="launch_configs/default.yaml",
+                    help="launch config (default launch_configs/default.yaml)")
+    ap.add_argument("--steps", type=int, default=None, help="steps (default: the config's)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a config key (repeatable)")
     args = ap.parse_args()
     over = parse_set(args.set)
     if args.steps is not None:

@@ -85,9 +85,12 @@ def measure(config: str, steps: int, every: int,
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--every", type=int, nargs="+", default=[10, 50])
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config (default launch_configs/paper_50.yaml)")
+    ap.add_argument("--steps", type=int, default=400, help="world steps (default 400)")
+    ap.add_argument("--every", type=int, nargs="+", default=[10, 50],
+                    help="run.centralized_every values, steps between checkpoints, each "
+                    "measured in turn (0: the final solve only; default 10 50)")
     ap.add_argument("--converge", action="store_true",
                     help="print each checkpoint against a solve from it run to convergence")
     args = ap.parse_args()

@@ -4,12 +4,14 @@
                               [--set section.key=value ...] [--out DIR]
 
 Runs the config in one process (world, agents, scoring) and prints wall seconds, the
-process's CPU seconds and the landmark RMSEs. On a shared machine the wall time moves with
-the other jobs, the CPU time much less, so an A/B of two commits compares CPU: run this
-file from each checkout (``git worktree add /tmp/base COMMIT``, then ``cd /tmp/base &&
-python bench/bench_cpu.py``). It runs one BLAS thread, as ``ddfsim`` does (idle BLAS
-workers add CPU that is not work); for a checkout older than d8eb274 set
-``OPENBLAS_NUM_THREADS=1`` by hand.
+process's CPU seconds and the landmark RMSEs (m). On a shared machine the wall time moves
+with the other jobs, the CPU time much less, so an A/B of two commits compares CPU, the two
+run side by side: this file from each checkout (``git worktree add /tmp/base COMMIT``, then
+``cd /tmp/base && python bench/bench_cpu.py``), both at once. Two runs of one commit side
+by side differ by up to about 10 % in CPU, so a smaller difference is not a result. It runs
+one BLAS thread, as ``ddfsim`` does (idle BLAS workers add CPU that is not work); for a
+checkout without ``bench/_one_thread.py`` set ``OPENBLAS_NUM_THREADS=1`` by hand. Numbers:
+docs/performance.md.
 """
 
 from __future__ import annotations
@@ -33,9 +35,11 @@ from ddfsim.runner import run_memory  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config (default launch_configs/paper_50.yaml)")
+    ap.add_argument("--steps", type=int, default=200, help="steps to run (default 200)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a config key (repeatable)")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temp dir)")
     args = ap.parse_args()
     overrides = parse_set(args.set)

@@ -28,8 +28,9 @@ from ddfsim.runner import run_memory  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
-    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config (default launch_configs/paper_50.yaml)")
+    ap.add_argument("--steps", type=int, default=40, help="steps profiled (default 40)")
     args = ap.parse_args()
     cfg = load(args.config, {"run.steps": args.steps})
     prof = cProfile.Profile()

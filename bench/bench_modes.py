@@ -49,12 +49,17 @@ def run_mode(config: str, mode: str, robots: int, steps: int, pools: int, out: P
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="paper_50.yaml")
-    ap.add_argument("--robots", type=int, nargs="+", default=[10, 50])
+    ap.add_argument("--config", default="paper_50.yaml",
+                    help="launch config (default paper_50.yaml)")
+    ap.add_argument("--robots", type=int, nargs="+", default=[10, 50],
+                    help="robot counts (robots.count), in order (default 10 50)")
     ap.add_argument("--steps", type=int, nargs="+", default=[30, 20],
                     help="steps per robot count (one value: the same for all)")
-    ap.add_argument("--pools", type=int, default=2)
-    ap.add_argument("--modes", nargs="+", default=["memory", "pool", "processes"])
+    ap.add_argument("--pools", type=int, default=2,
+                    help="agent processes in pool mode (default 2)")
+    ap.add_argument("--modes", nargs="+", default=["memory", "pool", "processes"],
+                    help="modes to run; memory always runs first, as the reference "
+                    "(default memory pool processes)")
     args = ap.parse_args(argv)
     steps = args.steps * len(args.robots) if len(args.steps) == 1 else args.steps
     if len(steps) != len(args.robots):

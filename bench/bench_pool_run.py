@@ -4,14 +4,16 @@
                                    [--pools 2] [--runs 1] [--against CHECKOUT]
 
 Runs ``ddfsim run CONFIG --mode pool`` and prints the loop's wall time (summary.json
-``wall_s``, the number README's "Speed at paper scale" tables), the whole run's, the CPU
-seconds of each process (router, world, each pool, the centralized reference's child;
-sampled from psutil every 0.25 s, so a process's last quarter second may be missed),
-the peak resident memory of the whole process tree (the sum over its processes at one
-sample), and the loop seconds per CPU second (the CPU of the whole run: set-up and the
-final solve are in it, so short runs read low). The machine's speed drifts by 5-40 %
-within an hour here, and the CPU drifts with it; that last ratio moves much less, so it is
-what tells a change in how the cores are kept busy from a change in the machine.
+``wall_s``, the number docs/performance.md tables against the 120 s target), the whole
+run's, the CPU seconds of each process (router, world, each pool, the centralized
+reference's child; sampled from psutil every 0.25 s, so a process's last quarter second
+may be missed), the machine's idle share, the peak resident memory of the whole process
+tree (the sum over its processes at one sample, GB of 2^30 bytes), and the loop seconds per
+CPU second (the CPU of the whole run: set-up and the final solve are in it, so short runs
+read low). The machine's speed swings by up to about 2 x between hours here, and the CPU
+swings with it; that last ratio moves much less, so it is what tells a change in how the
+cores are kept busy from a change in the machine. Every process it starts is a ``ddfsim``
+process, so one BLAS thread each (ddfsim/__init__.py).
 
 ``--against CHECKOUT``: the same run from another checkout (e.g. ``git worktree add
 /tmp/base COMMIT``), the two taking turns ``--runs`` times each, this tree first; each
@@ -118,9 +120,10 @@ def report(name: str, r: dict) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config (default launch_configs/paper_50.yaml)")
     ap.add_argument("--steps", type=int, default=None, help="default: the config's")
-    ap.add_argument("--pools", type=int, default=2)
+    ap.add_argument("--pools", type=int, default=2, help="agent processes (default 2)")
     ap.add_argument("--runs", type=int, default=1, help="runs of each checkout (>= 1)")
     ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
                     help="another checkout to take turns with")

@@ -11,9 +11,11 @@ prints wall time, robot-steps per second, the per-robot-step cost relative to th
 team, and the peak resident memory of the whole process tree (psutil, sampled).
 
 Before the first size, one run of it is made and not counted (``--no-warm-up`` skips it):
-the first run of a sweep had cost 7.8 ms per robot-step where the same run again right
-after cost 6.2 ms, more than the 50-robot run's 6.4 ms, which made the ratios to it read
-low.
+the first run of a sweep costs more per robot-step than the same run right after (7.8
+against 6.2 ms on 2026-12-22, dearer than that sweep's 50-robot run), and every ratio is to
+that first size. The machine's speed drifts by 10-40 % within an hour, so the rows of one
+sweep compare only roughly. Targets: the per-robot-step cost at 200 robots within 1.5 x
+of the 25-robot cost, peak memory under 8 GB (GB of 2^30 bytes).
 """
 
 from __future__ import annotations
@@ -65,11 +67,16 @@ def peak_rss(proc: psutil.Process, stop: threading.Event, out: list[int]) -> Non
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--robots", type=int, nargs="+", default=[25, 50, 100, 200])
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--mode", default="pool", choices=("pool", "memory", "processes"))
-    ap.add_argument("--pools", type=int, default=2)
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
+    ap.add_argument("--robots", type=int, nargs="+", default=[25, 50, 100, 200],
+                    help="team sizes, in order (default 25 50 100 200)")
+    ap.add_argument("--steps", type=int, default=200, help="steps per run (default 200)")
+    ap.add_argument("--mode", default="pool", choices=("pool", "memory", "processes"),
+                    help="run mode (default pool)")
+    ap.add_argument("--pools", type=int, default=2, help="agent processes in pool mode "
+                    "(default 2)")
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="base config whose density is kept (default "
+                    "launch_configs/paper_50.yaml)")
     ap.add_argument("--warm-up", action=argparse.BooleanOptionalAction, default=True,
                     help="first one uncounted run of the first size (default: on)")
     args = ap.parse_args()

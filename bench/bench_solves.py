@@ -59,11 +59,16 @@ def same(a, b) -> bool:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="launch_configs/paper_50.yaml")
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--from-step", type=int, default=100)
-    ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT")
-    ap.add_argument("--passes", type=int, default=4)
+    ap.add_argument("--config", default="launch_configs/paper_50.yaml",
+                    help="launch config (default launch_configs/paper_50.yaml)")
+    ap.add_argument("--steps", type=int, default=200, help="steps of the run (default 200)")
+    ap.add_argument("--from-step", type=int, default=100,
+                    help="keep the solves of this step on (default 100)")
+    ap.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
+                    help="another checkout whose neighborhood solve takes turns with this "
+                    "tree's")
+    ap.add_argument("--passes", type=int, default=4,
+                    help="times every kept solve is solved again (default 4)")
     args = ap.parse_args()
     versions = {"this tree": this}
     if args.against is not None:

@@ -151,12 +151,13 @@ def one_run(args: argparse.Namespace) -> tuple[float, float, float, float, int]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=200, help="lockstep steps (default 200)")
     p.add_argument("--messages", type=int, default=25, help="payloads per step")
     p.add_argument("--size", type=int, default=200_000, help="bytes per payload")
     p.add_argument("--queue", type=int, default=None,
                    help="data queue batches per link (1-16; default: the configs')")
-    p.add_argument("--repeat", type=int, default=2)
+    p.add_argument("--repeat", type=int, default=2, help="runs, each with fresh processes "
+                   "(default 2)")
     p.add_argument("--role", choices=("router", "subscriber"), help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
     args = p.parse_args(argv)

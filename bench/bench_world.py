@@ -88,10 +88,12 @@ def split(cfg: Config, steps: int) -> dict[str, float]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--robots", type=int, default=50)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--unbounded", action="store_true")
+    ap.add_argument("--steps", type=int, default=400, help="steps after step 0 (default 400)")
+    ap.add_argument("--robots", type=int, default=50, help="robots.count (default 50)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="timed runs; the best is printed (default 3)")
+    ap.add_argument("--unbounded", action="store_true",
+                    help="no exploration bound, no circle bias")
     ap.add_argument("--config", default="launch_configs/paper_50.yaml",
                     help="launch config to bench (default paper_50.yaml; '' = built-in)")
     args = ap.parse_args()
