@@ -150,7 +150,7 @@ def launch(command: str, **launcher_args) -> dict | None:
     used, is a UsageError (exit code 2) before any process starts; SIGTERM stops every child
     like Ctrl-C. ``command``: the name the messages start with."""
     from ddfsim.launcher import Launcher, LaunchError
-    from ddfsim.runner import new_run_id
+    from ddfsim.run_id import new_run_id
 
     try:
         launcher = Launcher(run_id=new_run_id(), **launcher_args)

@@ -6,20 +6,15 @@ so its estimates are the ones a Zenoh run of the same seed gives.
 
 from __future__ import annotations
 
-import uuid
 from pathlib import Path
 
 from common.config import Config
 from common.transport import MemoryBus
+from ddfsim.run_id import new_run_id  # noqa: F401  # re-exported: the runners' run ids
 from robot_agent.pool import AgentPool
 from world_server.recorder import Recorder
 from world_server.server import ServerOptions, WorldServer
 from world_server.world import World
-
-
-def new_run_id() -> str:
-    """A fresh run id (keys are prefixed by it so runs never mix); not used by any logic."""
-    return "r" + uuid.uuid4().hex[:12]
 
 
 def run_memory(

@@ -28,7 +28,6 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from .members import clusters
 
@@ -79,6 +78,10 @@ def cluster_pairs(
     cb = np.array([b[gb == g].mean(0) for g in range(int(gb.max()) + 1)])
     dc = np.sqrt(((ca[:, None] - cb[None]) ** 2).sum(-1))
     far = 1e6
+    # Imported here: scipy.optimize is 0.2-0.4 s of CPU to import, paid by every agent
+    # process at start-up, and most runs never pair members.
+    from scipy.optimize import linear_sum_assignment
+
     x, y = linear_sum_assignment(np.where(dc < radius, dc, far))
     gated_of = {int(i): int(j) for i, j in gated.tolist()}
     pairs: list[tuple[int, int]] = []

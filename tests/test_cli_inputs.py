@@ -463,6 +463,10 @@ def test_version(capsys):
 # --- ddfsim sweep's results table ----------------------------------------------------
 
 
+# The tests of the shared sweep below are one xdist group: one worker makes it once.
+on_tiny_sweep = pytest.mark.xdist_group("tiny_sweep")
+
+
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory):
     """``ddfsim sweep`` over 2 landmark counts x 1 seed, a few steps: (folder, stdout)."""
@@ -474,6 +478,7 @@ def tiny_sweep(tmp_path_factory):
     return out, stdout
 
 
+@on_tiny_sweep
 def test_sweep_ends_with_a_results_table(tiny_sweep):
     out, stdout = tiny_sweep
     lines = stdout.rstrip("\n").splitlines()
@@ -525,6 +530,7 @@ def test_point_rows_average_over_seeds():
                                "2.0"]
 
 
+@on_tiny_sweep
 def test_sweep_into_a_previous_sweep_needs_force(tiny_sweep, capsys):
     out, _ = tiny_sweep
     before = (out / "sweep.json").read_bytes()

@@ -123,6 +123,7 @@ CLUSTERED = ["association.match_cluster_radius=0.6", "neighborhood.outvote=2",
              "neighborhood.chain=true", "neighborhood.k=4"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [[], CLUSTERED], ids=["reassociation", "outvote_chain"])
 def test_reassociation_is_the_same_in_memory_and_pool_mode(tmp_path, extra):
     """With agent.reassociate_every (relabels in the reports, rebuilt maps gossiped), and

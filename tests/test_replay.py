@@ -265,6 +265,7 @@ def test_malformed_dataset_file_is_exit_2_naming_it(tmp_path, capsys):
     assert "Robot3_Odometry.dat" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 @needs_data
 @pytest.mark.parametrize("association", ["known", "unlabeled"])
 def test_pool_mode_replay_equals_memory_mode(tmp_path, association):

@@ -13,6 +13,9 @@ from common import config as cfgmod
 from ddfsim.runner import run_memory
 from world_server.world import World
 
+# The tests of the shared run below are one xdist group: one worker makes the run once.
+on_default_run = pytest.mark.xdist_group("default_run")
+
 
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
@@ -24,6 +27,7 @@ def default_run(tmp_path_factory):
     return cfg, out, summary
 
 
+@on_default_run
 def test_outputs_are_complete(default_run):
     cfg, out, s = default_run
     for name in ("config.yaml", "metrics.csv", "summary.json", "final_estimates.json"):
@@ -58,6 +62,7 @@ def test_outputs_are_complete(default_run):
         s["landmark_rmse_m"]["neighborhood"], abs=1e-6)
 
 
+@on_default_run
 def test_accuracy_against_centralized(default_run):
     _, _, s = default_run
     rm = s["landmark_rmse_m"]
@@ -69,6 +74,7 @@ def test_accuracy_against_centralized(default_run):
     assert s["local_association"]["precision"] >= 0.95, s["local_association"]
 
 
+@on_default_run
 def test_maps_really_travel(default_run):
     """Each robot's neighborhood holds landmarks whose truth it never measured itself."""
     cfg, out, _ = default_run
