@@ -346,8 +346,11 @@ class Launcher:
                 raise LaunchError(f"router (pid {router.pid}) not listening after "
                                   f"{ROUTER_START_TIMEOUT_S:.0f} s")
         groups = self.agent_groups()
-        if groups:
-            # The agents load numba's cache instead of each compiling it (robot_agent/kernels.py).
+        if len(groups) > (os.cpu_count() or 1):
+            # More agent processes than cores: compiled here once, the agents load numba's
+            # cache instead of each compiling it (robot_agent/kernels.py). Up to one process
+            # per core, compiles on a cold cache run side by side in the same wall time, and
+            # on a warm one this would only load the kernels once more (about 0.7 s of CPU).
             from robot_agent import kernels
 
             kernels.warm_up()
