@@ -355,3 +355,85 @@ def test_scoring_shortcuts_equal_numpy_bit_for_bit():
         assert _distinct_at_least_three(v) == (np.unique(v).size >= 3)
         sq = rng.random((int(rng.integers(1, 40)), 2)) ** 2
         assert _rms(sq) == float(np.sqrt(np.mean(np.sum(sq, axis=1))))
+
+
+def _centralized_from_raw(cfg) -> dict[int, np.ndarray]:
+    """The centralized optimum built here from the world's raw data alone, as the docs state
+    it (docs/experiments.md, "How runs are scored"): every robot's pose per step, robot 0's
+    start held by the agents' prior and every other start by a loose one (100 m, pi rad)
+    unless ``agent.known_start``; each odometry a between factor with its own sigmas; each
+    detection a bearing-range factor to its true landmark with ``sensing.sigma_bearing`` and
+    ``sigma_range`` (Huber at ``agent.robust_kernel`` if set); solved by QR
+    Levenberg-Marquardt to 1e-10 from dead reckoning. Truth id -> xy (world frame)."""
+    import gtsam
+
+    from world_server.world import World
+
+    world = World(cfg)
+    starts = np.asarray(world.scenario.starts, float)
+    graph, init = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    a = cfg.agent
+    tight = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([a.prior_sigma_xy, a.prior_sigma_xy, a.prior_sigma_theta]))
+    loose = gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, np.pi]))
+    meas = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([cfg.sensing.sigma_bearing, cfg.sensing.sigma_range]))
+    if a.robust_kernel is not None:
+        meas = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(a.robust_kernel), meas)
+    x = lambda r, k: gtsam.symbol("p", r * 100_000 + k)  # noqa: E731
+    lm = lambda t: gtsam.symbol("m", t)  # noqa: E731
+    pose: dict[int, gtsam.Pose2] = {}
+    for _ in range(cfg.run.steps):
+        ws = world.step()
+        for r in range(cfg.robots.count):
+            k = ws.step
+            if r not in pose:
+                pose[r] = gtsam.Pose2(*starts[r])
+                graph.add(gtsam.PriorFactorPose2(
+                    x(r, k), pose[r], tight if r == 0 or a.known_start else loose))
+            else:
+                o = ws.odometry[r]
+                u = gtsam.Pose2(o.dx, o.dy, o.dtheta)
+                graph.add(gtsam.BetweenFactorPose2(
+                    x(r, k - 1), x(r, k), u, gtsam.noiseModel.Diagonal.Sigmas(
+                        np.array([o.sigma_xy, o.sigma_xy, o.sigma_theta]))))
+                pose[r] = pose[r].compose(u)
+            init.insert(x(r, k), pose[r])
+            for (b, rng), t in zip(np.asarray(ws.measurements[r]), ws.truth_ids[r],
+                                   strict=True):
+                if not init.exists(lm(int(t))):
+                    init.insert(lm(int(t)), pose[r].transformFrom(
+                        np.array([rng * np.cos(b), rng * np.sin(b)])))
+                graph.add(gtsam.BearingRangeFactor2D(x(r, k), lm(int(t)), gtsam.Rot2(b),
+                                                     rng, meas))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setLinearSolverType("MULTIFRONTAL_QR")
+    params.setMaxIterations(200)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-10)
+    est = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    return {int(gtsam.Symbol(key).index()): np.asarray(est.atPoint2(key))
+            for key in est.keys() if gtsam.Symbol(key).chr() == ord("m")}
+
+
+@pytest.mark.parametrize("seed, known_start", [(0, False), (1, False), (2, True)])
+def test_centralized_rmse_is_that_of_a_graph_built_from_the_raw_measurements(
+        tmp_path, seed, known_start):
+    """A whole run's centralized RMSE (summary.json) equals the RMSE of the optimum of a
+    graph this test builds from the world's raw data (:func:`_centralized_from_raw`), not
+    from the reference's own graph: the reference's noise models, gauge and associations
+    are held, not only its solver. Measured within 5e-8 m (the reference stops at gtsam's
+    default tolerance); with the bearing and range sigmas swapped in the reference its RMSE
+    is 0.04 m off."""
+    from common import config as cfgmod
+    from ddfsim.runner import run_memory
+    from world_server.scoring import landmark_rmse
+    from world_server.world import World
+
+    cfg = cfgmod.load(None, {"run.steps": 30, "run.seed": seed,
+                             "agent.known_start": known_start})
+    summary = run_memory(cfg, tmp_path / "run")
+    truth = np.asarray(World(cfg).scenario.landmarks, float)
+    oracle = landmark_rmse(_centralized_from_raw(cfg), truth, fit=not known_start)
+    assert summary["landmark_rmse_m"]["centralized"] == pytest.approx(oracle, abs=1e-6)
