@@ -437,3 +437,66 @@ def test_centralized_rmse_is_that_of_a_graph_built_from_the_raw_measurements(
     truth = np.asarray(World(cfg).scenario.landmarks, float)
     oracle = landmark_rmse(_centralized_from_raw(cfg), truth, fit=not known_start)
     assert summary["landmark_rmse_m"]["centralized"] == pytest.approx(oracle, abs=1e-6)
+
+
+def _nees_report(rng, n: int, start, scale: float = 1.0):
+    """A robot whose neighborhood holds ``n`` landmarks, each estimate drawn from a
+    Gaussian about the truth in the robot's own frame (placed at ``start`` in the world)
+    with a random covariance P; the report states ``P / scale``. (Scorer, report)."""
+    landmarks = rng.uniform(-30, 30, (n, 2))
+    x, y, th = start
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    own = (landmarks - [x, y]) @ rot  # world -> own frame
+    nls = []
+    for i in range(n):
+        a = rng.normal(0, 0.05, (2, 2))
+        p = a @ a.T + np.diag(rng.uniform(1e-4, 4e-3, 2))
+        est = rng.multivariate_normal(own[i], p)
+        q = p / scale
+        nls.append(NeighborhoodLandmark(members=[(0, i)], xy=tuple(est),
+                                        cov=(q[0, 0], q[0, 1], q[1, 0], q[1, 1])))
+    scorer = Scorer(landmarks, known_start=False, starts=np.array([start]))
+    for i in range(n):
+        scorer.set_label(0, i, i)
+    report = StepReport(
+        v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(),
+        associations=Array.of([], "<i8"), local_ids=Array.of(np.arange(n), "<i8"),
+        local_xy=Array.of(np.array([nl.xy for nl in nls])),
+        neighborhood=NeighborhoodMap.of(nls), transforms=[], pose=(0.0, 0.0, 0.0))
+    return scorer, report
+
+
+@pytest.mark.parametrize("scale, consistent", [(1.0, True), (3.0, False), (1 / 3, False)])
+def test_nees_of_a_linear_gaussian_map_is_two_within_its_band(scale, consistent):
+    """Estimates drawn from exactly the Gaussian the map reports, in a frame placed
+    anywhere in the world: over 40 seeds x 25 landmarks the pooled NEES falls in its 95 %
+    chi-square band about 2.0 (the oracle: each e' P^-1 e is chi2(2)), and a map that
+    states a third of its covariance (overconfident), or three times it, falls outside."""
+    from world_server.scoring import nees_band
+
+    total, count = 0.0, 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        start = (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-np.pi, np.pi))
+        scorer, report = _nees_report(rng, 25, start, scale)
+        sc = scorer.score(0, report)
+        assert sc.nees_landmarks == 25
+        total += sc.nees_neighborhood * sc.nees_landmarks
+        count += sc.nees_landmarks
+    lo, hi = nees_band(count)
+    assert lo < 2.0 < hi and hi - lo < 0.4
+    assert (lo <= total / count <= hi) == consistent, (total / count, lo, hi)
+
+
+def test_nees_needs_the_true_start_not_a_fit():
+    """The same consistent map scored with a start off by 0.3 m: a fit would hide it, the
+    NEES (truth placed by the start the scorer is given) does not; without starts, none."""
+    rng = np.random.default_rng(7)
+    start = (10.0, -4.0, 0.7)
+    scorer, report = _nees_report(rng, 25, start)
+    good = scorer.score(0, report).nees_neighborhood
+    scorer.starts = np.array([(10.3, -4.0, 0.7)])
+    off = scorer.score(0, report)
+    assert good < 5.0 < off.nees_neighborhood
+    scorer.starts = None
+    assert np.isnan(scorer.score(0, report).nees_neighborhood)

@@ -28,7 +28,7 @@ from common.config import Config
 from common.messages import StepReport
 from world_server import scoring_kernels
 from world_server.central_process import InlineCentral, ProcessCentral
-from world_server.scoring import Scorer, landmark_rmse
+from world_server.scoring import Scorer, landmark_rmse, nees_band
 
 METRIC_COLUMNS = [
     "step",
@@ -67,6 +67,20 @@ def _finite(x: float) -> float | None:
 def _mean(xs) -> float:
     xs = [x for x in xs if x is not None and math.isfinite(x)]
     return float(np.mean(xs)) if xs else float("nan")
+
+
+def _nees_summary(last: dict) -> dict[str, Any]:
+    """The final neighborhood NEES (own frame, truth placed by the true start): pooled over
+    every robot's landmarks (``nees_neighborhood``) with its 95 % band, and per robot."""
+    per = {str(r): {"nees": _finite(sc.nees_neighborhood), "landmarks": sc.nees_landmarks,
+                    "band_95": [_finite(v) for v in nees_band(sc.nees_landmarks)]}
+           for r, sc in sorted(last.items())}
+    scored = [sc for sc in last.values() if sc.nees_landmarks > 0]
+    n = sum(sc.nees_landmarks for sc in scored)
+    pooled = sum(sc.nees_neighborhood * sc.nees_landmarks for sc in scored) / n if n else None
+    return {"nees_neighborhood": _finite(pooled),
+            "nees_neighborhood_band_95": [_finite(v) for v in nees_band(n)],
+            "nees_neighborhood_per_robot": per}
 
 
 def _spread(by_robot: dict[int, float | None]) -> dict[str, Any]:
@@ -112,7 +126,8 @@ class Recorder:
         self.world = world
         scen = world.scenario
         self.truth = np.asarray(scen.landmarks, float)
-        self.scorer = Scorer(self.truth, cfg.agent.known_start)
+        self.scorer = Scorer(self.truth, cfg.agent.known_start,
+                             np.asarray(scen.starts, float))
         scoring_kernels.warm_up()  # compiled (or loaded) here, not inside the first step
         # Centralized RMSE is scored like the agents': rigid fit unless frames are known.
         self._fit = not cfg.agent.known_start
@@ -270,7 +285,7 @@ class Recorder:
             "neighborhood_rmse_spread": _spread(
                 {r: self.scorer.last[r].rmse_neighborhood_m for r in sorted(self.scorer.last)}
             ),
-            "nees_neighborhood": _finite(_mean(s.nees_neighborhood for s in last)),
+            **_nees_summary(self.scorer.last),
             "correspondences": {"precision": cp, "recall": cr},
             "local_association": {"precision": lp, "recall": lr},
             "bytes_delivered": counters.bytes_delivered,

@@ -17,7 +17,11 @@ What is scored and how (all distances in metres, world frame unless said otherwi
 - *Landmark RMSE*: root mean square of the aligned position errors over the map's
   landmarks with a truth.
 - *NEES*: mean over neighborhood landmarks of ``e' P^-1 e`` (2 dof: 2.0 when consistent),
-  with ``e`` the error in the robot's frame and ``P`` its reported covariance.
+  with ``P`` the reported covariance and ``e`` the error in the robot's own frame, the
+  truth brought into it by the robot's true start pose: the frame its start prior defines,
+  the one ``P`` is relative to (the world frame with ``agent.known_start``). Not through
+  the rigid fit, which would remove the frame error the covariance describes. Over ``n``
+  landmarks a consistent map's NEES is chi2(2n) / n: :func:`nees_band`.
 - *Local association precision / recall*: pair counting over one robot's measurements
   (the standard clustering measure): a pair with the same truth and the same local id is a
   true positive, same local id but different truth a false positive, same truth but
@@ -169,6 +173,9 @@ class RobotScore:
     rmse_local_m: float = float("nan")
     rmse_neighborhood_m: float = float("nan")
     nees_neighborhood: float = float("nan")
+    # Landmarks the NEES is the mean over (those with a truth and a positive-definite
+    # covariance).
+    nees_landmarks: int = 0
     transform: tuple[float, float, float] = (0.0, 0.0, 0.0)  # robot frame in world [x, y, th]
     alignment: str = "none"
     # The local map's own fit [x, y, th] that scored rmse_local_m (= transform when the
@@ -181,10 +188,13 @@ class Scorer:
     """Grades agents' reports against truth, step by step.
 
     ``landmarks``: (L, 2) true landmark positions; ``known_start``: frames equal the world.
+    ``starts``: (N, 3) true start poses ``[x, y, theta]`` (world frame), where each robot's
+    start prior puts its frame; without them (and without ``known_start``) no NEES.
     """
 
     landmarks: np.ndarray
     known_start: bool
+    starts: np.ndarray | None = None
     # robot -> local id -> truth id -> count
     _counts: dict[int, dict[int, dict[int, int]]] = field(
         default_factory=lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(int)))
@@ -329,18 +339,34 @@ class Scorer:
             tru = self.landmarks[np.asarray(n_truth)]
             err_w = nxy @ rot.T + trans - tru
             out.rmse_neighborhood_m = _rms(err_w**2)
-            # Error in the robot's frame, where the covariance is expressed.
-            err_r = err_w @ rot
-            cov = np.asarray(n_cov).reshape(-1, 2, 2)
-            # Only positive-definite covariances have a NEES (a report may carry others).
-            pd = (cov[:, 0, 0] > 0) & (np.linalg.det(cov) > 0)
-            if pd.any():
-                sol = np.linalg.solve(cov[pd], err_r[pd][:, :, None])[:, :, 0]
-                per = (err_r[pd] * sol).sum(axis=1)
-                out.nees_neighborhood = float(per.sum() / per.shape[0])
+            frame = self._own_frame(robot)
+            if frame is not None:
+                # Truth in the robot's own frame (placed by its true start), where the
+                # covariance is expressed: err = estimate - R_s' (truth - t_s).
+                r_s, t_s = frame
+                err_r = nxy - (tru - t_s) @ r_s
+                cov = np.asarray(n_cov).reshape(-1, 2, 2)
+                # Only positive-definite covariances have a NEES (a report may carry others).
+                pd = (cov[:, 0, 0] > 0) & (np.linalg.det(cov) > 0)
+                if pd.any():
+                    sol = np.linalg.solve(cov[pd], err_r[pd][:, :, None])[:, :, 0]
+                    per = (err_r[pd] * sol).sum(axis=1)
+                    out.nees_neighborhood = float(per.sum() / per.shape[0])
+                    out.nees_landmarks = int(per.shape[0])
         self.last[robot] = out
         self.last_corr[robot] = self.correspondence_counts(report, members)
         return out
+
+    def _own_frame(self, robot: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Rotation and translation of robot ``robot``'s own frame in the world (its true
+        start pose; the identity with ``known_start``), or None without starts."""
+        if self.known_start:
+            return np.eye(2), np.zeros(2)
+        if self.starts is None or not 0 <= robot < len(self.starts):
+            return None
+        x, y, th = (float(v) for v in self.starts[robot])
+        c, s_ = math.cos(th), math.sin(th)
+        return np.array([[c, -s_], [s_, c]]), np.array([x, y])
 
     def _members(self, report: StepReport) -> _Members:
         """Every member of the report's neighborhood landmarks, flat, with its label."""
@@ -578,6 +604,19 @@ class CentralizedReference:
             # Cholesky; QR works on the Jacobian.
             pass
         return self._lm("MULTIFRONTAL_QR", start)[0].values()
+
+
+def nees_band(landmarks: int, dof: int = 2, level: float = 0.95) -> tuple[float, float]:
+    """Central ``level`` interval of the mean NEES over ``landmarks`` consistent estimates of
+    ``dof`` dimensions each, chi2(dof * landmarks) / landmarks, treating them as independent
+    (landmarks of one map are correlated, so read it as a guide); (nan, nan) for none."""
+    if landmarks <= 0:
+        return float("nan"), float("nan")
+    from scipy.stats import chi2
+
+    k = dof * landmarks
+    tail = (1.0 - level) / 2.0
+    return float(chi2.ppf(tail, k) / landmarks), float(chi2.ppf(1.0 - tail, k) / landmarks)
 
 
 def landmark_rmse(est: dict[int, np.ndarray], truth: np.ndarray, fit: bool) -> float:

@@ -354,6 +354,15 @@ def _num(x, fmt: str, unit: str = "") -> str:
     return "n/a" if x is None else f"{x:{fmt}}{unit}"
 
 
+def _nees_text(summary: dict) -> str:
+    """The pooled NEES and the band a consistent estimate falls in (95 %)."""
+    band = summary.get("nees_neighborhood_band_95") or [None, None]
+    text = _num(summary["nees_neighborhood"], ".2f", "")
+    if None not in band:
+        text += f" (consistent: 2.0, 95 % band {band[0]:.2f}-{band[1]:.2f})"
+    return text
+
+
 def summary_table(summary: dict) -> str:
     """A short human-readable table of a run's summary."""
     rm = summary["landmark_rmse_m"]
@@ -365,7 +374,7 @@ def summary_table(summary: dict) -> str:
         ("landmark RMSE local", _num(rm["local"], ".3f", " m")),
         ("landmark RMSE neighborhood", _num(rm["neighborhood"], ".3f", " m")),
         ("landmark RMSE centralized", _num(rm["centralized"], ".3f", " m")),
-        ("NEES neighborhood", _num(summary["nees_neighborhood"], ".2f", " (2.0 = consistent)")),
+        ("NEES neighborhood", _nees_text(summary)),
         (
             "correspondences P / R",
             f"{_num(cor['precision'], '.3f')} / {_num(cor['recall'], '.3f')}",
