@@ -31,6 +31,8 @@ Figures (PNG, matplotlib Agg, no display):
   the like-for-like value; metrics.csv has no per-step column for it);
 - ``bytes_vs_accuracy.png``: cumulative bytes delivered to a robot vs its neighborhood RMSE,
   one line per run config (each point a step), the last step marked.
+- ``nees.png``: neighborhood NEES in the robot's own frame (the truth placed by its true
+  start, world_server/scoring.py) vs step, by K, the consistent value 2.0 drawn across.
 
 A replay's figures name its dataset and association mode where a simulated run's name its
 seeds and exploration bound (neither applies to a recorded dataset).
@@ -53,6 +55,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 K_KEY = "neighborhood.k"
@@ -72,6 +75,7 @@ FIGURE_FILES = (
     "fig6_correspondences.png",
     "accuracy.png",
     "bytes_vs_accuracy.png",
+    "nees.png",
 )
 
 
@@ -672,6 +676,30 @@ def fig_correspondences(table: Table) -> Figure:
     )
 
 
+NEES_CONSISTENT = "consistent: 2.0"
+
+
+def fig_nees(table: Table) -> Figure:
+    """Neighborhood NEES (own frame, truth placed by the true start) vs step, by K, with
+    the value of a consistent map (2.0, 2 dof) drawn across."""
+    fig = _group_figure(
+        table, "nees_neighborhood", K_KEY, 1.0,
+        "Neighborhood NEES in the robot's own frame vs time",
+        "NEES [mean of e' P^-1 e over the map's landmarks]",
+    )
+    ax = fig.axes[0]
+    # Not a data series (its label starts with "_"); the legend names it through a proxy.
+    style = dict(color="black", linestyle=":", linewidth=1.2)
+    ax.axhline(2.0, label="_consistent", gid="nees_consistent", **style)
+    legend = ax.get_legend()
+    title = (legend.get_title().get_text() if legend is not None else "") or None
+    handles, labels = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], **style), Patch(color="0.6", alpha=0.35)]
+    labels += [NEES_CONSISTENT, "10-90th percentile"]
+    ax.legend(handles, labels, title=title, fontsize=8, title_fontsize=8, loc="best")
+    return fig
+
+
 CENTRAL_ALL = "centralized, every landmark anyone saw (a larger set)"
 CENTRAL_SAME = "centralized, each robot's neighborhood landmarks (like-for-like, last step)"
 ACCURACY_KINDS = (
@@ -830,6 +858,7 @@ FIGURES = {
     "fig6_correspondences.png": fig_correspondences,
     "accuracy.png": fig_accuracy,
     "bytes_vs_accuracy.png": fig_bytes_vs_accuracy,
+    "nees.png": fig_nees,
 }
 
 

@@ -146,6 +146,7 @@ LINE_FIGURES = (
     ("fig4_neighborhood_size.png", "neighborhood_landmarks", 1.0),
     ("fig5_message_size.png", "bytes_in", 1e-3),
     ("fig6_correspondences.png", "correspondences", 1.0),
+    ("nees.png", "nees_neighborhood", 1.0),
 )
 
 
@@ -377,3 +378,15 @@ def test_every_panel_without_one_below_has_x_tick_labels(tmp_path, configs):
             assert any(ticks), ax.get_title()
             assert ax.get_xlabel() == "step"
     assert len(cols) == int(np.ceil(np.sqrt(configs)))
+
+
+def test_nees_figure_draws_the_consistent_value_across(tmp_path):
+    """The NEES figure: one line per K (the generic line tests hold their values) and the
+    value a consistent map reads, 2.0, across every step, named in the legend."""
+    write_sweep(tmp_path / "k", [{"neighborhood.k": "2"}, {"neighborhood.k": "4"}])
+    ax = F.make_figures(F.read_table(tmp_path / "k"))["nees.png"].axes[0]
+    ref = [ln for ln in ax.lines if ln.get_gid() == "nees_consistent"]
+    assert len(ref) == 1 and set(ref[0].get_ydata()) == {2.0}
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"K = 2", "K = 4", F.NEES_CONSISTENT, "10-90th percentile"} <= set(texts)
+    assert "own frame" in ax.get_title()

@@ -1,6 +1,6 @@
 """Sweeps (ddfsim/sweep.py) and their figures (ddfsim/figures.py).
 
-A reduced sweep (2 values x 2 values, 1 seed) writes the tidy table and all six PNGs, and
+A reduced sweep (2 values x 2 values, 1 seed) writes the tidy table and every figure PNG, and
 every plotted series (read back from the figures' Line2D data) equals the aggregate this
 file computes independently from the table with the csv module. The grid runs once with a
 stand-in runner (a deterministic metrics.csv per config: fast, no gtsam) and once for real
@@ -114,7 +114,7 @@ def config_label(k, radius):
 
 
 def check_figures(out: Path):
-    """All six PNGs exist and every drawn series equals the table's aggregate."""
+    """Every PNG exists and every drawn series equals the table's aggregate."""
     for name in F.FIGURE_FILES:
         assert (out / name).stat().st_size > 10_000, name
     rows = read_rows(out / "metrics.csv")
@@ -288,7 +288,7 @@ def test_figures_say_when_the_grouping_key_was_not_varied(tmp_path):
     run_dir = next((out / "runs").iterdir())
     (run_dir / "config.yaml").write_text("neighborhood:\n  k: 4\nexploration:\n  radius: 5\n")
     paths = F.write_figures(run_dir, tmp_path / "one")
-    assert len(paths) == 6
+    assert len(paths) == len(F.FIGURE_FILES)
 
 
 def test_plot_draws_a_sweep_and_a_separate_run_together(tmp_path):
