@@ -500,3 +500,51 @@ def test_nees_needs_the_true_start_not_a_fit():
     assert good < 5.0 < off.nees_neighborhood
     scorer.starts = None
     assert np.isnan(scorer.score(0, report).nees_neighborhood)
+
+
+def _condensed_case(rng, n: int, start, scale: float = 1.0):
+    """A robot's own condensed map of ``n`` landmarks whose mean is drawn from the very
+    Gaussian it states (information ``H``, in the robot's frame placed at ``start``),
+    written as a linearization point off the mean and the information vector; the map
+    states ``H * scale``. (Scorer, CondensedMap)."""
+    from common.messages import CondensedMap, pack_upper
+
+    landmarks = rng.uniform(-30, 30, (n, 2))
+    x, y, th = start
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    own = ((landmarks - [x, y]) @ rot).reshape(-1)
+    a = rng.normal(0, 1.0, (2 * n, 2 * n))
+    cov = 0.002 * (a @ a.T / (2 * n) + np.eye(2 * n))  # correlated landmarks
+    mean = rng.multivariate_normal(own, cov)
+    lin = mean + rng.normal(0, 0.05, 2 * n)
+    h = np.linalg.inv(cov) * scale
+    eta = h @ (mean - lin)  # mean = lin + H^-1 eta, whatever the scale
+    cm = CondensedMap(robot=0, version=9, landmark_ids=Array.of(np.arange(n), "<i8"),
+                      lin_point=Array.of(lin.reshape(n, 2)),
+                      information_upper=Array.of(pack_upper(h)),
+                      information_vector=Array.of(eta))
+    scorer = Scorer(landmarks, known_start=False, starts=np.array([start]))
+    for i in range(n):
+        scorer.set_label(0, i, i)
+    return scorer, cm
+
+
+@pytest.mark.parametrize("scale, consistent", [(1.0, True), (3.0, False), (1 / 3, False)])
+def test_local_nees_of_a_condensed_map_drawn_from_its_gaussian_is_two(scale, consistent):
+    """A robot's own condensed map (information form, correlated landmarks, linearized
+    off its mean) whose mean is drawn from the Gaussian it states: its NEES (marginal 2x2
+    blocks of H^-1, the truth placed by the true start) pooled over 40 seeds x 20
+    landmarks is in its 95 % band; three times (a third of) the information is not."""
+    from world_server.scoring import nees_band
+
+    total, count = 0.0, 0
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        start = (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-np.pi, np.pi))
+        scorer, cm = _condensed_case(rng, 20, start, scale)
+        value, n = scorer.condensed_nees(0, cm)
+        assert n == 20
+        total += value * n
+        count += n
+    lo, hi = nees_band(count)
+    assert (lo <= total / count <= hi) == consistent, (total / count, lo, hi)

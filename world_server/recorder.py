@@ -83,6 +83,23 @@ def _nees_summary(last: dict) -> dict[str, Any]:
             "nees_neighborhood_per_robot": per}
 
 
+def _local_nees_summary(scorer: Scorer, own_maps: dict) -> dict[str, Any]:
+    """The NEES of each robot's last own condensed map (its local map, poses marginalized),
+    own frame placed by the true start: pooled with its 95 % band, and per robot (with the
+    map's version, the step it was made)."""
+    per, total, n = {}, 0.0, 0
+    for r, cm in sorted(own_maps.items()):
+        value, count = scorer.condensed_nees(r, cm)
+        per[str(r)] = {"nees": _finite(value), "landmarks": count, "version": int(cm.version),
+                       "band_95": [_finite(v) for v in nees_band(count)]}
+        if count:
+            total += value * count
+            n += count
+    return {"nees_local": _finite(total / n) if n else None,
+            "nees_local_band_95": [_finite(v) for v in nees_band(n)],
+            "nees_local_per_robot": per}
+
+
 def _spread(by_robot: dict[int, float | None]) -> dict[str, Any]:
     """Median, worst (and whose) and the count over 1 m of the robots' final RMSEs (m)."""
     ok = {r: v for r, v in by_robot.items() if v is not None and math.isfinite(v)}
@@ -136,6 +153,7 @@ class Recorder:
             cfg.agent.prior_sigma_theta, cfg.agent.robust_kernel, cfg.agent.known_start,
             self.truth, self._fit, (cfg.sensing.sigma_bearing, cfg.sensing.sigma_range),
         )
+        self._own_maps: dict[int, Any] = {}  # robot -> its newest own CondensedMap
         # Steps scored but not yet written: (step, checkpoint?, rows, sink arguments).
         self._unwritten: deque[tuple[int, bool, list, tuple]] = deque()
         self.centralized_every = (
@@ -150,6 +168,13 @@ class Recorder:
         self.last_reports: dict[int, StepReport] = {}
         self.neighborhood_times: list[float] = []
         self.steps = 0
+
+    def own_map(self, robot: int, cm) -> None:
+        """The newest condensed map ``robot`` sent of itself (its local map with the poses
+        marginalized): the summary's local NEES is of the last one each robot sent."""
+        prev = self._own_maps.get(robot)
+        if prev is None or cm.version >= prev.version:
+            self._own_maps[robot] = cm
 
     def record_step(self, ws, reports: dict[int, StepReport], inbound: dict, live: set) -> None:
         """Score one step's reports and append the metrics rows."""
@@ -286,6 +311,7 @@ class Recorder:
                 {r: self.scorer.last[r].rmse_neighborhood_m for r in sorted(self.scorer.last)}
             ),
             **_nees_summary(self.scorer.last),
+            **_local_nees_summary(self.scorer, self._own_maps),
             "correspondences": {"precision": cp, "recall": cr},
             "local_association": {"precision": lp, "recall": lr},
             "bytes_delivered": counters.bytes_delivered,

@@ -357,6 +357,40 @@ class Scorer:
         self.last_corr[robot] = self.correspondence_counts(report, members)
         return out
 
+    def condensed_nees(self, robot: int, cm) -> tuple[float, int]:
+        """NEES of ``robot``'s own condensed map ``cm`` (a :class:`~common.messages.
+        CondensedMap`: its local map with the poses marginalized, as it gossips it), in
+        the robot's own frame placed by its true start, over the landmarks that have a
+        truth: (mean of e' P^-1 e, landmarks), (nan, 0) when none. Mean and covariance
+        are the Gaussian's own: ``lin_point + H^-1 eta`` and the 2x2 blocks of ``H^-1``."""
+        from common.messages import unpack_upper
+
+        frame = self._own_frame(robot)
+        ids = cm.landmark_ids.numpy().astype(np.int64, copy=False)
+        n = ids.shape[0]
+        if frame is None or n == 0:
+            return float("nan"), 0
+        truth = self._truths(robot, ids)
+        keep = np.nonzero(truth >= 0)[0]
+        if keep.size == 0:
+            return float("nan"), 0
+        h = unpack_upper(cm.information_upper.numpy(), 2 * n)
+        try:
+            cov = np.linalg.inv(h)
+        except np.linalg.LinAlgError:
+            return float("nan"), 0
+        mean = cm.lin_point.numpy().reshape(n, 2) + (cov @ cm.information_vector.numpy()
+                                                    ).reshape(n, 2)
+        r_s, t_s = frame
+        err = mean[keep] - (self.landmarks[truth[keep]] - t_s) @ r_s
+        blocks = cov.reshape(n, 2, n, 2)[keep, :, keep, :]
+        pd = (blocks[:, 0, 0] > 0) & (np.linalg.det(blocks) > 0)
+        if not pd.any():
+            return float("nan"), 0
+        sol = np.linalg.solve(blocks[pd], err[pd][:, :, None])[:, :, 0]
+        per = (err[pd] * sol).sum(axis=1)
+        return float(per.mean()), int(per.shape[0])
+
     def _own_frame(self, robot: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Rotation and translation of robot ``robot``'s own frame in the world (its true
         start pose; the identity with ``known_start``), or None without starts."""

@@ -244,6 +244,10 @@ class WorldServer:
                 continue
             reports[rid] = rep
             self.agent_rejected[rid] = rep.metrics.rejected
+            # The robot's own condensed map, when it sent one (to score its consistency).
+            for cm in out.maps:
+                if cm.robot == rid:
+                    self.recorder.own_map(rid, cm)
             for mm in out.map_messages() if rid in reports else []:
                 if mm.to not in self.live:
                     self.counters.messages_no_link += 1
@@ -354,10 +358,10 @@ def _num(x, fmt: str, unit: str = "") -> str:
     return "n/a" if x is None else f"{x:{fmt}}{unit}"
 
 
-def _nees_text(summary: dict) -> str:
-    """The pooled NEES and the band a consistent estimate falls in (95 %)."""
-    band = summary.get("nees_neighborhood_band_95") or [None, None]
-    text = _num(summary["nees_neighborhood"], ".2f", "")
+def _nees_text(summary: dict, key: str = "nees_neighborhood") -> str:
+    """The pooled NEES ``key`` and the band a consistent estimate falls in (95 %)."""
+    band = summary.get(f"{key}_band_95") or [None, None]
+    text = _num(summary.get(key), ".2f", "")
     if None not in band:
         text += f" (consistent: 2.0, 95 % band {band[0]:.2f}-{band[1]:.2f})"
     return text
@@ -375,6 +379,7 @@ def summary_table(summary: dict) -> str:
         ("landmark RMSE neighborhood", _num(rm["neighborhood"], ".3f", " m")),
         ("landmark RMSE centralized", _num(rm["centralized"], ".3f", " m")),
         ("NEES neighborhood", _nees_text(summary)),
+        ("NEES local", _nees_text(summary, "nees_local")),
         (
             "correspondences P / R",
             f"{_num(cor['precision'], '.3f')} / {_num(cor['recall'], '.3f')}",
