@@ -33,16 +33,3 @@ def generator(seed: int, purpose: str, robot: int | None = None) -> np.random.Ge
         key.append(int(robot) + 1)
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(key)))
 
-
-class Streams:
-    """Named generators of one scenario seed, created on first use and then kept."""
-
-    def __init__(self, seed: int) -> None:
-        self.seed = int(seed)
-        self._cache: dict[tuple[str, int | None], np.random.Generator] = {}
-
-    def get(self, purpose: str, robot: int | None = None) -> np.random.Generator:
-        key = (purpose, robot)
-        if key not in self._cache:
-            self._cache[key] = generator(self.seed, purpose, robot)
-        return self._cache[key]
