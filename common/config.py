@@ -542,6 +542,21 @@ def key_doc(section: str, key: str) -> str:
     return next(f.metadata["doc"] for f in dataclasses.fields(cls) if f.name == key)
 
 
+# The seed every agent holds in place of ``run.seed``: the world's seed fixes its noise,
+# and an agent that knew it could rebuild the noise-free measurements (and, from the
+# unshuffled order, the true landmark ids). The agents' own random draws (hypothesis
+# sampling) come from this seed and the robot id, so one world seed still fixes every
+# estimate.
+AGENT_SEED = 0
+
+
+def agent_config(cfg: Config) -> Config:
+    """``cfg`` as an agent holds it: ``run.seed`` replaced by :data:`AGENT_SEED`."""
+    if cfg.run.seed == AGENT_SEED:
+        return cfg
+    return cfg.replace(run=dataclasses.replace(cfg.run, seed=AGENT_SEED))
+
+
 def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
     """Plain nested dict of a config (what ``config.yaml`` of a run holds)."""
     return dataclasses.asdict(cfg)

@@ -6,16 +6,17 @@ the router at ENDPOINT: it declares its subscriptions, then one liveliness token
 world's StepInputs arrive and serves until the world's stop Control, or until no input came
 for ``--idle-timeout`` seconds.
 
-CONFIG and ``--set`` / ``--seed`` must be those the world runs (the agents' estimates
-depend on them). ``--debug``: a timestamped log line per step and robot with its inputs,
-outputs and timings. The process runs in the foreground as plain Python, so
+CONFIG and ``--set`` must be those the world runs (the agents' estimates depend on them);
+``--seed`` is ignored: an agent never holds the world's seed (common.config.agent_config).
+``--debug``: a timestamped log line per step and robot with its inputs, outputs and
+timings. The process runs in the foreground as plain Python, so
 ``breakpoint()`` in agent code or ``python -m pdb -m ddfsim agent ...`` work; while it sits
 at a breakpoint, the world waits for its report up to the world's ``--report-timeout``.
 
 ``--robots`` takes ranges and lists: ``0-24``, ``0-2,4``, ``7``.
 
 The world's start Control carries its config; an agent whose own config differs (a
-forgotten ``--set``, another seed) refuses to step, names the differing keys and exits 2
+forgotten ``--set``; the seed is not compared) refuses to step, names the differing keys and exits 2
 (the world then sees its token go and runs on without it).
 
 Exit codes: 0 stopped by the world; 1 idle timeout or cannot connect; 2 bad config or
@@ -148,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name}: ready on run {args.run_id} via {args.connect}", flush=True)
         stopped = pool.serve(idle_timeout_s=args.idle_timeout or None)
         if pool.refused is not None:
-            print(f"ddfsim agent: {name}: {pool.refused}; pass the world's CONFIG, --set, "
-                  "--seed and --steps", file=sys.stderr)
+            print(f"ddfsim agent: {name}: {pool.refused}; pass the world's CONFIG and "
+                  "--set", file=sys.stderr)
             return EXIT_CONFIG
         steps = max(pool.last_step.values()) + 1
         print(f"{name}: {'stopped by the world' if stopped else 'idle timeout'} after "

@@ -220,12 +220,13 @@ class Launcher:
 
     # --- commands -----------------------------------------------------------------
 
-    def _world_args(self) -> list[str]:
-        """CONFIG, --set, --seed, --steps: what world and agents must agree on."""
+    def _world_args(self, seed: bool = True) -> list[str]:
+        """CONFIG, --set, --seed, --steps: what world and agents must agree on (``seed``:
+        with the world's --seed; the agents are never given it, common.config.agent_config)."""
         args = [self.config_file]
         for item in self.overrides:
             args += ["--set", item]
-        if self.seed is not None:
+        if seed and self.seed is not None:
             args += ["--seed", str(self.seed)]
         if self.steps is not None:
             args += ["--steps", str(self.steps)]
@@ -276,7 +277,7 @@ class Launcher:
         prog = ["ddfsim"] if python == "" else [python or self.python, "-m", "ddfsim"]
         # The launcher owns the agents' lifetime (it stops them with the run): no idle
         # timeout, a slow join of 50 processes must not make the first ones give up.
-        cmd = [*prog, "agent", *self._world_args(), *who, "--connect", self._endpoint(),
+        cmd = [*prog, "agent", *self._world_args(seed=False), *who, "--connect", self._endpoint(),
                "--run-id", self.run_id]
         if debug:
             cmd.append("--debug")

@@ -33,7 +33,7 @@ import gtsam
 import msgspec
 import numpy as np
 
-from common.config import Config
+from common.config import Config, agent_config
 from common.messages import (
     EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
@@ -138,6 +138,8 @@ class Agent:
 
     def __init__(self, robot: int, cfg: Config, maps: DecodedMaps | None = None) -> None:
         self.robot = int(robot)
+        # Never the world's seed (common.config.agent_config): it would be a truth channel.
+        cfg = agent_config(cfg)
         self.cfg = cfg
         self._decode = maps.get if maps is not None else from_message
         self.known_association = cfg.association.mode == "known"

@@ -66,7 +66,7 @@ class AgentPool:
         viewer stream hooks in here; the pool stays free of viewer code)."""
         if not robot_ids:
             raise ValueError("robot_ids: an agent pool needs at least one robot")
-        self.cfg = cfg
+        self.cfg = cfgmod.agent_config(cfg)  # never the world's seed
         self.on_step = on_step
         self.bus = bus
         self.run_id = run_id
@@ -167,8 +167,10 @@ class AgentPool:
         if not isinstance(theirs, dict):
             self.refused = "the world's start Control carries no readable config"
         else:
-            # Through YAML both ways, so the two sides compare in the same types.
-            ours = yaml.safe_load(yaml.safe_dump(cfgmod.to_dict(self.cfg), sort_keys=False))
+            # Through YAML both ways, so the two sides compare in the same types; both as
+            # an agent holds them (no world seed).
+            ours = yaml.safe_load(yaml.safe_dump(
+                cfgmod.to_dict(cfgmod.agent_config(self.cfg)), sort_keys=False))
             diff = sorted(
                 f"{sec}.{key}: world {theirs.get(sec, {}).get(key)!r}, agent {val!r}"
                 for sec, body in ours.items() for key, val in body.items()

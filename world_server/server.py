@@ -284,7 +284,8 @@ class WorldServer:
             # this one and refuse to run on a mismatch (a forgotten --set, another seed).
             self.bus.publish(keys.control_key(self.run_id), encode(Control(
                 v=SCHEMA_VERSION, command="start", run=self.run_id,
-                config_yaml=yaml.safe_dump(cfgmod.to_dict(cfg), sort_keys=False))))
+                config_yaml=yaml.safe_dump(cfgmod.to_dict(cfgmod.agent_config(cfg)),
+                                          sort_keys=False))))
         wall_start = time.perf_counter()
         ws = self.world.step() if steps > 0 else None
         inbound = self._send_inputs(ws) if ws is not None else {}
