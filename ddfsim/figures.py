@@ -566,8 +566,12 @@ def _draw_series(ax, series: Sequence[Series], colors=None, marker=None, styles=
                 marker=marker, markersize=3 if marker else None)
 
 
-def _legend(ax, title: str | None = None) -> None:
+def _legend(ax, title: str | None = None, extra: Sequence[tuple] = ()) -> None:
+    """The axes' labelled lines, ``extra`` (handle, label) pairs, then the band's entry."""
     handles, labels = ax.get_legend_handles_labels()
+    for handle, label in extra:
+        handles.append(handle)
+        labels.append(label)
     handles.append(Patch(color="0.6", alpha=0.35))
     labels.append("10-90th percentile")
     ax.legend(handles, labels, title=title, fontsize=8, title_fontsize=8, loc="best")
@@ -613,8 +617,10 @@ def _by_phrase(keys: Sequence[str]) -> str:
 
 
 def _group_figure(table: Table, column: str, primary: str, scale: float, title: str,
-                  ylabel: str) -> Figure:
-    """One line per run config (:func:`line_groups`) of ``column * scale`` vs step."""
+                  ylabel: str, reference: tuple[float, str] | None = None) -> Figure:
+    """One line per run config (:func:`line_groups`) of ``column * scale`` vs step;
+    ``reference``: (y, label) of a horizontal line drawn across, not a data series (its
+    artist's label starts with "_"; the legend names it through a proxy)."""
     replay = replay_text(table)
     groups = line_groups(table, primary)
     steps = table.num("step")
@@ -638,8 +644,13 @@ def _group_figure(table: Table, column: str, primary: str, scale: float, title: 
     ax.set_ylabel(ylabel)
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
+    extra = []
+    if reference is not None:
+        style = dict(color="black", linestyle=":", linewidth=1.2)
+        ax.axhline(reference[0], label="_reference", gid="reference", **style)
+        extra.append((Line2D([], [], **style), reference[1]))
     legend_title = ", ".join(key_title(k) for k in groups.label_keys) or None
-    _legend(ax, legend_title)
+    _legend(ax, legend_title, extra)
     return fig
 
 
@@ -682,22 +693,11 @@ NEES_CONSISTENT = "consistent: 2.0"
 def fig_nees(table: Table) -> Figure:
     """Neighborhood NEES (own frame, truth placed by the true start) vs step, by K, with
     the value of a consistent map (2.0, 2 dof) drawn across."""
-    fig = _group_figure(
+    return _group_figure(
         table, "nees_neighborhood", K_KEY, 1.0,
         "Neighborhood NEES in the robot's own frame vs time",
-        "NEES [mean of e' P^-1 e over the map's landmarks]",
+        "NEES [mean of e' P^-1 e over the map's landmarks]", reference=(2.0, NEES_CONSISTENT),
     )
-    ax = fig.axes[0]
-    # Not a data series (its label starts with "_"); the legend names it through a proxy.
-    style = dict(color="black", linestyle=":", linewidth=1.2)
-    ax.axhline(2.0, label="_consistent", gid="nees_consistent", **style)
-    legend = ax.get_legend()
-    title = (legend.get_title().get_text() if legend is not None else "") or None
-    handles, labels = ax.get_legend_handles_labels()
-    handles += [Line2D([], [], **style), Patch(color="0.6", alpha=0.35)]
-    labels += [NEES_CONSISTENT, "10-90th percentile"]
-    ax.legend(handles, labels, title=title, fontsize=8, title_fontsize=8, loc="best")
-    return fig
 
 
 CENTRAL_ALL = "centralized, every landmark anyone saw (a larger set)"

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import csv
 import json
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from figure_util import assert_series, lines_of, mean_by_step
 
 from ddfsim import figures as F
 from world_server.recorder import METRIC_COLUMNS
@@ -97,25 +97,6 @@ REPLAY_SUMMARY = {
     "landmark_rmse_m": {"centralized_on_neighborhood": 0.042},
     "dataset": {"kind": "mrclam", "path": "/data/mrclam6", "dt_s": 0.4},
 }
-
-
-def mean_by_step(rows, column, scale=1.0) -> dict[int, float]:
-    acc = defaultdict(list)
-    for r in rows:
-        if r[column] != "":
-            acc[int(r["step"])].append(float(r[column]) * scale)
-    return {s: sum(v) / len(v) for s, v in sorted(acc.items())}
-
-
-def lines_of(ax) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    return {ln.get_label(): (np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
-            for ln in ax.lines if not ln.get_label().startswith("_")}
-
-
-def assert_series(line, expected: dict[int, float]):
-    x, y = line
-    np.testing.assert_array_equal(x, list(expected))
-    np.testing.assert_allclose(y, list(expected.values()), rtol=1e-9, atol=1e-12)
 
 
 def figure_texts(fig) -> list[str]:
@@ -385,7 +366,7 @@ def test_nees_figure_draws_the_consistent_value_across(tmp_path):
     value a consistent map reads, 2.0, across every step, named in the legend."""
     write_sweep(tmp_path / "k", [{"neighborhood.k": "2"}, {"neighborhood.k": "4"}])
     ax = F.make_figures(F.read_table(tmp_path / "k"))["nees.png"].axes[0]
-    ref = [ln for ln in ax.lines if ln.get_gid() == "nees_consistent"]
+    ref = [ln for ln in ax.lines if ln.get_gid() == "reference"]
     assert len(ref) == 1 and set(ref[0].get_ydata()) == {2.0}
     texts = [t.get_text() for t in ax.get_legend().get_texts()]
     assert {"K = 2", "K = 4", F.NEES_CONSISTENT, "10-90th percentile"} <= set(texts)

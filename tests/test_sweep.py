@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from figure_util import assert_series, lines_of, mean_by_step
 
 from common import config as cfgmod
 from common.config import ConfigError
@@ -67,15 +68,6 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def mean_by_step(rows, column, scale=1.0):
-    """{step: mean of the non-empty cells of column * scale}."""
-    acc = defaultdict(list)
-    for r in rows:
-        if r[column] != "":
-            acc[int(r["step"])].append(float(r[column]) * scale)
-    return {s: sum(v) / len(v) for s, v in sorted(acc.items())}
-
-
 def cumulative_kb(rows):
     """Per row index, cumulative bytes_in (kB) of its (run, robot) up to its step."""
     by = defaultdict(list)
@@ -88,17 +80,6 @@ def cumulative_kb(rows):
             total += float(rows[i]["bytes_in"] or 0) / 1000.0
             out[i] = total
     return out
-
-
-def lines_of(ax) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    return {ln.get_label(): (np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
-            for ln in ax.lines if not ln.get_label().startswith("_")}
-
-
-def assert_series(line, expected: dict[int, float]):
-    x, y = line
-    np.testing.assert_array_equal(x, list(expected))
-    np.testing.assert_allclose(y, list(expected.values()), rtol=1e-9, atol=1e-12)
 
 
 def k_label(v):

@@ -69,35 +69,22 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else float("nan")
 
 
-def _nees_summary(last: dict) -> dict[str, Any]:
-    """The final neighborhood NEES (own frame, truth placed by the true start): pooled over
-    every robot's landmarks (``nees_neighborhood``) with its 95 % band, and per robot."""
-    per = {str(r): {"nees": _finite(sc.nees_neighborhood), "landmarks": sc.nees_landmarks,
-                    "band_95": [_finite(v) for v in nees_band(sc.nees_landmarks)]}
-           for r, sc in sorted(last.items())}
-    scored = [sc for sc in last.values() if sc.nees_landmarks > 0]
-    n = sum(sc.nees_landmarks for sc in scored)
-    pooled = sum(sc.nees_neighborhood * sc.nees_landmarks for sc in scored) / n if n else None
-    return {"nees_neighborhood": _finite(pooled),
-            "nees_neighborhood_band_95": [_finite(v) for v in nees_band(n)],
-            "nees_neighborhood_per_robot": per}
-
-
-def _local_nees_summary(scorer: Scorer, own_maps: dict) -> dict[str, Any]:
-    """The NEES of each robot's last own condensed map (its local map, poses marginalized),
-    own frame placed by the true start: pooled with its 95 % band, and per robot (with the
-    map's version, the step it was made)."""
+def _pooled_nees(name: str, scores: dict[int, tuple[float, int]],
+                 extra: dict[int, dict] | None = None) -> dict[str, Any]:
+    """Summary entries of one NEES (own frame, truth placed by the true start) from each
+    robot's ``(mean NEES, landmarks)``: ``name`` pooled over every robot's landmarks,
+    ``name_band_95`` its 95 % band, ``name_per_robot`` each robot's with its band (and
+    ``extra[robot]``'s entries)."""
     per, total, n = {}, 0.0, 0
-    for r, cm in sorted(own_maps.items()):
-        value, count = scorer.condensed_nees(r, cm)
-        per[str(r)] = {"nees": _finite(value), "landmarks": count, "version": int(cm.version),
+    for r, (value, count) in sorted(scores.items()):
+        per[str(r)] = {"nees": _finite(value), "landmarks": count, **(extra or {}).get(r, {}),
                        "band_95": [_finite(v) for v in nees_band(count)]}
         if count:
             total += value * count
             n += count
-    return {"nees_local": _finite(total / n) if n else None,
-            "nees_local_band_95": [_finite(v) for v in nees_band(n)],
-            "nees_local_per_robot": per}
+    return {name: _finite(total / n) if n else None,
+            f"{name}_band_95": [_finite(v) for v in nees_band(n)],
+            f"{name}_per_robot": per}
 
 
 def _spread(by_robot: dict[int, float | None]) -> dict[str, Any]:
@@ -310,8 +297,14 @@ class Recorder:
             "neighborhood_rmse_spread": _spread(
                 {r: self.scorer.last[r].rmse_neighborhood_m for r in sorted(self.scorer.last)}
             ),
-            **_nees_summary(self.scorer.last),
-            **_local_nees_summary(self.scorer, self._own_maps),
+            # The neighborhood's from the last scores; the local map's from the last own
+            # condensed map each robot sent (with its version, the step it was made).
+            **_pooled_nees("nees_neighborhood", {
+                r: (sc.nees_neighborhood, sc.nees_landmarks)
+                for r, sc in self.scorer.last.items()}),
+            **_pooled_nees("nees_local", {
+                r: self.scorer.condensed_nees(r, cm) for r, cm in self._own_maps.items()},
+                {r: {"version": int(cm.version)} for r, cm in self._own_maps.items()}),
             "correspondences": {"precision": cp, "recall": cr},
             "local_association": {"precision": lp, "recall": lr},
             "bytes_delivered": counters.bytes_delivered,
