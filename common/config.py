@@ -442,8 +442,9 @@ class RunConfig:
     set ``steps`` and ``seed``.
     """
 
-    steps: int = _k(
-        100, "steps; length of the run (a replay: at most the steps the dataset holds)"
+    steps: int | None = _k(
+        100, "steps or null; length of the run (a replay: at most the steps the dataset "
+        "holds; null = all of them; a simulation needs a number)"
     )
     seed: int = _k(
         0, "integer >= 0; seeds every random draw (scenario, motion, noise, drops, the "
@@ -950,7 +951,8 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         "association.search_budget",
         f"must be null or >= 1, got {asc.search_budget}",
     )
-    _check(run.steps >= 0, source, "run.steps", f"must be >= 0, got {run.steps}")
+    _check(run.steps is None or run.steps >= 0, source, "run.steps",
+           f"must be null or >= 0, got {run.steps}")
     _check(run.seed >= 0, source, "run.seed", f"must be >= 0, got {run.seed}")
     _check(
         run.centralized_every >= 0, source, "run.centralized_every",

@@ -112,10 +112,17 @@ def require_steps(args: argparse.Namespace, cfg) -> None:
     """ConfigError unless ``cfg`` runs at least one step. ``run.steps`` may be 0 in a
     config (a world built and never stepped, e.g. to read a dataset's length); a run of 0
     steps has nothing to score and would print empty results. The message names the file
-    and the flags that overrode it."""
-    if cfg.run.steps >= 1:
+    and the flags that overrode it. ``run.steps: null`` (every step of a dataset) passes for
+    a replay (``--replay``), which resolves it against the dataset."""
+    if cfg.run.steps is None and getattr(args, "replay", None):
+        return
+    if cfg.run.steps is not None and cfg.run.steps >= 1:
         return
     flags = override_flags(args)
+    if cfg.run.steps is None:
+        raise ConfigError(f"{config_file(args)}{' ' + flags if flags else ''}: run.steps: null "
+                          "(every step of a dataset) is for replays; a simulation needs a "
+                          "number of steps")
     raise ConfigError(f"{config_file(args)}{' ' + flags if flags else ''}: run.steps: must "
                       f"be >= 1 to run, got {cfg.run.steps}")
 

@@ -32,7 +32,7 @@ scorer's centralized reference; ``all``: at every robot's start; ``both``, the d
 sizes, the graph error before and after, the landmark RMSE after a rigid fit and without
 one, the trajectory RMSE (m, world frame, no fit), the dead-reckoned initial landmarks' RMSE
 and the CPU time. Config: ``mrclam.yaml`` unless ``--config``; ``--set`` and ``--steps``
-(default ``run.steps``) as for ``ddfsim replay``.
+(default ``run.steps``; null: every step of the dataset) as for ``ddfsim replay``.
 
 Exit codes: 0 done; 2 a bad flag, config, or dataset folder (one line naming it).
 """
@@ -233,6 +233,10 @@ def _centralized(args: argparse.Namespace, cfg, data) -> int:
     from world_server.mrclam_calibration import HUBER_K, centralized_solve
 
     steps = cfg.run.steps
+    if steps is None:  # every step of the dataset
+        from world_server.replay import ReplayWorld
+
+        steps = ReplayWorld(cfg.with_overrides({"run.steps": 0}), data).steps_available
     huber = HUBER_K if args.huber is None else (args.huber or None)
     print(
         f"config {' '.join([args.config or DEFAULT_CONFIG, *(args.set or [])])}: odometry sigma "

@@ -121,8 +121,8 @@ def load_replay_config(args: argparse.Namespace):
 def build_world(kind: str, cfg, path: Path, all_steps: bool = False):
     """``(cfg, world)``: the replay world of dataset ``kind`` at ``path`` under ``cfg``.
 
-    ``all_steps``: ``run.steps`` becomes every step the dataset has (the returned cfg says
-    so). Raises DatasetError (a ConfigError: exit code 2) for a bad folder.
+    ``all_steps`` or ``run.steps: null``: ``run.steps`` becomes every step the dataset has
+    (the returned cfg says so). Raises DatasetError (a ConfigError: exit code 2) for a bad folder.
     """
     if kind != "mrclam":  # pragma: no cover - argparse restricts the choice
         raise ValueError(f"unknown dataset kind {kind!r}")
@@ -130,7 +130,7 @@ def build_world(kind: str, cfg, path: Path, all_steps: bool = False):
     from world_server.replay import ReplayWorld
 
     run = load_run(path)  # parsed once, even when the world is built twice below
-    if all_steps:
+    if all_steps or cfg.run.steps is None:
         probe = ReplayWorld(cfg.with_overrides({"run.steps": 0}), run)
         cfg = cfg.with_overrides({"run.steps": probe.steps_available})
     return cfg, ReplayWorld(cfg, run)

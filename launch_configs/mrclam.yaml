@@ -48,5 +48,5 @@ replay:
   turn_rate_bias: -0.00200    # rad/s; drift to the right while moving, fitted against Vicon
   until: truth                # end where robot 1's Vicon truth ends (756 s)
 run:
-  steps: 1890                 # every step of replay.until: truth at 0.4 s
+  steps: null                 # every step of the dataset (replay.until: truth; run 6: 1890)
   centralized_every: 50       # steps; the reference (scoring only) solved in batch this often

@@ -448,7 +448,7 @@ def test_until_odometry_holds_robot_1(run):
 def test_mrclam_launch_config_loads():
     cfg = cfgmod.load("mrclam.yaml")
     assert cfg.replay.dt == cfg.motion.dt == 0.4
-    # Every step of replay.until: truth (755.9 s) at 0.4 s.
-    assert cfg.robots.count == 5 and cfg.run.steps == 1890
+    # Every step of the dataset (null), whatever its length.
+    assert cfg.robots.count == 5 and cfg.run.steps is None
     assert cfg.agent.robust_kernel is not None
     assert not cfg.sensing.line_of_sight and not cfg.comms.line_of_sight

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from common import config as cfgmod
+from common.config import ConfigError
 from common.messages import Odometry
 from ddfsim import cli
 from ddfsim.cmd_replay import EveryNth, build_world, replay_world
@@ -132,8 +133,9 @@ def test_replay_completes_with_every_output(known):
                  "recording.rrd"):
         assert (out / name).is_file(), name
     on_disk = json.loads((out / "summary.json").read_text())
-    steps = cfgmod.load("mrclam.yaml").run.steps  # every step of run 6 at replay.dt
-    assert on_disk["steps"] == on_disk["dataset"]["steps_available"] == steps
+    # run.steps: null, every step of the dataset: run 6 at replay.dt is 1890 steps.
+    assert cfgmod.load("mrclam.yaml").run.steps is None
+    assert on_disk["steps"] == on_disk["dataset"]["steps_available"] == 1890
     assert on_disk["robots"] == 5
     assert on_disk["mode"] == "memory" and on_disk["dead_robots"] == []
     # Frames are the robots' own: every map is scored after a rigid fit.
@@ -312,9 +314,42 @@ def test_short_replay_from_the_command_line(tmp_path, capsys):
         assert (out / name).is_file(), name
     s = json.loads((out / "summary.json").read_text())
     assert s["steps"] == 60 and s["association"] == "known"
-    assert s["dataset"]["steps_available"] == cfgmod.load("mrclam.yaml").run.steps
+    assert s["dataset"]["steps_available"] == 1890  # run 6 at 0.4 s
     assert s["trajectory_rmse_m"] is not None and s["cpu_s"] > 0
     assert cfgmod.load(out / "config.yaml").association.mode == "known"
+
+
+def test_replay_length_defaults_to_the_dataset(tmp_path):
+    """mrclam.yaml's ``run.steps: null`` is every step of the dataset given, not run 6's
+    count: a copy of run 6 whose files end 300 s in replays to its own end; a simulation
+    refuses a null step count with one line naming the key."""
+    if not HAVE_DATA:
+        pytest.skip(f"MRCLAM run 6 not found at {DATA}")
+    from ddfsim.cli import require_steps
+    from ddfsim.cmd_replay import load_replay_config
+
+    short = tmp_path / "run6_short"
+    short.mkdir()
+    from world_server.mrclam import load_run
+
+    t0 = load_run(DATA).span()[0]
+    for p in DATA.iterdir():
+        if not p.name.startswith("Robot"):
+            (short / p.name).write_text(p.read_text())
+            continue
+        keep = [ln for ln in p.read_text().splitlines()
+                if ln.startswith("#") or not ln.strip() or float(ln.split()[0]) < t0 + 300.0]
+        (short / p.name).write_text("\n".join(keep) + "\n")
+    args = argparse.Namespace(set=[], seed=None, steps=None, config=None)
+    cfg = load_replay_config(args)
+    assert cfg.run.steps is None
+    full_cfg, full = build_world("mrclam", cfg, DATA)
+    short_cfg, part = build_world("mrclam", cfg, short)
+    assert full_cfg.run.steps == full.steps_available == 1890
+    assert short_cfg.run.steps == part.steps_available <= 751  # 300 s at 0.4 s
+    sim = argparse.Namespace(config="mrclam.yaml", set=[], seed=None, steps=None)
+    with pytest.raises(ConfigError, match="run.steps: null"):
+        require_steps(sim, cfg)
 
 
 def test_steps_all_resolves_against_the_dataset(monkeypatch):

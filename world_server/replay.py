@@ -51,7 +51,8 @@ and the unchanged agents run on real data. What it does with the dataset:
 
 Robots: ``robots.count`` may be smaller than the run's robot count (robots 1..count are
 replayed, robot subject ``i + 1`` is robot index ``i``); detections of the others count as
-robot detections. ``run.steps`` must not exceed :attr:`ReplayWorld.steps_available`.
+robot detections. ``run.steps`` must not exceed :attr:`ReplayWorld.steps_available`
+(null: :func:`ddfsim.cmd_replay.build_world` sets it to that).
 
 Pure module: numpy (and the world's modules).
 """
@@ -241,7 +242,7 @@ class ReplayWorld(World):
         t_start, t_end = replay_span(run, cfg.replay.until)
         k = int(math.floor((t_end - t_start) / dt + 1e-9)) + 1
         self.steps_available = k
-        if cfg.run.steps > k:
+        if cfg.run.steps is not None and cfg.run.steps > k:
             raise DatasetError(
                 f"run.steps: {cfg.run.steps} steps of {dt} s exceed the {k} of {run.path} "
                 f"({t_end - t_start:.1f} s with replay.until: {cfg.replay.until})"
