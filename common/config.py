@@ -107,7 +107,11 @@ class MotionConfig:
     dt: float = _k(1.0, "s; duration of one step")
     steering_std: float = _k(0.3, "rad/s; std of the random-walk change of steering rate per step")
     max_steering_rate: float = _k(0.8, "rad/s; bound on |steering rate|")
-    odometry_sigma_xy: float = _k(0.05, "m; std of odometry translation noise per step, per axis")
+    odometry_sigma_xy: float = _k(
+        0.05, "m; std of odometry translation noise per step: forward (dx), and lateral (dy) "
+        "unless odometry_sigma_y is set")
+    odometry_sigma_y: float | None = _k(
+        None, "m or null; std of odometry lateral (dy) noise per step (null = odometry_sigma_xy)")
     odometry_sigma_theta: float = _k(0.01, "rad; std of odometry heading noise per step")
 
 
@@ -282,6 +286,12 @@ class AgentConfig:
         "information (the diagonal of the condensed information matrix) changed by more "
         "than this fraction of the published one (0 = any change)",
     )
+    relinearize_threshold: float = _k(
+        0.05, "tangent-space units (m, rad); local SAM's ISAM2 relinearizes a variable whose "
+        "update exceeds this (gtsam's default: 0.1; why not: docs/decisions.md)")
+    relinearize_skip: int = _k(
+        1, "updates; local SAM's ISAM2 checks for relinearization every this many updates "
+        "(gtsam's default: 10; why not: docs/decisions.md)")
     robust_kernel: float | None = _k(
         None,
         "whitened units or null; Huber threshold k on the bearing-range factors, in "
@@ -799,6 +809,11 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(m.steering_std >= 0, source, "motion.steering_std", "must be >= 0 rad/s")
     _check(m.max_steering_rate >= 0, source, "motion.max_steering_rate", "must be >= 0 rad/s")
     _check(m.odometry_sigma_xy > 0, source, "motion.odometry_sigma_xy", "must be > 0 m")
+    _check(m.odometry_sigma_y is None or m.odometry_sigma_y > 0, source,
+           "motion.odometry_sigma_y", "must be null or > 0 m")
+    ag = cfg.agent
+    _check(ag.relinearize_threshold > 0, source, "agent.relinearize_threshold", "must be > 0")
+    _check(ag.relinearize_skip >= 1, source, "agent.relinearize_skip", "must be >= 1")
     _check(m.odometry_sigma_theta > 0, source, "motion.odometry_sigma_theta", "must be > 0 rad")
     _check(
         e.radius is None or e.radius > 0, source, "exploration.radius", "must be > 0 m or null"

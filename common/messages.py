@@ -75,14 +75,21 @@ class Array(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return arr
 
 
-class Odometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Relative motion from the previous pose, in the previous pose's body frame."""
+class Odometry(msgspec.Struct, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
+    """Relative motion from the previous pose, in the previous pose's body frame, and the
+    standard deviations of its independent noise per axis (:meth:`sigmas`)."""
 
     dx: float  # m, forward
     dy: float  # m, left
     dtheta: float  # rad
-    sigma_xy: float  # m, std per axis
+    sigma_xy: float  # m, std of dx, and of dy unless sigma_y is given
     sigma_theta: float  # rad
+    sigma_y: float | None = None  # m, std of dy (None: sigma_xy)
+
+    def sigmas(self) -> tuple[float, float, float]:
+        """``(sigma_x m, sigma_y m, sigma_theta rad)``: the noise std of dx, dy, dtheta."""
+        sy = self.sigma_xy if self.sigma_y is None else self.sigma_y
+        return float(self.sigma_xy), float(sy), float(self.sigma_theta)
 
 
 class CondensedMap(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -238,9 +238,11 @@ def _centralized(args: argparse.Namespace, cfg, data) -> int:
 
         steps = ReplayWorld(cfg.with_overrides({"run.steps": 0}), data).steps_available
     huber = HUBER_K if args.huber is None else (args.huber or None)
+    mo = cfg.motion
+    sy = mo.odometry_sigma_xy if mo.odometry_sigma_y is None else mo.odometry_sigma_y
     print(
         f"config {' '.join([args.config or DEFAULT_CONFIG, *(args.set or [])])}: odometry sigma "
-        f"{cfg.motion.odometry_sigma_xy} m / {cfg.motion.odometry_sigma_theta} rad, sensing "
+        f"{mo.odometry_sigma_xy} m (dy {sy} m) / {mo.odometry_sigma_theta} rad, sensing "
         f"sigma {cfg.sensing.sigma_range} m / {cfg.sensing.sigma_bearing} rad, Huber k={huber},"
         f" {steps} steps of {cfg.replay.dt} s, lag {cfg.replay.odometry_lag} s, compensate "
         f"{cfg.replay.compensate}, until {cfg.replay.until}"

@@ -64,7 +64,7 @@ from robot_agent.condense import (
     to_message,
 )
 from robot_agent.decoded_maps import DecodedMaps
-from robot_agent.local_sam import LocalSAM, pose_key
+from robot_agent.local_sam import LocalSAM, default_isam2_params, pose_key
 from robot_agent.neighborhood import (
     NeighborhoodResult,
     resolve_outvoted,
@@ -485,6 +485,8 @@ class Agent:
                 cfg.agent.prior_sigma_xy,
                 cfg.agent.prior_sigma_theta,
                 start=si.start if self.known_frames else None,
+                params=default_isam2_params(cfg.agent.relinearize_threshold,
+                                            cfg.agent.relinearize_skip),
                 robust_kernel=cfg.agent.robust_kernel,
             )
         sam = self.sam

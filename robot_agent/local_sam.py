@@ -60,16 +60,16 @@ def measurement_points(pose: gtsam.Pose2, measurements: np.ndarray) -> np.ndarra
     return np.column_stack((pose.x() + z[:, 1] * np.cos(ang), pose.y() + z[:, 1] * np.sin(ang)))
 
 
-def default_isam2_params() -> gtsam.ISAM2Params:
-    """ISAM2 parameters of LocalSAM: relinearize every step, threshold 0.05.
-
-    Why not gtsam's defaults (0.1, every 10th update): on a 400-step run they leave
-    landmark estimates up to 9 mm from the batch optimum, these 4 mm, for 1.5 ms per step
-    instead of 1.3 ms. The condensed map is linearized at this estimate.
-    """
+def default_isam2_params(threshold: float = 0.05, skip: int = 1) -> gtsam.ISAM2Params:
+    """ISAM2 parameters of LocalSAM: relinearize variables whose update exceeds
+    ``threshold`` (tangent units: m, rad), checked every ``skip`` updates
+    (``agent.relinearize_threshold`` / ``relinearize_skip``). Not gtsam's defaults (0.1,
+    every 10th update): on Victoria Park they leave landmarks 3 x farther from the batch
+    optimum, and unlabeled association on MRCLAM run 6 loses its map (docs/decisions.md,
+    "Local SAM relinearizes at every update")."""
     p = gtsam.ISAM2Params()
-    p.setRelinearizeThreshold(0.05)
-    p.relinearizeSkip = 1
+    p.setRelinearizeThreshold(float(threshold))
+    p.relinearizeSkip = int(skip)
     return p
 
 
@@ -104,11 +104,14 @@ class LocalSAM:
         )
         self._start = gtsam.Pose2(*map(float, start)) if start is not None else gtsam.Pose2()
         self.graph = gtsam.NonlinearFactorGraph()
-        self._estimate = gtsam.Values()
+        # The full estimate and the landmark rows, computed on demand and kept until the
+        # estimate changes (None: stale). A step needs only the newest pose and the
+        # landmarks; the full estimate grows with the trajectory.
+        self._estimate: gtsam.Values | None = gtsam.Values()
         self._steps: list[int] = []
         self._lm_ids: list[int] = []  # sorted ascending (== key order of the Values)
         self._lm_set: set[int] = set()
-        self._lm_xy = np.zeros((0, 2))
+        self._lm_xy: np.ndarray | None = np.zeros((0, 2))
         self._id_floor = 0  # ids below it were used once (a rebuild may drop some)
         self._noise_cache: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}
         self._robust_kernel = None if robust_kernel is None else float(robust_kernel)
@@ -120,7 +123,10 @@ class LocalSAM:
 
     @property
     def estimate(self) -> gtsam.Values:
-        """The current ISAM2 estimate of every pose and landmark (refreshed per update)."""
+        """The current ISAM2 estimate of every pose and landmark (computed on first use
+        after a change, then kept)."""
+        if self._estimate is None:
+            self._estimate = self._isam.calculateEstimate()
         return self._estimate
 
     @property
@@ -156,16 +162,29 @@ class LocalSAM:
 
     def landmark_xy(self) -> np.ndarray:
         """(n, 2) landmark estimates [m] in the own frame, rows in :attr:`landmark_ids`."""
+        if self._lm_xy is None:
+            if self._estimate is None and len(self._lm_ids) > len(self._steps):
+                self.estimate  # noqa: B018  # fewer poses than landmarks: the whole is cheaper
+            if self._estimate is not None:
+                # Values iterate in key order and 'l' keys sort by local id: rows match.
+                xy = gtsam.utilities.extractPoint2(self._estimate) if self._lm_ids else None
+            else:  # per key: the landmarks only, not every pose
+                est = self._isam.calculateEstimatePoint2
+                xy = [est(landmark_key(i)) for i in self._lm_ids] if self._lm_ids else None
+            self._lm_xy = np.zeros((0, 2)) if xy is None else np.asarray(xy, float).reshape(-1, 2)
         return self._lm_xy.copy()
 
     def pose(self) -> gtsam.Pose2:
         """Estimate of the newest pose (own frame). Raises before the first update."""
         if not self._steps:
             raise RuntimeError("LocalSAM has no pose yet")
-        return self._estimate.atPose2(pose_key(self._steps[-1]))
+        return self.pose_at(self._steps[-1])
 
     def pose_at(self, step: int) -> gtsam.Pose2:
-        return self._estimate.atPose2(pose_key(step))
+        """Estimate of the pose of world ``step`` (own frame)."""
+        if self._estimate is not None:
+            return self._estimate.atPose2(pose_key(step))
+        return self._isam.calculateEstimatePose2(pose_key(step))
 
     def landmark_covariance(self, local_id: int) -> np.ndarray:
         """2x2 marginal covariance [m^2] of a landmark (ISAM2 marginal, own frame)."""
@@ -222,7 +241,7 @@ class LocalSAM:
         # Apply the linear map blockdiag(Ad, I) on both sides, then add odometry noise.
         p[:3, :] = ad @ p[:3, :]
         p[:, :3] = p[:, :3] @ ad.T
-        q = np.array([odometry.sigma_xy, odometry.sigma_xy, odometry.sigma_theta]) ** 2
+        q = np.array(odometry.sigmas()) ** 2
         p[:3, :3] += np.diag(q)
         return self.pose().compose(u), p
 
@@ -290,9 +309,7 @@ class LocalSAM:
                 raise ValueError(f"step {step}: odometry is required after the first pose")
             u = odometry_pose(odometry)
             pose = self.pose().compose(u) if initial_pose is None else initial_pose
-            noise = self._noise(
-                (float(odometry.sigma_xy), float(odometry.sigma_xy), float(odometry.sigma_theta))
-            )
+            noise = self._noise(odometry.sigmas())
             factors.add(gtsam.BetweenFactorPose2(pose_key(self._steps[-1]), xk, u, noise))
         values.insert(xk, pose)
 
@@ -371,7 +388,7 @@ class LocalSAM:
                     used.add(lid)
         values = gtsam.Values()
         for k in self._steps:
-            values.insert(pose_key(k), self._estimate.atPose2(pose_key(k)))
+            values.insert(pose_key(k), self.estimate.atPose2(pose_key(k)))
         for lid in sorted(used):
             x, y = np.asarray(landmarks[lid], float)
             values.insert(landmark_key(lid), gtsam.Point2(x, y))
@@ -387,22 +404,19 @@ class LocalSAM:
         self._refresh()
 
     def iterate(self, iterations: int) -> None:
-        """``iterations`` more ISAM2 updates without new factors (each relinearizes and
+        """``iterations`` more ISAM2 updates without new factors (each relinearizes every
+        variable that moved more than the threshold, whatever ``relinearize_skip``, and
         takes one more Gauss-Newton step), e.g. after a large correction."""
         for _ in range(int(iterations)):
-            self._isam.update()
+            self._isam.update(force_relinearize=True)
         if iterations > 0:
             self._refresh()
 
     def _refresh(self) -> None:
+        """The estimate changed: retire what was computed from the old one."""
         self._revision += 1
-        self._estimate = self._isam.calculateEstimate()
-        # Values iterate in key order and 'l' keys sort by local id: rows match _lm_ids.
-        self._lm_xy = (
-            np.asarray(gtsam.utilities.extractPoint2(self._estimate)).reshape(-1, 2)
-            if self._lm_ids
-            else np.zeros((0, 2))
-        )
+        self._estimate = None
+        self._lm_xy = None
 
     # --- condensing -----------------------------------------------------------------
 
@@ -412,7 +426,7 @@ class LocalSAM:
 
         return condense(
             self.graph,
-            self._estimate,
+            self.estimate,
             self.landmark_keys,
             self.pose_keys,
             ids=self.landmark_ids,

@@ -10,7 +10,7 @@ PURE = [
     "world_server/world.py", "world_server/scenario.py", "world_server/motion.py",
     "world_server/sensing.py", "world_server/comms.py", "world_server/scoring.py",
     "world_server/replay.py", "world_server/mrclam.py", "world_server/trajectory.py",
-    "world_server/mrclam_calibration.py",
+    "world_server/mrclam_calibration.py", "world_server/victoria_park.py",
     "robot_agent/agent.py", "robot_agent/local_sam.py", "robot_agent/association.py",
     "robot_agent/condense.py", "robot_agent/cache.py", "robot_agent/neighborhood.py",
     "robot_agent/relocalize.py", "robot_agent/members.py", "robot_agent/reassociate.py",

@@ -135,7 +135,8 @@ def test_replay_completes_with_every_output(known):
     on_disk = json.loads((out / "summary.json").read_text())
     # run.steps: null, every step of the dataset: run 6 at replay.dt is 1890 steps.
     assert cfgmod.load("mrclam.yaml").run.steps is None
-    assert on_disk["steps"] == on_disk["dataset"]["steps_available"] == 1890
+    steps = 1890
+    assert on_disk["steps"] == on_disk["dataset"]["steps_available"] == steps
     assert on_disk["robots"] == 5
     assert on_disk["mode"] == "memory" and on_disk["dead_robots"] == []
     # Frames are the robots' own: every map is scored after a rigid fit.

@@ -286,7 +286,7 @@ def centralized_graph(world: ReplayWorld, prior: str, huber: float | None, steps
                 o = ws.odometry[r]
                 odo = gtsam.Pose2(o.dx, o.dy, o.dtheta)
                 nm = gtsam.noiseModel.Diagonal.Sigmas(
-                    np.array([o.sigma_xy, o.sigma_xy, o.sigma_theta])
+                    np.array(o.sigmas())
                 )
                 graph.add(gtsam.BetweenFactorPose2(_x(r, k - 1), key, odo, nm))
                 pose = last[r].compose(odo)

@@ -25,8 +25,8 @@ and the unchanged agents run on real data. What it does with the dataset:
   time stamp (the robots' actuation lag: fitted against Vicon it is 0.17 s, which halves
   the per-step heading error); see :class:`DeadReckoning`. The odometry of step k is the
   motion from ``t_{k-1}`` to ``t_k`` in the body frame at ``t_{k-1}``. Its sigmas are
-  ``motion.odometry_sigma_xy`` / ``odometry_sigma_theta``, per step: fit them for
-  ``replay.dt`` (``ddfsim calibrate mrclam PATH --dt S``).
+  ``motion.odometry_sigma_xy`` (``odometry_sigma_y``) / ``odometry_sigma_theta``, per step:
+  fit them for ``replay.dt`` (``ddfsim calibrate mrclam PATH --dt S``).
 - *Measurements*: a detection at time t belongs to the step whose window
   ``[t_k - dt/2, t_k + dt/2)`` holds t. With ``replay.compensate`` it is re-expressed in
   the body frame at ``t_k`` through the dead-reckoned motion between t and ``t_k`` (the
@@ -376,6 +376,7 @@ class ReplayWorld(World):
                     dy=float(dy),
                     dtheta=float(dth),
                     sigma_xy=float(m.odometry_sigma_xy),
+                    sigma_y=None if m.odometry_sigma_y is None else float(m.odometry_sigma_y),
                     sigma_theta=float(m.odometry_sigma_theta),
                 )
                 for dx, dy, dth in inc

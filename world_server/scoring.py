@@ -532,7 +532,7 @@ class CentralizedReference:
         else:
             odo = gtsam.Pose2(odometry.dx, odometry.dy, odometry.dtheta)
             noise = gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([odometry.sigma_xy, odometry.sigma_xy, odometry.sigma_theta])
+                np.array(odometry.sigmas())
             )
             self._add(gtsam.BetweenFactorPose2(self.pose_key(robot, step - 1), key, odo, noise))
             pose = self._last_pose[robot].compose(odo)

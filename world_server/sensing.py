@@ -1,7 +1,8 @@
 """Sensing: noisy odometry and bearing-range detections of the unlabeled point landmarks.
 
 Odometry: the true relative motion (previous body frame, :func:`motion.relative_motion`)
-plus independent N(0, ``motion.odometry_sigma_xy``) on dx and dy and
+plus independent N(0, ``motion.odometry_sigma_xy``) on dx, N(0, ``motion.odometry_sigma_y``
+(null: the same)) on dy and
 N(0, ``motion.odometry_sigma_theta``) on dtheta, from ``rng.generator(seed, "odometry", i)``.
 
 Detections: robot i detects landmark l when the true range is <= ``sensing.range``, the true
@@ -49,6 +50,7 @@ class Sensor:
         self.sigma_range = float(s.sigma_range)
         self.sigma_bearing = float(s.sigma_bearing)
         self.sigma_xy = float(m.odometry_sigma_xy)
+        self.sigma_y = None if m.odometry_sigma_y is None else float(m.odometry_sigma_y)
         self.sigma_theta = float(m.odometry_sigma_theta)
         n = scenario.robots
         seed = cfg.run.seed
@@ -60,13 +62,14 @@ class Sensor:
     def odometry(self, true_motion: np.ndarray) -> list[Odometry]:
         """Noisy odometry of every robot from the true (N, 3) ``[dx, dy, dtheta]`` motion in
         each previous body frame (m, m, rad)."""
-        sig = np.array([self.sigma_xy, self.sigma_xy, self.sigma_theta])
+        sy = self.sigma_xy if self.sigma_y is None else self.sigma_y
+        sig = np.array([self.sigma_xy, sy, self.sigma_theta])
         e = np.array([g.normal(size=3) for g in self._odo]).reshape(-1, 3) * sig
         z = np.asarray(true_motion, dtype=float) + e
         z[:, 2] = wrap_angle(z[:, 2])
         sx, st = self.sigma_xy, self.sigma_theta
         return [
-            Odometry(dx=dx, dy=dy, dtheta=dth, sigma_xy=sx, sigma_theta=st)
+            Odometry(dx=dx, dy=dy, dtheta=dth, sigma_xy=sx, sigma_theta=st, sigma_y=self.sigma_y)
             for dx, dy, dth in z.tolist()
         ]
 
