@@ -67,6 +67,16 @@ class WorldConfig:
     )
     landmarks: int = _k(30, "count; extra free landmarks beyond area and obstacle corners")
     min_landmark_separation: float = _k(1.0, "m; minimum distance between any two landmarks")
+    corner_landmarks: bool = _k(True, "bool; the 4 area corners are landmarks")
+    landmark_clusters: int = _k(
+        0, "count; 0 = free landmarks uniform in the free space; else the free landmarks in "
+        "this many tight clusters (sizes as even as possible), as MRCLAM's room")
+    cluster_spacing_min: float = _k(
+        0.18, "m; clusters: a member is this far or more from every other landmark")
+    cluster_spacing_max: float = _k(
+        0.36, "m; clusters: a member is at most this far from another member of its cluster")
+    cluster_separation: float = _k(
+        1.7, "m; clusters: cluster centres at least this far apart")
     placement_tries: int = _k(
         2000, "count; random attempts per obstacle, landmark or start before the scenario is "
         "refused with an error naming the key that over-fills the area"
@@ -112,6 +122,11 @@ class MotionConfig:
         "unless odometry_sigma_y is set")
     odometry_sigma_y: float | None = _k(
         None, "m or null; std of odometry lateral (dy) noise per step (null = odometry_sigma_xy)")
+    odometry_turn_scale: float = _k(
+        1.0, "ratio; the odometry reports this times the true turn, unmodelled by the agents "
+        "(a turn calibration error, as MRCLAM's robots: 0.90)")
+    odometry_turn_bias: float = _k(
+        0.0, "rad per step; added to every reported turn, unmodelled by the agents (a drift)")
     odometry_sigma_theta: float = _k(0.01, "rad; std of odometry heading noise per step")
 
 
@@ -152,6 +167,12 @@ class SensingConfig:
     sigma_range: float = _k(0.05, "m; std of range noise")
     sigma_bearing: float = _k(0.02, "rad; std of bearing noise")
     line_of_sight: bool = _k(True, "bool; obstacles block detection")
+    frames: int = _k(
+        1, "count; sensor frames per step (a camera faster than the step, as MRCLAM's): each "
+        "frame reports each landmark in view, with its own noise, at most once")
+    frame_detection: float = _k(
+        1.0, "probability in (0, 1]; a frame reports a landmark in view with this probability "
+        "(misses as a real detector's)")
 
 
 @dataclass(frozen=True)
@@ -811,6 +832,18 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(m.odometry_sigma_xy > 0, source, "motion.odometry_sigma_xy", "must be > 0 m")
     _check(m.odometry_sigma_y is None or m.odometry_sigma_y > 0, source,
            "motion.odometry_sigma_y", "must be null or > 0 m")
+    wc = cfg.world
+    _check(wc.landmark_clusters >= 0, source, "world.landmark_clusters", "must be >= 0")
+    _check(0 < wc.cluster_spacing_min <= wc.cluster_spacing_max, source,
+           "world.cluster_spacing_min", "must be > 0 and <= world.cluster_spacing_max")
+    _check(wc.cluster_separation > 0, source, "world.cluster_separation", "must be > 0 m")
+    _check(0 < m.odometry_turn_scale <= 10, source, "motion.odometry_turn_scale",
+           "must be in (0, 10]")
+    _check(abs(m.odometry_turn_bias) <= 1, source, "motion.odometry_turn_bias",
+           "must be within 1 rad per step")
+    _check(1 <= cfg.sensing.frames <= 100, source, "sensing.frames", "must be in 1..100")
+    _check(0 < cfg.sensing.frame_detection <= 1, source, "sensing.frame_detection",
+           "must be in (0, 1]")
     ag = cfg.agent
     _check(ag.relinearize_threshold > 0, source, "agent.relinearize_threshold", "must be > 0")
     _check(ag.relinearize_skip >= 1, source, "agent.relinearize_skip", "must be >= 1")

@@ -31,6 +31,9 @@ import numpy as np
 # Raised whenever a message's fields or their meaning change.
 SCHEMA_VERSION = 3
 
+MAX_FRAME = 65535
+"""The largest sensor frame index a StepInput may carry (``StepInput.frames``)."""
+
 _DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
 
 
@@ -125,7 +128,10 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     ``measurements``: (m, 2) float64 ``[bearing rad, range m]`` in the robot's body frame
     at step k. ``landmark_ids``: (m,) int64 truth ids, present only in the
     ``association: known`` oracle mode. ``odometry`` is None at step 0. ``start`` is the
-    true start pose ``[x, y, theta]`` only when ``agent.known_start`` is on.
+    true start pose ``[x, y, theta]`` only when ``agent.known_start`` is on. ``frames``:
+    (m,) int64 sensor frame of each measurement within the step, in time order (0, 1, ...;
+    None = one frame): a frame reports each landmark at most once, two frames of one step
+    may report the same landmark (a camera faster than the step, as in MRCLAM).
     """
 
     v: int
@@ -139,6 +145,7 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     delivered: list[MapMessage]
     landmark_ids: Array | None = None
     start: list[float] | None = None
+    frames: Array | None = None
 
 
 class MapRef(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -440,6 +447,13 @@ def decode(
         if msg.landmark_ids is not None:
             if msg.landmark_ids.numpy().shape != (msg.measurements.shape[0],):
                 raise MessageError("StepInput.landmark_ids: one id per measurement expected")
+        if msg.frames is not None:
+            fr = msg.frames.numpy(check=False)
+            m = msg.measurements.shape[0]
+            if fr.shape != (m,) or fr.dtype.kind != "i":
+                raise MessageError("StepInput.frames: one integer per measurement expected")
+            if m and (int(fr.min()) < 0 or int(fr.max()) > MAX_FRAME):
+                raise MessageError(f"StepInput.frames: frame indices must be in 0..{MAX_FRAME}")
         for i, mm in enumerate(msg.delivered):
             _check_map_message(mm, f"StepInput.delivered[{i}]", None)
     elif isinstance(msg, StepReport):

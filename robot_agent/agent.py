@@ -478,6 +478,7 @@ class Agent:
         for d in decoded:
             self.cache.prime(d)  # the cache keeps those still newest
         z = si.measurements.numpy("measurements")
+        frames = None if si.frames is None else si.frames.numpy("frames")
 
         t0 = time.perf_counter()
         if self.sam is None:
@@ -499,9 +500,9 @@ class Agent:
         else:
             # associate_local then sam.update (plus re-localization when configured).
             ids = self.local_association.step(
-                sam, si.step, si.odometry, z, si.sigma_bearing, si.sigma_range
+                sam, si.step, si.odometry, z, si.sigma_bearing, si.sigma_range, frames
             ).ids
-            relabels = self._reassociate(si, z, ids)
+            relabels = self._reassociate(si, z, ids, frames)
         if self.condenser is not None:
             self.condenser.observe(sam.graph, si.step)
         local_time = time.perf_counter() - t0
@@ -590,7 +591,8 @@ class Agent:
         )
         return out, report
 
-    def _reassociate(self, si: StepInput, z: np.ndarray, ids: np.ndarray) -> np.ndarray | None:
+    def _reassociate(self, si: StepInput, z: np.ndarray, ids: np.ndarray,
+                     frames: np.ndarray | None) -> np.ndarray | None:
         """Log this step's committed detections and, every ``agent.reassociate_every``
         steps, associate all of them again and rebuild the local graph
         (:func:`robot_agent.reassociate.reassociate`); returns the relabel rows, or None
@@ -600,7 +602,7 @@ class Agent:
         sam = self.sam
         assert sam is not None
         self.detections.record(
-            si.step, z, ids, self.local_association.range_sigma(z, si.sigma_range))
+            si.step, z, ids, self.local_association.range_sigma(z, si.sigma_range), frames)
         if si.step == 0 or si.step % self.reassociate_every or not sam.landmark_ids.size:
             return None
         a = self.cfg.agent

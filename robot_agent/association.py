@@ -40,6 +40,7 @@ from . import match_kernels as _kernels
 from .cluster_pairs import cluster_pairs
 from .kernels import arg
 from .local_sam import LocalSAM, measurement_points
+from .members import point_covariances
 
 if TYPE_CHECKING:  # pragma: no cover
     from common.messages import Odometry
@@ -106,49 +107,102 @@ def _innovations(z: np.ndarray, qx: np.ndarray, qy: np.ndarray, r: np.ndarray) -
     return nu
 
 
+def frame_groups(frames: np.ndarray | None, m: int) -> np.ndarray:
+    """(m,) int64 sensor frame of each of ``m`` measurements, renumbered 0..F-1 (None: all
+    one frame, 0). One frame reports each landmark at most once (``StepInput.frames``)."""
+    if frames is None:
+        return np.zeros(m, np.int64)
+    return np.unique(np.asarray(frames, np.int64).reshape(-1), return_inverse=True)[1].reshape(-1)
+
+
 def _assign(
     d2: np.ndarray, cand_ids: np.ndarray, gate: float, new_gate: float, next_id: int,
-    split: bool = False, pairing: np.ndarray | None = None,
+    split: bool = False, pairing: np.ndarray | None = None, frames: np.ndarray | None = None,
+    points: np.ndarray | None = None, point_cov: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy one-to-one assignment of measurements to candidates in increasing ``d2``
-    (m, c) (deterministic tie-break by the stable sort over (measurement, candidate)
-    order), then new landmarks (ids from ``next_id``) for the measurements left beyond
-    ``new_gate`` of every candidate (``split``: see :func:`associate_local`). Returns
-    ``(ids, is_new)``; ``cand_ids`` (c,) are the candidates' landmark ids. ``pairing``
-    (m,) candidate columns (-1 = none, e.g. from :func:`_jcbb`) replaces the greedy pass."""
+    """Greedy assignment of measurements to candidates in increasing ``d2`` (m, c)
+    (deterministic tie-break by the stable sort over (measurement, candidate) order), one
+    measurement per candidate and sensor frame (``frames`` (m,), see :func:`frame_groups`;
+    None = one frame), then new landmarks (ids from ``next_id``) for the measurements left
+    beyond ``new_gate`` of every candidate (``split``: see :func:`associate_local`).
+    Returns ``(ids, is_new)``; ``cand_ids`` (c,) are the candidates' landmark ids.
+    ``pairing`` (m,) candidate columns (-1 = none, e.g. from :func:`_jcbb`) replaces the
+    greedy pass. ``points`` (m, 2) / ``point_cov`` (m, 2, 2): the measurements' implied
+    positions and covariances (own frame); with them a new landmark of a later frame is
+    the one an earlier frame of the step started when the two are within ``gate``
+    (:func:`_same_new`), not a second one."""
     m, c = d2.shape
+    fr = frame_groups(frames, m)
     ids = np.full(m, -1, dtype=np.int64)
     is_new = np.zeros(m, dtype=bool)
-    best = d2.min(axis=1)
+    best = d2.min(axis=1) if c else np.full(m, np.inf)
     used_m = np.zeros(m, dtype=bool)
-    used_c = np.zeros(c, dtype=bool)
+    used_c = np.zeros((int(fr.max()) + 1 if m else 1, c), dtype=bool)
     if pairing is not None:
         for i, j in enumerate(pairing.tolist()):
             if j >= 0:
-                used_m[i] = used_c[j] = True
+                used_m[i] = used_c[fr[i], j] = True
                 ids[i] = cand_ids[j]
     for f in [] if pairing is not None else np.argsort(d2, axis=None, kind="stable").tolist():
         i, j = divmod(f, c)
         if d2[i, j] >= gate:
             break
-        if used_m[i] or used_c[j]:
+        if used_m[i] or used_c[fr[i], j]:
             continue
-        used_m[i] = used_c[j] = True
+        used_m[i] = used_c[fr[i], j] = True
         ids[i] = cand_ids[j]
-    nxt = next_id
-    for i in range(m):
-        if used_m[i]:
-            continue
-        if best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c)):
-            ids[i] = nxt
-            is_new[i] = True
-            nxt += 1
+    new = [i for i in range(m) if not used_m[i] and (
+        best[i] > new_gate or (split and not np.any((d2[i] < new_gate) & ~used_c[fr[i]])))]
+    for i, lid in zip(new, _same_new(new, fr, gate, points, point_cov, next_id), strict=True):
+        ids[i] = lid
+        is_new[i] = True
     return ids, is_new
+
+
+def _same_new(
+    new: list[int], fr: np.ndarray, gate: float, points: np.ndarray | None,
+    point_cov: np.ndarray | None, next_id: int,
+) -> list[int]:
+    """The id of each new-landmark measurement ``new`` (indices, increasing): a fresh one
+    from ``next_id`` up, or, in frame order, that of a new landmark an earlier frame of the
+    step started whose implied position is within chi2 ``gate`` (2 dof; covariance the sum
+    of the two measurements', the pose error being common) and that no measurement of this
+    frame took yet: a landmark seen in two frames of the step is one landmark."""
+    if points is None or point_cov is None or fr.max(initial=0) == 0:
+        return list(range(next_id, next_id + len(new)))
+    out: dict[int, int] = {}
+    made: list[tuple[int, int, int]] = []  # (id, measurement, frame) of each started landmark
+    nxt = next_id
+    for f in sorted({int(fr[i]) for i in new}):
+        taken: set[int] = set()
+        here = [i for i in new if fr[i] == f]
+        pairs = []
+        for i in here:
+            for lid, j, fj in made:
+                if fj < f:
+                    d = points[i] - points[j]
+                    pairs.append((float(d @ np.linalg.solve(point_cov[i] + point_cov[j], d)),
+                                  i, lid))
+        done: set[int] = set()
+        for d2, i, lid in sorted(pairs):
+            if d2 >= gate:
+                break
+            if i in done or lid in taken:
+                continue
+            out[i] = lid
+            done.add(i)
+            taken.add(lid)
+        for i in here:
+            if i not in out:
+                out[i] = nxt
+                made.append((nxt, i, f))
+                nxt += 1
+    return [out[i] for i in new]
 
 
 def _jcbb(
     nu: np.ndarray, g: np.ndarray, r: np.ndarray, d2: np.ndarray, gate: float,
-    max_nodes: int = 4000,
+    max_nodes: int = 4000, frames: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Joint compatibility branch and bound (Neira and Tardos 2001) over one step.
 
@@ -156,13 +210,15 @@ def _jcbb(
     covariances between the predicted measurements of candidates (pose and landmark terms,
     cross terms included); ``r`` (m, 2, 2) measurement noise; ``d2`` (m, c) individual chi2.
     Pairs are tried only where ``d2 < gate``; a hypothesis is kept when its joint chi2 is
-    under the quantile of ``gate``'s confidence at 2k dof. Returns (m,) the candidate column
-    of each measurement (-1 unpaired) of the hypothesis with the most pairs, then the
-    smallest joint chi2; None when the search exceeded ``max_nodes``.
+    under the quantile of ``gate``'s confidence at 2k dof; a candidate takes at most one
+    measurement per sensor frame (``frames``, :func:`frame_groups`). Returns (m,) the
+    candidate column of each measurement (-1 unpaired) of the hypothesis with the most pairs,
+    then the smallest joint chi2; None when the search exceeded ``max_nodes``.
     """
     from scipy.stats import chi2 as _chi2
 
     m = d2.shape[0]
+    fr = frame_groups(frames, m).tolist()
     conf = float(_chi2.cdf(gate, 2))
     thr = _chi2.ppf(conf, 2 * np.arange(1, m + 1))
     compat = [np.nonzero(d2[i] < gate)[0][np.argsort(d2[i][d2[i] < gate])].tolist()
@@ -180,7 +236,8 @@ def _jcbb(
             sm[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] += r[i]
         return float(v @ np.linalg.solve(sm, v))
 
-    def dfs(i: int, pairs: list[tuple[int, int]], used: set[int], cost: float) -> bool:
+    def dfs(i: int, pairs: list[tuple[int, int]], used: set[tuple[int, int]],
+            cost: float) -> bool:
         nodes[0] += 1
         if nodes[0] > max_nodes:
             return False
@@ -194,11 +251,11 @@ def _jcbb(
                 best[0], best[1], best[2] = len(pairs), cost, a
             return True
         for j in compat[i]:
-            if j in used:
+            if (fr[i], j) in used:
                 continue
             trial = pairs + [(i, j)]
             cj = joint(trial)
-            if cj < thr[len(trial) - 1] and not dfs(i + 1, trial, used | {j}, cj):
+            if cj < thr[len(trial) - 1] and not dfs(i + 1, trial, used | {(fr[i], j)}, cj):
                 return False
         return dfs(i + 1, pairs, used, cost)
 
@@ -218,6 +275,7 @@ def associate_local(
     max_candidates: int = 6,
     split: bool = False,
     joint: bool = False,
+    frames: np.ndarray | None = None,
 ) -> LocalAssociation:
     """Nearest-neighbour association of unlabeled measurements before ``sam.update``.
 
@@ -234,7 +292,9 @@ def associate_local(
     bound (:func:`_jcbb`) instead of greedy: the measurements of one step share the pose
     error, so their relative geometry tells a cluster's members apart where each alone
     (its innovation covariance dominated by the pose) cannot; the greedy pass remains the
-    fallback when the search is too large.
+    fallback when the search is too large. ``frames`` (m,): each measurement's sensor frame
+    within the step (``StepInput.frames``; None = one frame): "one detection per landmark"
+    holds per frame, and a landmark two frames see is one landmark (:func:`_assign`).
     """
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
     m = z.shape[0]
@@ -245,13 +305,16 @@ def associate_local(
     n = lids.shape[0]
     if m == 0:
         return LocalAssociation(ids, is_new, best)
+    pred = sam.predict(odometry)  # before the first update: the start
+    pts = measurement_points(pred, z)
+    pcov = point_covariances(np.full(m, pred.theta()), z, sigma_bearing, sigma_range)
     if n == 0 or sam.last_step is None:
-        ids[:] = sam.next_landmark_id() + np.arange(m)
-        is_new[:] = True
+        ids, is_new = _assign(np.zeros((m, 0)), lids[:0], gate, new_gate,
+                              sam.next_landmark_id(), frames=frames, points=pts,
+                              point_cov=pcov)
         return LocalAssociation(ids, is_new, best)
 
     lxy = sam.landmark_xy()
-    pts = measurement_points(sam.predict(odometry), z)
     dist2 = ((pts[:, None, :] - lxy[None, :, :]) ** 2).sum(-1)
     k = min(int(max_candidates), n)
     near = np.argpartition(dist2, k - 1, axis=1)[:, :k] if k < n else np.tile(np.arange(n), (m, 1))
@@ -286,9 +349,9 @@ def associate_local(
         rn = np.zeros((m, 2, 2))
         rn[:, 0, 0] = sigma_bearing**2
         rn[:, 1, 1] = np.broadcast_to(np.asarray(sigma_range, float), (m,)) ** 2
-        pairing = _jcbb(nu, g, rn, d2, gate)
+        pairing = _jcbb(nu, g, rn, d2, gate, frames=frames)
     ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(), split,
-                          pairing)
+                          pairing, frames, pts, pcov)
     return LocalAssociation(ids, is_new, d2.min(axis=1))
 
 
@@ -310,6 +373,9 @@ class KnownAssociator:
         ids = np.empty_like(t)
         is_new = np.zeros(t.shape[0], dtype=bool)
         for k, tid in enumerate(t.tolist()):
+            if tid < 0:  # a detection of no known landmark (a misread barcode): unused
+                ids[k] = -1
+                continue
             lid = self.mapping.get(tid)
             if lid is None:
                 lid = tid if self.identity else len(self.mapping)

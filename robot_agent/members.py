@@ -119,9 +119,9 @@ def _em(pts: np.ndarray, cov: np.ndarray, mu: np.ndarray, iters: int = 500, tol:
 
 
 def members_seen_at_once(steps: np.ndarray) -> int:
-    """The most detections of one step among ``steps`` (n,) (the step of each detection of
-    a cluster): a lower bound on the cluster's members when each landmark is reported at
-    most once per step. 0 for no detections."""
+    """The most detections of one sighting among ``steps`` (n,) (the sighting, a step's
+    sensor frame, of each detection of a cluster): a lower bound on the cluster's members
+    when each landmark is reported at most once per sighting. 0 for no detections."""
     steps = np.asarray(steps).reshape(-1)
     return int(np.unique(steps, return_counts=True)[1].max()) if steps.size else 0
 
@@ -130,10 +130,11 @@ def split_cluster(
     pts: np.ndarray, cov: np.ndarray, steps: np.ndarray, k: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(member (n,), means (k, 2))``: a cluster's detections (points ``pts`` (n, 2) with
-    covariances ``cov`` (n, 2, 2), taken at ``steps`` (n,)) split into ``k`` members
-    (default :func:`members_seen_at_once`, at most n // 3 so each member has points) by
-    :func:`mixture`. Each detection goes to its most responsible member, except that the
-    detections of one step take distinct members (greedy by responsibility)."""
+    covariances ``cov`` (n, 2, 2), taken in sightings ``steps`` (n,): a step's sensor
+    frame) split into ``k`` members (default :func:`members_seen_at_once`, at most n // 3
+    so each member has points) by :func:`mixture`. Each detection goes to its most
+    responsible member, except that the detections of one sighting take distinct members
+    (greedy by responsibility)."""
     steps = np.asarray(steps).reshape(-1)
     if k is None:
         k = members_seen_at_once(steps)

@@ -10,8 +10,8 @@ smoothed trajectory, and rebuilds the local graph with the new associations:
 1. the landmarks are grouped into clusters: single linkage at ``radius`` m (own frame);
 2. each cluster's detections are projected from the smoothed poses and split by the
    Gaussian mixture of :func:`robot_agent.members.split_cluster`, with k = the most
-   detections of the cluster in one step (a sensor reports each landmark at most once a
-   step: a lower bound on the members that needs no truth);
+   detections of the cluster in one sensor frame (a frame reports each landmark at most
+   once: a lower bound on the members that needs no truth);
 3. each member keeps the old id most of its detections had (greedy by count), so a map
    that did not change keeps its ids; the other members get fresh ids;
 4. :meth:`robot_agent.local_sam.LocalSAM.rebuild` solves the new graph in batch and hands
@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .association import frame_groups
 from .local_sam import LocalSAM
 from .members import clusters, project, split_cluster
 
@@ -45,17 +46,20 @@ class DetectionLog:
     Rows ``(step, z (m, 2) [bearing rad, range m], ids (m,) local ids, -1 = not used,
     range std m: scalar or (m,))``; ``ids`` are updated in place by :func:`reassociate`.
     Indices into ``z`` are those of the step's measurements (``StepReport.associations``).
+    ``frames``: per row, (m,) the sensor frame of each detection (0..F-1).
     """
 
     rows: list[tuple[int, np.ndarray, np.ndarray, float | np.ndarray]] = field(
         default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
 
     def record(self, step: int, z: np.ndarray, ids: np.ndarray,
-               sigma_range: float | np.ndarray) -> None:
+               sigma_range: float | np.ndarray, frames: np.ndarray | None = None) -> None:
         ids = np.asarray(ids, np.int64).reshape(-1)
         if np.any(ids >= 0):
             self.rows.append((int(step), np.asarray(z, float).reshape(-1, 2).copy(), ids.copy(),
                               sigma_range))
+            self.frames.append(frame_groups(frames, ids.shape[0]))
 
 
 @dataclass(frozen=True)
@@ -104,9 +108,11 @@ def reassociate(
     xy = sam.landmark_xy()
     row_of = {lid: i for i, lid in enumerate(lids.tolist())}
     group = dict(zip(lids.tolist(), clusters(xy, radius).tolist(), strict=True))
-    # Every committed detection: (row, index, point, covariance, step, old id), by cluster.
+    # Every committed detection: (row, index, point, covariance, step, old id, frame), by
+    # cluster.
     by_group: dict[int, list[tuple]] = defaultdict(list)
     for ri, (k, z, ids, sr) in enumerate(log.rows):
+        fr = log.frames[ri] if ri < len(log.frames) else np.zeros(ids.shape[0], np.int64)
         pose = sam.pose_at(k)
         sel = np.nonzero(ids >= 0)[0]
         srs = np.broadcast_to(np.asarray(sr, float), ids.shape)[sel]
@@ -114,7 +120,7 @@ def reassociate(
         for n, i in enumerate(sel.tolist()):
             lid = int(ids[i])
             if lid in group:
-                by_group[group[lid]].append((ri, i, p[n], c[n], k, lid))
+                by_group[group[lid]].append((ri, i, p[n], c[n], k, lid, int(fr[i])))
     newest = max((k for k, *_ in log.rows), default=0) if now is None else int(now)
     fresh = sam.next_landmark_id()
     init: dict[int, np.ndarray] = {}
@@ -127,8 +133,11 @@ def reassociate(
                 init[r[5]] = xy[row_of[r[5]]]
             continue
         steps = np.array([r[4] for r in rs], np.int64)
+        # One sighting group per (step, frame): each reports a landmark at most once.
+        sighting = np.unique(np.array([(r[4], r[6]) for r in rs], np.int64), axis=0,
+                             return_inverse=True)[1].reshape(-1)
         member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
-                                   steps)
+                                   sighting)
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
         new_id = {}
         support = np.bincount(member, minlength=mu.shape[0])

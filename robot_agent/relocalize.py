@@ -29,6 +29,7 @@ from .association import (
     _rot,
     _wrap,
     associate_local,
+    frame_groups,
     rigid_fit,
 )
 from .local_sam import LocalSAM, measurement_points
@@ -98,15 +99,15 @@ def relocalize(
     """The pose correction that best aligns buffered detections with the map, or None.
 
     ``lxy`` (n, 2) map landmarks; ``pts`` (m, 2) buffered detections placed with the
-    uncorrected poses, ``cov`` (m, 2, 2) their covariances, ``groups`` (m,) their step
-    (two detections of one step are two landmarks); ``center`` (2,) the current position,
-    about which the correction rotates. Hypotheses: every detection on every landmark
-    (translation only) and every pair of detections at least ``pair_min`` apart on every
-    pair of landmarks as far apart (within ``tolerance``); each is refined (assign each
-    detection its nearest landmark by chi2, weighted rigid fit on the inliers) and costed:
-    sum over detections of min(chi2, ``outlier``) plus the drift prior on the correction.
-    Accepted when the best different hypothesis costs ``margin`` more and the best
-    matches ``min_landmarks`` distinct landmarks (spanning ``min_span`` m, when set).
+    uncorrected poses, ``cov`` (m, 2, 2) their covariances, ``groups`` (m,) their (step,
+    sensor frame) group (two detections of one group are two landmarks); ``center`` (2,) the
+    current position, about which the correction rotates. Hypotheses: every detection on
+    every landmark (translation only) and every pair of detections at least ``pair_min``
+    apart on every pair of landmarks as far apart (within ``tolerance``); each is refined
+    (assign each detection its nearest landmark by chi2, weighted rigid fit on the inliers)
+    and costed: sum over detections of min(chi2, ``outlier``) plus the drift prior on the
+    correction. Accepted when the best different hypothesis costs ``margin`` more and the
+    best matches ``min_landmarks`` distinct landmarks (spanning ``min_span`` m, when set).
     """
     n, m = lxy.shape[0], pts.shape[0]
     if n == 0 or m == 0:
@@ -295,20 +296,25 @@ class LocalAssociator:
         measurements: np.ndarray,
         sigma_bearing: float,
         sigma_range: float,
+        frames: np.ndarray | None = None,
     ) -> LocalAssociation:
-        """Associate ``measurements`` (m, 2) of ``step`` and update ``sam`` with them."""
+        """Associate ``measurements`` (m, 2) of ``step`` (their sensor ``frames`` (m,),
+        None = one frame) and update ``sam`` with them."""
         z_all = np.asarray(measurements, dtype=float).reshape(-1, 2)
+        fr_all = frame_groups(frames, z_all.shape[0])
         use = np.ones(z_all.shape[0], dtype=bool)
         if self.max_range is not None:
             use = z_all[:, 1] <= self.max_range
         z = z_all[use]
+        fr = fr_all[use]
         initial = None
         if self.lost(sam, step) and z.shape[0]:
-            la, initial = self._lost_step(sam, step, odometry, z, sigma_bearing, sigma_range)
+            la, initial = self._lost_step(sam, step, odometry, z, sigma_bearing, sigma_range,
+                                          fr)
         else:
             la = associate_local(
                 sam, odometry, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
-                self.new_gate, split=self.split, joint=self.joint,
+                self.new_gate, split=self.split, joint=self.joint, frames=fr,
             )
         if not use.all():
             ids = np.full(z_all.shape[0], -1, dtype=np.int64)
@@ -335,6 +341,7 @@ class LocalAssociator:
         z: np.ndarray,
         sigma_bearing: float,
         sigma_range: float,
+        frames: np.ndarray,
     ) -> tuple[LocalAssociation, gtsam.Pose2 | None]:
         p = self.params
         assert p is not None
@@ -342,15 +349,15 @@ class LocalAssociator:
         ids = np.full(m, -1, dtype=np.int64)
         is_new = np.zeros(m, dtype=bool)
         pred = sam.predict(odometry)
-        self.buffer = [(s, zz) for s, zz in self.buffer if s > step - p.window]
-        self.buffer.append((step, z))
+        self.buffer = [b for b in self.buffer if b[0] > step - p.window]
+        self.buffer.append((step, z, frames))
         pts, heads, zs, groups = [], [], [], []
-        for s, zz in self.buffer:
+        for s, zz, ff in self.buffer:
             pose = pred if s == step else sam.pose_at(s)
             pts.append(measurement_points(pose, zz))
             heads.append(np.full(zz.shape[0], pose.theta()))
             zs.append(zz)
-            groups.append(np.full(zz.shape[0], s))
+            groups.append(np.column_stack([np.full(zz.shape[0], s), ff]))
         pts_a = np.concatenate(pts)
         zs_a = np.concatenate(zs)
         cov = point_covariances(
@@ -359,13 +366,15 @@ class LocalAssociator:
         )
         lxy = sam.landmark_xy()
         center = np.array([pred.x(), pred.y()])
-        rel = relocalize(lxy, pts_a, cov, np.concatenate(groups), center, p)
+        # One group per (step, frame): a group reports each landmark at most once.
+        group = np.unique(np.concatenate(groups), axis=0, return_inverse=True)[1].reshape(-1)
+        rel = relocalize(lxy, pts_a, cov, group, center, p)
         if rel is not None:
             self.relocalizations.append((step, rel))
             pose = rel.apply(pred)
             la = associate_at(
                 sam, pose, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
-                self.new_gate,
+                self.new_gate, frames=frames,
             )
             return la, pose
         # Not re-localized: only detections far from every landmark are used (new ones).
@@ -388,11 +397,12 @@ def associate_at(
     gate: float,
     new_gate: float,
     pose_sigma: tuple[float, float] = (0.05, 0.02),
+    frames: np.ndarray | None = None,
 ) -> LocalAssociation:
     """Nearest-neighbour association from a given ``pose`` (e.g. re-localized), not the
     ISAM2 prediction: innovation covariance from each landmark's marginal, the
-    measurement noise and ``pose_sigma`` (m, rad) for the pose; greedy one-to-one as
-    :func:`associate_local`."""
+    measurement noise and ``pose_sigma`` (m, rad) for the pose; greedy, one measurement
+    per landmark and sensor frame (``frames``), as :func:`associate_local`."""
     z = np.asarray(measurements, dtype=float).reshape(-1, 2)
     lids = sam.landmark_ids
     lxy = sam.landmark_xy()
@@ -409,5 +419,7 @@ def associate_at(
     s += sxy**2 * hl @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2 + sth**2
     d2 = _innovation_d2(_innovations(z, qx, qy, r), s, sigma_range)
-    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id())
+    pcov = point_covariances(np.full(z.shape[0], pose.theta()), z, sigma_bearing, sigma_range)
+    ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(),
+                          frames=frames, points=pts, point_cov=pcov)
     return LocalAssociation(ids, is_new, d2.min(axis=1))

@@ -26,8 +26,13 @@ SIGMA_RANGE = 0.05  # m
 GATE, NEW_GATE = 9.21, 25.0  # cfg.agent defaults
 
 
-def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
-    """Unicycle random walk near its start; noisy odometry, bearing-range, truth ids."""
+def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01, frames=1):
+    """Unicycle random walk near its start; noisy odometry, bearing-range, truth ids.
+
+    ``frames`` > 1: each visible landmark is also reported, with probability 0.6 each, by
+    sensor frames 1..frames-1 of the step, every report with its own noise (a camera
+    faster than the step, as MRCLAM's); yields ``(k, odo, z, truth, frame)`` shuffled, so
+    the order carries no identity."""
     pose = gtsam.Pose2(*start)
     centre = np.asarray(start[:2], dtype=float)
     w = 0.0
@@ -58,7 +63,20 @@ def _run(rng, lms, start, steps, sensing=5.0, radius=4.0, s_xy=0.05, s_th=0.01):
                 r[vis] + rng.normal(0, SIGMA_RANGE, vis.size),
             )
         )
-        yield k, odo, z, vis.astype(np.int64)
+        if frames == 1:
+            yield k, odo, z, vis.astype(np.int64)
+            continue
+        zs, ts, fs = [z], [vis], [np.zeros(vis.size, np.int64)]
+        for f in range(1, frames):
+            v = vis[rng.random(vis.size) < 0.6]
+            zs.append(np.column_stack((
+                np.arctan2(q[v, 1], q[v, 0]) + rng.normal(0, SIGMA_BEARING, v.size),
+                r[v] + rng.normal(0, SIGMA_RANGE, v.size))))
+            ts.append(v)
+            fs.append(np.full(v.size, f, np.int64))
+        perm = rng.permutation(sum(t.size for t in ts))
+        yield (k, odo, np.concatenate(zs)[perm], np.concatenate(ts).astype(np.int64)[perm],
+               np.concatenate(fs)[perm])
 
 
 # --- local ----------------------------------------------------------------------------
@@ -152,12 +170,66 @@ def test_gate_chi2_equals_gtsams_joint_marginal(seed):
     np.testing.assert_allclose(a.d2, oracle.min(axis=1), rtol=0.01)
 
 
+def test_several_frames_of_a_step_see_one_landmark_once():
+    """A landmark reported by several sensor frames of one step (StepInput.frames) is one
+    landmark: its detections share its id, at the first sighting too, and one frame
+    never gives two detections one id. Pooled over 6 seeds: landmarks made at most 5 %
+    above those seen (two first sightings farther apart than the 99 % gate stay two), and
+    above 99 % precision. The same detections as one frame (no frame information) make
+    about two landmarks per landmark, which is what the frames prevent."""
+    made = {True: 0, False: 0}
+    seen = correct = wrong = 0
+    for seed in range(6):
+        for use_frames in (True, False):
+            rng = np.random.default_rng(seed)
+            lms = separated_points(rng, 45, 18.0)
+            sam = LocalSAM(1e-3, 1e-3)
+            creator: dict[int, int] = {}
+            for k, odo, z, truth, fr in _run(rng, lms, np.array([9.0, 9.0, 0.0]), 80,
+                                             frames=3):
+                a = associate_local(sam, odo, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE,
+                                    frames=fr if use_frames else None)
+                if use_frames:
+                    for lid, t in zip(a.ids.tolist(), truth.tolist(), strict=True):
+                        if lid >= 0 and lid in creator:
+                            correct += creator[lid] == t
+                            wrong += creator[lid] != t
+                    for f in np.unique(fr).tolist():
+                        kept = a.ids[(fr == f) & (a.ids >= 0)]
+                        assert kept.size == np.unique(kept).size
+                for lid, t in zip(a.ids.tolist(), truth.tolist(), strict=True):
+                    if lid >= 0:
+                        creator.setdefault(lid, t)
+                sam.update(k, odo, z, a.ids, SIGMA_BEARING, SIGMA_RANGE)
+            made[use_frames] += len(creator)
+            seen += len(set(creator.values())) if use_frames else 0
+    assert made[True] <= 1.05 * seen, (made, seen)
+    assert correct / (correct + wrong) > 0.99, (correct, wrong)
+    assert made[False] > 1.5 * seen, (made, seen)
+
+
+def test_frames_none_equals_one_frame():
+    """frames=None and every measurement in frame 0 are the same association."""
+    rng = np.random.default_rng(5)
+    lms = separated_points(rng, 30, 14.0)
+    sam = LocalSAM(1e-3, 1e-3)
+    for k, odo, z, _ in _run(rng, lms, np.array([7.0, 7.0, 0.0]), 40):
+        a = associate_local(sam, odo, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE,
+                            split=True)
+        b = associate_local(sam, odo, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE,
+                            split=True, frames=np.zeros(z.shape[0], np.int64))
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.is_new, b.is_new)
+        sam.update(k, odo, z, a.ids, SIGMA_BEARING, SIGMA_RANGE)
+
+
 def test_first_step_all_new_and_known_associator():
     sam = LocalSAM(1e-3, 1e-3)
     z = np.array([[0.1, 2.0], [1.0, 3.0]])
     a = associate_local(sam, None, z, SIGMA_BEARING, SIGMA_RANGE, GATE, NEW_GATE)
     assert a.ids.tolist() == [0, 1] and a.is_new.all()
     known = KnownAssociator()
+    assert known([-1, 3]).ids.tolist() == [-1, 3]  # truth -1: no known landmark, unused
     r = known([40, 7])
     assert r.ids.tolist() == [40, 7] and r.is_new.all()
     r = known([7, 12])

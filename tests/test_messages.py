@@ -15,6 +15,7 @@ from common.messages import (
     MapRef,
     MessageError,
     Metrics,
+    Odometry,
     Outgoing,
     StepInput,
     StepReport,
@@ -153,6 +154,21 @@ def test_step_input_and_report_round_trip():
     with pytest.raises(MessageError, match="one id per measurement"):
         decode(encode(msgspec.structs.replace(si, landmark_ids=Array.of([3], "<i8"))),
                StepInput, robot=0)
+    framed = msgspec.structs.replace(si, frames=Array.of([0, 1], "<i8"))
+    assert decode(encode(framed), StepInput, robot=0) == framed
+    for bad, why in (([0], "one integer per measurement"), ([0.0, 1.0], "one integer"),
+                     ([0, -1], "frame indices"), ([0, 70000], "frame indices")):
+        dtype = "<f8" if isinstance(bad[0], float) else "<i8"
+        with pytest.raises(MessageError, match=why):
+            decode(encode(msgspec.structs.replace(si, frames=Array.of(bad, dtype))),
+                   StepInput, robot=0)
+    # Odometry: per-axis sigmas; the lateral one is left out of the bytes when not given.
+    odo = Odometry(dx=0.1, dy=0.0, dtheta=0.0, sigma_xy=0.01, sigma_theta=0.002)
+    assert odo.sigmas() == (0.01, 0.01, 0.002) and b"sigma_y" not in encode(odo)
+    lateral = msgspec.structs.replace(odo, sigma_y=0.002)
+    assert lateral.sigmas() == (0.01, 0.002, 0.002)
+    moved = msgspec.structs.replace(si, step=1, odometry=lateral)
+    assert decode(encode(moved), StepInput, robot=0).odometry == lateral
     rep = StepReport(
         v=SCHEMA_VERSION, robot=0, step=0, metrics=Metrics(local_landmarks=2),
         associations=Array.of([0, 1], "<i8"), local_ids=Array.of([0, 1], "<i8"),

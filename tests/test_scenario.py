@@ -332,3 +332,37 @@ def test_scenario_figure_says_which_colour_is_which_robot(robots):
         for i in (0, robots // 2, robots - 1):
             assert to_rgba(cmap(norm(i))) == drawn[i], i
         assert norm(-0.5) == 0.0 and norm(robots - 0.5) == 1.0
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_clustered_landmarks_keep_their_spacing(seed):
+    """world.landmark_clusters: the free landmarks in k clusters of even sizes, members at
+    least cluster_spacing_min from every landmark and each within cluster_spacing_max of
+    another of its cluster, cluster centres (first members) cluster_separation apart;
+    corner_landmarks false leaves the area corners out."""
+    cfg = Config().with_overrides({
+        "run.seed": seed, "world.size": 11.0, "world.obstacles": 0,
+        "world.corner_landmarks": False, "world.landmarks": 15, "world.landmark_clusters": 6,
+        "world.cluster_spacing_min": 0.18, "world.cluster_spacing_max": 0.36,
+        "world.cluster_separation": 1.7,
+    })
+    sc = make_scenario(cfg)
+    lm = np.asarray(sc.landmarks)
+    assert lm.shape == (15, 2)
+    d = np.linalg.norm(lm[:, None] - lm[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() >= 0.18 - 1e-9
+    sizes = [3, 3, 3, 2, 2, 2]
+    start = np.cumsum([0, *sizes])
+    heads = lm[start[:-1]]
+    h = np.linalg.norm(heads[:, None] - heads[None], axis=-1)
+    np.fill_diagonal(h, np.inf)
+    assert h.min() >= 1.7
+    for c in range(6):
+        mem = lm[start[c]:start[c + 1]]
+        if len(mem) > 1:
+            dm = np.linalg.norm(mem[:, None] - mem[None], axis=-1)
+            np.fill_diagonal(dm, np.inf)
+            assert np.all(dm.min(axis=1) <= 0.36 + 1e-9)
+    corners = np.array([[0, 0], [11, 0], [11, 11], [0, 11]], float)
+    assert not np.any(np.all(np.isclose(lm[:, None], corners[None]), axis=-1))

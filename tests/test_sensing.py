@@ -234,3 +234,64 @@ def test_no_landmarks_in_range_gives_empty_arrays():
     sc = make_scenario(cfg)
     z, ids = Sensor(cfg, sc).measure(np.array(sc.starts))
     assert all(zi.shape == (0, 2) for zi in z) and all(ii.shape == (0,) for ii in ids)
+
+
+def test_per_axis_odometry_noise_and_turn_errors():
+    """motion.odometry_sigma_y sets dy's std apart from dx's, and the message says so;
+    odometry_turn_scale / turn_bias shift the reported turn by (scale - 1) x true + bias
+    (drawn noise unchanged), unmodelled: the sigmas stay the configured ones."""
+    cfg = Config().with_overrides({
+        "robots.count": 20, "motion.odometry_sigma_xy": 0.04, "motion.odometry_sigma_y": 0.01,
+        "motion.odometry_sigma_theta": 0.015,
+    })
+    _, _, odo = _noise_run(cfg, 100)
+    for col, sigma in ((0, 0.04), (1, 0.01), (2, 0.015)):
+        assert abs(odo[:, col].std() / sigma - 1) < 0.08
+    sc = make_scenario(cfg)
+    true = np.array([[0.3, -0.02, 0.1]] * cfg.robots.count)
+    plain = Sensor(cfg, sc).odometry(true)
+    assert plain[0].sigmas() == (0.04, 0.01, 0.015)
+    biased = Sensor(cfg.with_overrides({"motion.odometry_turn_scale": 1.1,
+                                        "motion.odometry_turn_bias": 0.002}), sc).odometry(true)
+    for a, b in zip(plain, biased, strict=True):
+        assert b.dtheta - a.dtheta == pytest.approx(0.1 * 0.1 + 0.002, abs=1e-12)
+        assert (b.dx, b.dy, b.sigmas()) == (a.dx, a.dy, a.sigmas())
+
+
+def test_frames_report_each_landmark_at_most_once_per_frame():
+    """sensing.frames / frame_detection: every report is of a landmark in view, each frame
+    reports a landmark at most once, a landmark is reported by about frames x detection of
+    the frames, each report with its own noise of the configured sigmas; one frame that
+    always detects is exactly the plain sweep (same numbers, frames None)."""
+    cfg = Config().with_overrides({"robots.count": 20, "robots.start_distance_max": 20.0,
+                                   "sensing.range": 8.0, "sensing.frames": 3,
+                                   "sensing.frame_detection": 0.5})
+    sc = make_scenario(cfg)
+    sensor = Sensor(cfg, sc)
+    poses = _free_poses(sc, 20, seed=3)
+    truth_pairs = _brute_force(cfg, sc, poses)
+    _, l_idx, br = sensor.visible(poses)
+    reports = 0
+    errs = []
+    for _ in range(30):
+        z, ids, frames = sensor.measure_frames(poses)
+        for i, (zi, ii, fi) in enumerate(zip(z, ids, frames, strict=True)):
+            assert all((i, int(lid)) in truth_pairs for lid in ii)
+            for f in np.unique(fi).tolist():
+                assert np.unique(ii[fi == f]).size == int((fi == f).sum())
+            assert fi.min(initial=0) >= 0 and fi.max(initial=0) < 3
+            q = poses[i]
+            d = sc.landmarks[ii] - q[:2]
+            errs.append(wrap_angle(zi[:, 0] - (np.arctan2(d[:, 1], d[:, 0]) - q[2])))
+            reports += ii.size
+    errs = np.concatenate(errs)
+    visible = len(truth_pairs)
+    assert abs(reports / (30 * visible) / 1.5 - 1) < 0.05  # 3 frames x 0.5
+    assert abs(errs.std() / cfg.sensing.sigma_bearing - 1) < 0.05
+    assert errs.size == reports
+    one = cfg.with_overrides({"sensing.frames": 1, "sensing.frame_detection": 1.0})
+    za, ia = Sensor(one, sc).measure(poses)
+    zb, ib, fb = Sensor(one, sc).measure_frames(poses)
+    assert fb is None
+    for a, b in zip(za + ia, zb + ib, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -97,10 +97,12 @@ def raw_residuals_of_robot(world: ReplayWorld,
     """Robot ``i``'s (0-based) raw detections against the Vicon pose at each detection's
     time: (bearing residuals rad, range residuals m, true ranges m)."""
     det = world.detections[i]
-    vicon = interpolate_poses(world.run.robots[i].groundtruth, det.time, hold=True)
+    ok = det.truth >= 0  # a misread barcode names no landmark to compare with
+    vicon = interpolate_poses(world.run.robots[i].groundtruth, det.time[ok], hold=True)
     poses = np.column_stack([vicon[:, :2] - world.origin, vicon[:, 2]])
-    e = expected(poses, np.asarray(world.scenario.landmarks)[det.truth])
-    return wrap_angle(det.raw[:, 0] - e[:, 0]), det.raw[:, 1] - e[:, 1], e[:, 1]
+    e = expected(poses, np.asarray(world.scenario.landmarks)[det.truth[ok]])
+    raw = det.raw[ok]
+    return wrap_angle(raw[:, 0] - e[:, 0]), raw[:, 1] - e[:, 1], e[:, 1]
 
 
 def detection_residuals(world: ReplayWorld,
@@ -119,8 +121,9 @@ def detection_residuals(world: ReplayWorld,
         lm = np.asarray(world.scenario.landmarks)
         parts = []
         for i, det in enumerate(world.detections):
-            e = expected(world.truth[det.step, i], lm[det.truth])
-            z = det.measurement
+            ok = det.truth >= 0
+            e = expected(world.truth[det.step[ok], i], lm[det.truth[ok]])
+            z = det.measurement[ok]
             parts.append((wrap_angle(z[:, 0] - e[:, 0]), z[:, 1] - e[:, 1], e[:, 1]))
     return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
 
@@ -294,6 +297,8 @@ def centralized_graph(world: ReplayWorld, prior: str, huber: float | None, steps
             last[r] = pose
             for (b, rng), t in zip(ws.measurements[r], ws.truth_ids[r], strict=True):
                 t = int(t)
+                if t < 0:
+                    continue  # a misread barcode: no landmark to attach it to
                 if t not in seen:
                     seen.add(t)
                     seen_at = gtsam.Point2(rng * np.cos(b), rng * np.sin(b))

@@ -333,6 +333,66 @@ def _place_free_landmarks(
     return out
 
 
+def _place_clustered_landmarks(
+    g: np.random.Generator, cfg: Config, union: Any, landmarks: np.ndarray, first: int
+) -> np.ndarray:
+    """``landmarks`` then ``world.landmarks`` free ones in ``world.landmark_clusters``
+    clusters: centres uniform in the free space, ``cluster_separation`` m apart and
+    ``min_landmark_separation`` from the landmarks before (rows from ``first``); each further
+    member ``cluster_spacing_min``..``max`` m from a random member of its cluster and at
+    least ``cluster_spacing_min`` from every landmark."""
+    w = cfg.world
+    size, tries, k = w.size, w.placement_tries, w.landmark_clusters
+    lo_s, hi_s = w.cluster_spacing_min, w.cluster_spacing_max
+    sizes = [w.landmarks // k + (1 if c < w.landmarks % k else 0) for c in range(k)]
+    before = landmarks[first:]
+    centres: list[np.ndarray] = []
+    for placed in range(k):
+        for _ in range(tries):
+            p = g.uniform(1.0, size - 1.0, size=2)
+            if _near_obstacles(union, p[None], FREE_LANDMARK_MARGIN)[0]:
+                continue
+            if centres and np.min(np.linalg.norm(np.array(centres) - p, axis=1)) < (
+                    w.cluster_separation):
+                continue
+            if before.size and np.min(np.linalg.norm(before - p, axis=1)) < (
+                    w.min_landmark_separation):
+                continue
+            centres.append(p)
+            break
+        else:
+            raise PlacementError(
+                f"world.landmark_clusters: placed {placed} of {k} cluster centres after {tries} "
+                "tries; lower world.landmark_clusters or world.cluster_separation"
+            )
+    pts = [landmarks]
+    allp = list(landmarks)
+    for c, centre in enumerate(centres):
+        members = [centre]
+        allp.append(centre)
+        for placed in range(1, sizes[c]):
+            for _ in range(tries):
+                base = members[int(g.integers(len(members)))]
+                ang = g.uniform(0.0, 2.0 * math.pi)
+                p = base + g.uniform(lo_s, hi_s) * np.array([math.cos(ang), math.sin(ang)])
+                if np.min(np.linalg.norm(np.array(allp) - p, axis=1)) < lo_s:
+                    continue
+                if _near_obstacles(union, p[None], FREE_LANDMARK_MARGIN)[0]:
+                    continue
+                if p.min() < 0.0 or p.max() > size:
+                    continue
+                members.append(p)
+                allp.append(p)
+                break
+            else:
+                raise PlacementError(
+                    f"world.cluster_spacing_max: placed {placed} of {sizes[c]} members of "
+                    f"cluster {c} after {tries} tries; raise it or lower world.landmarks"
+                )
+        pts.append(np.array(members))
+    return np.concatenate(pts, axis=0)
+
+
 def _place_starts(g: np.random.Generator, cfg: Config, union: Any) -> np.ndarray:
     """(N, 3) starts; positions from ``g`` in robot order, headings per robot."""
     r, size, tries = cfg.robots, cfg.world.size, cfg.world.placement_tries
@@ -418,12 +478,17 @@ def _make(cfg: Config) -> Scenario:
     if polys:
         union = shapely.union_all(polys)
         shapely.prepare(union)
-    landmarks = _place_free_landmarks(g, cfg, union, fixed)
+    first = 0 if cfg.world.corner_landmarks else 4  # rows of fixed that are landmarks
+    if cfg.world.landmark_clusters:
+        landmarks = _place_clustered_landmarks(g, cfg, union, fixed, first)
+    else:
+        landmarks = _place_free_landmarks(g, cfg, union, fixed)
+    landmarks = landmarks[first:]
     kinds = np.full(landmarks.shape[0], FREE, dtype=np.int8)
-    kinds[:4] = AREA_CORNER
-    kinds[4 : fixed.shape[0]] = OBSTACLE_CORNER
+    kinds[: 4 - first] = AREA_CORNER
+    kinds[4 - first : fixed.shape[0] - first] = OBSTACLE_CORNER
     owner = np.full(landmarks.shape[0], -1, dtype=np.int64)
-    i = 4
+    i = 4 - first
     for j, c in enumerate(corners):
         owner[i : i + len(c)] = j
         i += len(c)
@@ -436,6 +501,8 @@ def _make(cfg: Config) -> Scenario:
         landmark_kinds=_readonly(kinds),
         landmark_obstacle=_readonly(owner),
         starts=_readonly(starts),
-        min_landmark_separation=float(cfg.world.min_landmark_separation),
+        min_landmark_separation=float(
+            min(cfg.world.min_landmark_separation, cfg.world.cluster_spacing_min)
+            if cfg.world.landmark_clusters else cfg.world.min_landmark_separation),
         exploration_radius=cfg.exploration.radius,
     )

@@ -128,8 +128,13 @@ def association_pair_counts(pairs: np.ndarray) -> tuple[int, int, int]:
     """Pair counts of local association over ``(truth id, local id)`` rows (local -1 =
     discarded): pairs of measurements given one local id that share their truth, pairs
     given one local id, pairs sharing a truth. Precision and recall are the first over
-    each of the others."""
+    each of the others. Truth -1 (a detection of no known landmark, e.g. a misread barcode)
+    shares its truth with no other detection."""
     truth, local = pairs[:, 0], pairs[:, 1]
+    unknown = truth < 0
+    if unknown.any():
+        truth = truth.copy()
+        truth[unknown] = -2 - np.arange(int(unknown.sum()))
     kept = local >= 0
     return (_pair_count(truth[kept], local[kept]), _pair_count(local[kept]),
             _pair_count(truth))
@@ -225,7 +230,7 @@ class Scorer:
         counts = self._counts[robot]
         changed = set()
         for t, a in zip(truth_ids.tolist(), assoc.tolist(), strict=True):
-            if a >= 0:
+            if a >= 0 and t >= 0:  # truth -1 (no known landmark) labels nothing
                 counts[a][t] += 1
                 changed.add(a)
         self._log_row.setdefault(robot, {})[int(report.step)] = len(self._pairs_log[robot])
@@ -271,6 +276,10 @@ class Scorer:
             t, old = (int(v) for v in log[row][i])
             if old == new:
                 continue
+            log[row][i, 1] = new
+            self.relabels += 1
+            if t < 0:
+                continue  # truth -1 labels nothing (observe)
             c = counts[old]
             c[t] -= 1
             if c[t] == 0:
@@ -281,8 +290,6 @@ class Scorer:
             if new >= 0:
                 counts[new][t] += 1
                 changed.add(new)
-            log[row][i, 1] = new
-            self.relabels += 1
         return changed
 
     def truth_of(self, robot: int, local_id: int) -> int | None:
@@ -546,6 +553,8 @@ class CentralizedReference:
                 gtsam.noiseModel.mEstimator.Huber.Create(self.robust_kernel), noise
             )
         for (bearing, rng), t in zip(np.asarray(measurements), np.asarray(truth_ids), strict=True):
+            if t < 0:
+                continue  # a detection of no known landmark (a misread barcode)
             lk = self.landmark_key(int(t))
             if int(t) not in self._seen:
                 self._seen.add(int(t))

@@ -3,7 +3,10 @@
 Odometry: the true relative motion (previous body frame, :func:`motion.relative_motion`)
 plus independent N(0, ``motion.odometry_sigma_xy``) on dx, N(0, ``motion.odometry_sigma_y``
 (null: the same)) on dy and
-N(0, ``motion.odometry_sigma_theta``) on dtheta, from ``rng.generator(seed, "odometry", i)``.
+N(0, ``motion.odometry_sigma_theta``) on dtheta, from ``rng.generator(seed, "odometry", i)``;
+the reported turn is ``motion.odometry_turn_scale`` x the true one plus
+``motion.odometry_turn_bias`` (systematic errors the agents do not model; 1 and 0 by
+default).
 
 Detections: robot i detects landmark l when the true range is <= ``sensing.range``, the true
 bearing lies in the field of view (``sensing.fov``: full angle centred on the heading,
@@ -14,6 +17,12 @@ the outside). A measurement is ``[bearing rad, range m]``: bearing relative to t
 (counter-clockwise), wrapped to (-pi, pi] after adding N(0, ``sensing.sigma_bearing``);
 range plus N(0, ``sensing.sigma_range``) (not clipped, so the noise is exactly the Gaussian
 the agents model; a landmark closer than a few sigma may read a negative range).
+
+Frames (``sensing.frames`` > 1 or ``sensing.frame_detection`` < 1): each of the step's
+frames reports each landmark in view with probability ``frame_detection`` (Bernoulli draws
+from ``rng.generator(seed, "sensing_frames", i)``), every report with its own noise, all at
+the step's pose; the StepInput carries each measurement's frame. One frame with detection
+1 is the single sweep above, drawing the same random numbers as without frames.
 
 Order: the measurements of one robot and step are shuffled with the robot's own generator
 ``rng.generator(seed, "sensing_order", i)`` so agents cannot read identities from the order
@@ -52,11 +61,16 @@ class Sensor:
         self.sigma_xy = float(m.odometry_sigma_xy)
         self.sigma_y = None if m.odometry_sigma_y is None else float(m.odometry_sigma_y)
         self.sigma_theta = float(m.odometry_sigma_theta)
+        self.turn_scale = float(m.odometry_turn_scale)
+        self.turn_bias = float(m.odometry_turn_bias)
         n = scenario.robots
         seed = cfg.run.seed
         self._odo = [rngmod.generator(seed, "odometry", i) for i in range(n)]
         self._noise = [rngmod.generator(seed, "sensing", i) for i in range(n)]
         self._order = [rngmod.generator(seed, "sensing_order", i) for i in range(n)]
+        self.frames = int(s.frames)
+        self.frame_detection = float(s.frame_detection)
+        self._frames = [rngmod.generator(seed, "sensing_frames", i) for i in range(n)]
         self._landmarks = np.asarray(scenario.landmarks, dtype=float)
 
     def odometry(self, true_motion: np.ndarray) -> list[Odometry]:
@@ -66,6 +80,8 @@ class Sensor:
         sig = np.array([self.sigma_xy, sy, self.sigma_theta])
         e = np.array([g.normal(size=3) for g in self._odo]).reshape(-1, 3) * sig
         z = np.asarray(true_motion, dtype=float) + e
+        if self.turn_scale != 1.0 or self.turn_bias != 0.0:
+            z[:, 2] += (self.turn_scale - 1.0) * np.asarray(true_motion)[:, 2] + self.turn_bias
         z[:, 2] = wrap_angle(z[:, 2])
         sx, st = self.sigma_xy, self.sigma_theta
         return [
@@ -123,3 +139,29 @@ class Sensor:
             [z[bounds[i] : bounds[i + 1]].copy() for i in range(n)],
             [ids[bounds[i] : bounds[i + 1]].copy() for i in range(n)],
         )
+
+    def measure_frames(
+        self, poses: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
+        """:meth:`measure` with ``sensing.frames`` (module doc): per robot the measurements,
+        truth ids and (m,) int64 frame of each, shuffled together; frames None (and exactly
+        :meth:`measure`) with one frame that always detects."""
+        if self.frames == 1 and self.frame_detection >= 1.0:
+            z, ids = self.measure(poses)
+            return z, ids, None
+        r_idx, l_idx, br = self.visible(poses)
+        n = np.asarray(poses).shape[0]
+        bounds = np.searchsorted(r_idx, np.arange(n + 1))
+        sig = np.array([self.sigma_bearing, self.sigma_range])
+        zs, idss, frs = [], [], []
+        for i in range(n):
+            lo, hi = bounds[i], bounds[i + 1]
+            hit = self._frames[i].random((self.frames, hi - lo)) < self.frame_detection
+            f_idx, v_idx = np.nonzero(hit)  # frame-major
+            z = br[lo + v_idx] + self._noise[i].normal(size=(v_idx.size, 2)) * sig
+            z[:, 0] = wrap_angle(z[:, 0])
+            perm = self._order[i].permutation(v_idx.size)
+            zs.append(z[perm])
+            idss.append(l_idx[lo + v_idx][perm].astype(np.int64))
+            frs.append(f_idx[perm].astype(np.int64))
+        return zs, idss, frs

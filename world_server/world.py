@@ -36,7 +36,9 @@ class WorldStep:
     same without noise ((N, 3) ``[dx, dy, dtheta]``, None at step 0), ``measurements[i]``
     (m_i, 2) ``[bearing rad, range m]``, ``truth_ids[i]`` (m_i,) int64 landmark ids (world
     only). ``links``: (L, 2) int64 pairs i < j, sorted. ``deflected``: (N,) bool, robots
-    that deflected into this step.
+    that deflected into this step. ``frames[i]``: (m_i,) int64 sensor frame of each
+    measurement within the step (:class:`common.messages.StepInput`), None when every
+    measurement of the step is one frame (the simulated sensor).
     """
 
     step: int
@@ -47,6 +49,7 @@ class WorldStep:
     links: np.ndarray
     true_motion: np.ndarray | None = None
     deflected: np.ndarray | None = None
+    frames: tuple[np.ndarray, ...] | None = None
 
     def contacts(self, robot: int) -> list[int]:
         """Robots linked to ``robot`` at this step, sorted."""
@@ -96,8 +99,8 @@ class World:
             true_motion = _ro(true_motion)
         self.k += 1
         self.poses = poses
-        meas, ids = self.sensor.measure(poses)
-        for a in (*meas, *ids):
+        meas, ids, frames = self.sensor.measure_frames(poses)
+        for a in (*meas, *ids, *(frames or ())):
             a.setflags(write=False)
         return WorldStep(
             step=self.k,
@@ -108,6 +111,7 @@ class World:
             links=_ro(self._links(poses)),
             true_motion=true_motion,
             deflected=_ro(deflected),
+            frames=None if frames is None else tuple(frames),
         )
 
     def step_input(
@@ -135,4 +139,5 @@ class World:
             delivered=list(delivered),
             landmark_ids=Array.of(ws.truth_ids[robot], "<i8") if known_association else None,
             start=[float(x) for x in self.scenario.starts[robot]] if known_start else None,
+            frames=None if ws.frames is None else Array.of(ws.frames[robot], "<i8"),
         )
