@@ -366,3 +366,27 @@ def test_clustered_landmarks_keep_their_spacing(seed):
             assert np.all(dm.min(axis=1) <= 0.36 + 1e-9)
     corners = np.array([[0, 0], [11, 0], [11, 11], [0, 11]], float)
     assert not np.any(np.all(np.isclose(lm[:, None], corners[None]), axis=-1))
+
+
+def test_mrclam_like_config_builds_its_room():
+    """launch_configs/mrclam_like.yaml: 15 landmarks in clusters no closer than run 6's
+    closest pair, no corner landmarks, and StepInputs carrying each detection's frame."""
+    from common.config import load
+    from world_server.world import World
+
+    cfg = load("mrclam_like.yaml")
+    w = World(cfg)
+    lm = np.asarray(w.scenario.landmarks)
+    assert lm.shape == (15, 2)
+    d = np.linalg.norm(lm[:, None] - lm[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert 0.18 <= d.min() < 0.5  # clustered, as run 6
+    framed = 0
+    for _ in range(20):
+        ws = w.step()
+        for i in range(cfg.robots.count):
+            si = w.step_input(ws, i, [], known_association=False, known_start=False)
+            fr = si.frames.numpy()
+            assert fr.shape == (si.measurements.shape[0],)
+            framed += int(np.any(fr == 1))
+    assert framed > 0
