@@ -29,7 +29,7 @@ import numpy as np
 # The wire schema's version, in every message's ``v``: decode refuses any other, so two
 # processes built from different schemas fail loudly instead of misreading each other.
 # Raised whenever a message's fields or their meaning change.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 MAX_FRAME = 65535
 """The largest sensor frame index a StepInput may carry (``StepInput.frames``)."""
