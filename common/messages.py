@@ -414,10 +414,24 @@ def decode(
     """Decode and validate one message of schema ``kind``.
 
     ``robot``: the robot id the key names; the message's robot (and every map message's
-    sender) must equal it. ``max_bytes``: the size cap. Raises MessageError.
+    sender) must equal it. ``max_bytes``: the size cap. Raises MessageError, and nothing
+    else, whatever the bytes: any other exception a decoder or check raises on hostile input
+    (e.g. UnicodeDecodeError for a string that is not UTF-8) becomes one, so a receiver that
+    drops and counts MessageError never dies of a message.
     """
     if max_bytes is not None and len(data) > max_bytes:
         raise MessageError(f"size: {len(data)} B over the cap of {max_bytes} B")
+    try:
+        return _decode(data, kind, robot)
+    except MessageError:
+        raise
+    except Exception as exc:  # hostile bytes: whatever failed, the message is refused
+        raise MessageError(f"{kind.__name__}: undecodable ({type(exc).__name__}: "
+                           f"{str(exc)[:120]})") from None
+
+
+def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
+    """:func:`decode` past the size cap; may raise other exceptions on hostile bytes."""
     dec = _decoders.get(kind)
     if dec is None:
         dec = _decoders[kind] = msgspec.msgpack.Decoder(kind)
