@@ -71,10 +71,10 @@ def step_report(robot: int, step: int, **kw) -> StepReport:
 
 def _broken(valid: bytes, version_bumped: bytes, seed: int) -> list[bytes]:
     """The kinds of damage every key gets: garbage, random bytes, truncation, oversize,
-    a wrong schema version."""
+    a wrong schema version, a map keyed by a string that is not UTF-8."""
     rng = np.random.default_rng(seed)
     return [b"\xc1 not msgpack \x00\xff", rng.bytes(200), valid[: len(valid) // 2],
-            b"\x00" * (CAP + 1), version_bumped]
+            b"\x00" * (CAP + 1), version_bumped, bytes([0x81, 0xA1, 0xFF, 0x00])]
 
 
 def forgeries(run: str, robots: int, step: int) -> dict[str, list[tuple[str, bytes]]]:
@@ -357,7 +357,7 @@ def test_bad_messages_on_every_key_are_rejected_and_counted(tmp_path):
         la.stop()
         if watch is not None:
             watch.close()
-    assert sent == {"agents": 2 * 5 * 7, "world": 2 * (5 * 14 + 2), "control": 2 * 7}
+    assert sent == {"agents": 2 * 5 * 8, "world": 2 * (5 * 16 + 2), "control": 2 * 8}
     assert summary["messages_rejected"] == sent["world"]
     # Each of the 5 agent processes rejects every control forgery once.
     assert summary["agent_messages_rejected"] == sent["agents"] + 5 * sent["control"]
@@ -367,7 +367,7 @@ def test_bad_messages_on_every_key_are_rejected_and_counted(tmp_path):
         clean / "final_estimates.json").read_bytes()
     text = la.stream.text()
     for r in range(5):
-        assert f"agent {r}: stopped by the world after 100 steps; 28 messages rejected" in text
+        assert f"agent {r}: stopped by the world after 100 steps; 32 messages rejected" in text
     assert "rejected message on" in text  # the world logs each one with its reason
 
 
