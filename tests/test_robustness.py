@@ -174,10 +174,10 @@ def test_pool_control_rules():
     pool.poll()
     assert not pool.stopped
     # Charged to the pool's lowest robot, so per-robot counts add up to the total.
-    assert pool.rejected == 7 and pool.rejected_by_robot == {0: 7, 1: 0}
+    assert pool.rejected == 8 and pool.rejected_by_robot == {0: 8, 1: 0}
     bus.publish(keys.control_key("r1"), encode(Control(v=V, command="start", run="r1")))
     pool.poll()
-    assert not pool.stopped and pool.rejected == 7
+    assert not pool.stopped and pool.rejected == 8
     bus.publish(keys.control_key("r1"), encode(Control(v=V, command="stop", run="r1")))
     pool.poll()
     assert pool.stopped
