@@ -34,6 +34,24 @@ SCHEMA_VERSION = 4
 MAX_FRAME = 65535
 """The largest sensor frame index a StepInput may carry (``StepInput.frames``)."""
 
+MAX_SIGMA = 1e6
+"""m or rad; the largest noise std a message may state (every std must be > 0)."""
+
+MAX_MAGNITUDE = 1e6
+"""m or rad; the largest |value| of a measurement, odometry or start component: a real
+sensor's readings are far below it, and beyond it float64 geometry loses its metres."""
+
+
+def _check_sigma(value: float, path: str) -> None:
+    if not 0.0 < value <= MAX_SIGMA:
+        raise MessageError(f"{path}: a std must be in (0, {MAX_SIGMA:g}], got {value!r}")
+
+
+def _check_magnitude(values: Any, path: str) -> None:
+    a = np.asarray(values, float)
+    if a.size and float(np.abs(a).max()) > MAX_MAGNITUDE:
+        raise MessageError(f"{path}: |value| over {MAX_MAGNITUDE:g}")
+
 _DTYPES = {k: np.dtype(k) for k in ("<f8", "<f4", "<i8", "<i4")}
 
 
@@ -450,14 +468,34 @@ def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
         for i, cm in enumerate(msg.maps):
             _check_condensed(cm, f"Outgoing.maps[{i}]")
         n = len(msg.maps)
+        if len({ref.to for ref in msg.messages}) != len(msg.messages):
+            raise MessageError("Outgoing.messages: one message per contact (a 'to' repeats)")
         for i, ref in enumerate(msg.messages):
             bad = [j for j in ref.maps if not 0 <= j < n]
             if bad:
                 raise MessageError(f"Outgoing.messages[{i}].maps: index {bad[0]} not among "
                                    f"the {n} maps")
+            if len(set(ref.maps)) != len(ref.maps):
+                # A map named twice would be delivered (and expanded) twice: the copies
+                # would let one small message grow into a huge StepInput.
+                raise MessageError(f"Outgoing.messages[{i}].maps: a map index repeats")
     elif isinstance(msg, StepInput):
         if msg.measurements.numpy().shape[1:] != (2,) or msg.measurements.numpy().ndim != 2:
             raise MessageError("StepInput.measurements: expected shape (m, 2)")
+        _check_magnitude(msg.measurements.numpy(check=False), "StepInput.measurements")
+        _check_sigma(msg.sigma_bearing, "StepInput.sigma_bearing")
+        _check_sigma(msg.sigma_range, "StepInput.sigma_range")
+        o = msg.odometry
+        if o is not None:
+            _check_magnitude([o.dx, o.dy, o.dtheta], "StepInput.odometry")
+            for name, v in (("sigma_xy", o.sigma_xy), ("sigma_theta", o.sigma_theta),
+                            ("sigma_y", o.sigma_y)):
+                if v is not None:
+                    _check_sigma(v, f"StepInput.odometry.{name}")
+        if msg.start is not None:
+            if len(msg.start) != 3:
+                raise MessageError("StepInput.start: expected [x, y, theta]")
+            _check_magnitude(msg.start, "StepInput.start")
         if msg.landmark_ids is not None:
             if msg.landmark_ids.numpy().shape != (msg.measurements.shape[0],):
                 raise MessageError("StepInput.landmark_ids: one id per measurement expected")

@@ -245,3 +245,37 @@ def test_a_non_finite_number_is_named_by_its_path(field, value, path):
     assert decode(encode(rep), StepReport, robot=0) == rep
     with pytest.raises(MessageError, match=path + ": non-finite value"):
         decode(encode(msgspec.structs.replace(rep, **{field: value})), StepReport, robot=0)
+
+
+def test_impossible_but_finite_values_are_refused_at_decode():
+    """Issue 31's probes that used to pass decode and raise inside Agent.step: a std of 0
+    or -1, a range of 1e300, odometry of 1e300 m, a start that is not a pose; and an
+    Outgoing naming one map twice for a contact (its expansion would grow a small message
+    into a huge StepInput) or one contact twice. Each is refused naming the field."""
+    si = StepInput(
+        v=SCHEMA_VERSION, robot=0, step=1,
+        odometry=Odometry(dx=0.1, dy=0.0, dtheta=0.0, sigma_xy=0.01, sigma_theta=0.002),
+        measurements=Array.of(np.array([[0.1, 2.0]])), sigma_bearing=0.02, sigma_range=0.05,
+        contacts=[], delivered=[])
+    assert decode(encode(si), StepInput, robot=0) == si
+    odo = si.odometry
+    for change, field in (
+        ({"sigma_range": 0.0}, "StepInput.sigma_range"),
+        ({"sigma_bearing": -1.0}, "StepInput.sigma_bearing"),
+        ({"measurements": Array.of(np.array([[0.1, 1e300]]))}, "StepInput.measurements"),
+        ({"odometry": msgspec.structs.replace(odo, dx=1e300)}, "StepInput.odometry"),
+        ({"odometry": msgspec.structs.replace(odo, sigma_theta=0.0)},
+         "StepInput.odometry.sigma_theta"),
+        ({"odometry": msgspec.structs.replace(odo, sigma_y=-0.1)}, "StepInput.odometry.sigma_y"),
+        ({"start": [1.0, 2.0]}, "StepInput.start"),
+    ):
+        with pytest.raises(MessageError, match=field.replace(".", r"\.")):
+            decode(encode(msgspec.structs.replace(si, **change)), StepInput, robot=0)
+    out = _outgoing()
+    twice = msgspec.structs.replace(out, messages=[MapRef(to=2, maps=[0, 0])])
+    with pytest.raises(MessageError, match="a map index repeats"):
+        decode(encode(twice), Outgoing, robot=1)
+    same_to = msgspec.structs.replace(out, messages=[MapRef(to=2, maps=[0]),
+                                                     MapRef(to=2, maps=[1])])
+    with pytest.raises(MessageError, match="one message per contact"):
+        decode(encode(same_to), Outgoing, robot=1)
