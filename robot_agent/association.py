@@ -307,7 +307,9 @@ def associate_local(
         return LocalAssociation(ids, is_new, best)
     pred = sam.predict(odometry)  # before the first update: the start
     pts = measurement_points(pred, z)
-    pcov = point_covariances(np.full(m, pred.theta()), z, sigma_bearing, sigma_range)
+    # Only several frames can start one landmark twice (_same_new): one frame needs none.
+    pcov = None if frames is None else point_covariances(
+        np.full(m, pred.theta()), z, sigma_bearing, sigma_range)
     if n == 0 or sam.last_step is None:
         ids, is_new = _assign(np.zeros((m, 0)), lids[:0], gate, new_gate,
                               sam.next_landmark_id(), frames=frames, points=pts,

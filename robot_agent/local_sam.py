@@ -163,15 +163,16 @@ class LocalSAM:
     def landmark_xy(self) -> np.ndarray:
         """(n, 2) landmark estimates [m] in the own frame, rows in :attr:`landmark_ids`."""
         if self._lm_xy is None:
-            if self._estimate is None and len(self._lm_ids) > len(self._steps):
-                self.estimate  # noqa: B018  # fewer poses than landmarks: the whole is cheaper
-            if self._estimate is not None:
-                # Values iterate in key order and 'l' keys sort by local id: rows match.
-                xy = gtsam.utilities.extractPoint2(self._estimate) if self._lm_ids else None
+            if not self._lm_ids:
+                xy = np.zeros((0, 2))
+            elif self._estimate is not None or len(self._lm_ids) > len(self._steps):
+                # The whole estimate when it is at hand or cheaper (fewer poses than
+                # landmarks); Values iterate in key order and 'l' keys sort by local id.
+                xy = gtsam.utilities.extractPoint2(self.estimate)
             else:  # per key: the landmarks only, not every pose
                 est = self._isam.calculateEstimatePoint2
-                xy = [est(landmark_key(i)) for i in self._lm_ids] if self._lm_ids else None
-            self._lm_xy = np.zeros((0, 2)) if xy is None else np.asarray(xy, float).reshape(-1, 2)
+                xy = [est(landmark_key(i)) for i in self._lm_ids]
+            self._lm_xy = np.asarray(xy, float).reshape(-1, 2)
         return self._lm_xy.copy()
 
     def pose(self) -> gtsam.Pose2:

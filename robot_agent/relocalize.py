@@ -301,16 +301,15 @@ class LocalAssociator:
         """Associate ``measurements`` (m, 2) of ``step`` (their sensor ``frames`` (m,),
         None = one frame) and update ``sam`` with them."""
         z_all = np.asarray(measurements, dtype=float).reshape(-1, 2)
-        fr_all = frame_groups(frames, z_all.shape[0])
         use = np.ones(z_all.shape[0], dtype=bool)
         if self.max_range is not None:
             use = z_all[:, 1] <= self.max_range
         z = z_all[use]
-        fr = fr_all[use]
+        fr = None if frames is None else np.asarray(frames, np.int64).reshape(-1)[use]
         initial = None
         if self.lost(sam, step) and z.shape[0]:
             la, initial = self._lost_step(sam, step, odometry, z, sigma_bearing, sigma_range,
-                                          fr)
+                                          frame_groups(fr, z.shape[0]))
         else:
             la = associate_local(
                 sam, odometry, z, sigma_bearing, self.range_sigma(z, sigma_range), self.gate,
@@ -419,7 +418,8 @@ def associate_at(
     s += sxy**2 * hl @ hl.transpose(0, 2, 1)
     s[:, 0, 0] += sigma_bearing**2 + sth**2
     d2 = _innovation_d2(_innovations(z, qx, qy, r), s, sigma_range)
-    pcov = point_covariances(np.full(z.shape[0], pose.theta()), z, sigma_bearing, sigma_range)
+    pcov = None if frames is None else point_covariances(
+        np.full(z.shape[0], pose.theta()), z, sigma_bearing, sigma_range)
     ids, is_new = _assign(d2, lids[cand], gate, new_gate, sam.next_landmark_id(),
                           frames=frames, points=pts, point_cov=pcov)
     return LocalAssociation(ids, is_new, d2.min(axis=1))

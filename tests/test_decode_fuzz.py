@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from message_util import random_condensed_map
 
 from common.messages import (
     SCHEMA_VERSION,
     Array,
-    CondensedMap,
     Control,
     MapMessage,
     MessageError,
@@ -24,26 +24,15 @@ from common.messages import (
     StepReport,
     decode,
     encode,
-    pack_upper,
 )
 
 V = SCHEMA_VERSION
 CASES = 10_000
 
 
-def _cmap(robot: int, n: int, seed: int) -> CondensedMap:
-    rng = np.random.default_rng(seed)
-    a = rng.normal(size=(2 * n, 2 * n))
-    return CondensedMap(
-        robot=robot, version=7, landmark_ids=Array.of(np.arange(n), "<i8"),
-        lin_point=Array.of(rng.normal(size=(n, 2))),
-        information_upper=Array.of(pack_upper(a @ a.T + np.eye(2 * n))),
-        information_vector=Array.of(rng.normal(size=2 * n)))
-
-
 def _messages() -> list[tuple[type, bytes]]:
     """One real message of each subscribed kind, with every optional part filled."""
-    own, relayed = _cmap(1, 3, 0), _cmap(4, 2, 1)
+    own, relayed = random_condensed_map(1, 3, 0), random_condensed_map(4, 2, 1)
     si = StepInput(
         v=V, robot=1, step=5,
         odometry=Odometry(dx=0.3, dy=0.01, dtheta=0.05, sigma_xy=0.05, sigma_theta=0.01,

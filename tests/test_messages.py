@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from message_util import random_condensed_map
 
 from common.messages import (
     EMPTY_NEIGHBORHOOD,
     SCHEMA_VERSION,
     Array,
-    CondensedMap,
     MapMessage,
     MapRef,
     MessageError,
@@ -26,22 +26,8 @@ from common.messages import (
 )
 
 
-def _cmap(robot=1, n=3, seed=0):
-    rng = np.random.default_rng(seed)
-    a = rng.normal(size=(2 * n, 2 * n))
-    h = a @ a.T + np.eye(2 * n)
-    return CondensedMap(
-        robot=robot,
-        version=7,
-        landmark_ids=Array.of(np.arange(n), "<i8"),
-        lin_point=Array.of(rng.normal(size=(n, 2))),
-        information_upper=Array.of(pack_upper(h)),
-        information_vector=Array.of(rng.normal(size=2 * n)),
-    )
-
-
 def _outgoing(robot=1):
-    own, relayed = _cmap(robot), _cmap(4, 2)
+    own, relayed = random_condensed_map(robot), random_condensed_map(4, 2)
     return Outgoing.of(robot, 3, [(2, [own, relayed]), (5, [own])])
 
 
@@ -56,7 +42,7 @@ def test_round_trip_is_exact():
 def test_outgoing_carries_each_map_once_and_delivers_every_message():
     """Two contacts get the own map: it travels once; each contact's MapMessage is the
     one it would have had alone (sender, step, its maps in order)."""
-    own, relayed = _cmap(1), _cmap(4, 2)
+    own, relayed = random_condensed_map(1), random_condensed_map(4, 2)
     out = decode(encode(Outgoing.of(1, 3, [(2, [own, relayed]), (5, [own]), (6, [])])),
                  Outgoing, robot=1)
     assert len(out.maps) == 2
@@ -123,7 +109,7 @@ def test_unknown_field_rejected():
 
 
 def test_bad_arrays_rejected():
-    cm = _cmap()
+    cm = random_condensed_map()
     bad_shape = msgspec.structs.replace(
         cm, lin_point=Array(dtype="<f8", shape=(3, 3), data=cm.lin_point.data)
     )
