@@ -268,6 +268,12 @@ class AgentConfig:
     relocalize_new_distance: float = _k(
         3.0, "m; while lost, a detection this far from every landmark is a new landmark"
     )
+    relocalize_prior: str = _k(
+        "fixed",
+        "fixed or marginal; the drift prior on a re-localization's pose correction: fixed "
+        "stds (0.3 rad, 1 m), or the ISAM2 marginal covariance of the predicted pose (the "
+        "odometry noise integrated over the gap: follows from motion.odometry_sigma_*)",
+    )
     relocalize_min_span: float | None = _k(
         None,
         "m or null; the landmarks an accepted re-localization matches must lie this far apart "
@@ -364,6 +370,13 @@ class NeighborhoodConfig:
         "copies those robots do not share (another map's version of the cluster, a robot's "
         "extra members) are left out and the neighborhood re-solved (robot_agent/"
         "neighborhood.py outvoted; null = off)",
+    )
+    consistency_alpha: float | None = _k(
+        None,
+        "probability or null; unlabeled association: after the neighborhood solve, a "
+        "neighbour's map whose residual fails the chi2 test at this significance (scaled by "
+        "the neighborhood's median chi2 per dof) is left out and the rest solved again "
+        "(null = every matched map is fused)",
     )
     outvote_centroid: float | None = _k(
         None,
@@ -943,10 +956,14 @@ def validate(cfg: Config, source: str = "<config>") -> None:
            "must be null or >= 2 robots")
     _check(n.outvote is None or asc.match_cluster_radius is not None, source,
            "neighborhood.outvote", "needs association.match_cluster_radius (its clusters)")
+    _check(n.consistency_alpha is None or 0.0 < n.consistency_alpha < 1.0, source,
+           "neighborhood.consistency_alpha", "must be null or in (0, 1)")
     _check(n.outvote_centroid is None or n.outvote_centroid >= 0, source,
            "neighborhood.outvote_centroid", "must be null or >= 0 m")
     _check(n.outvote_centroid is None or n.outvote is not None, source,
            "neighborhood.outvote_centroid", "needs neighborhood.outvote (what it keeps)")
+    _check(a.relocalize_prior in ("fixed", "marginal"), source, "agent.relocalize_prior",
+           f"must be 'fixed' or 'marginal', got {a.relocalize_prior!r}")
     _check(
         a.gate_covariance in ("condensed", "isam2"),
         source,

@@ -67,6 +67,7 @@ from robot_agent.decoded_maps import DecodedMaps
 from robot_agent.local_sam import LocalSAM, default_isam2_params, pose_key
 from robot_agent.neighborhood import (
     NeighborhoodResult,
+    inconsistent_map,
     resolve_outvoted,
     select_neighbors,
     solve_neighborhood,
@@ -163,6 +164,7 @@ class Agent:
         # Direct searches between two neighbours (association.cycle_check).
         self._direct: dict[tuple[int, int], _MatchEntry] = {}
         self.cycle_drops = 0  # own matches dropped as the weakest of an inconsistent cycle
+        self.inconsistent_drops = 0  # neighbours left out by neighborhood.consistency_alpha
         self._contacts: set[int] = set()  # robots linked to us this step
         self._nb_signature: tuple | None = None  # the maps (versions) of the last solve
         self._nb_reused = False  # the last refresh kept the previous solution
@@ -384,6 +386,10 @@ class Agent:
         kw = {"k": self.cfg.neighborhood.k, "fixed": fixed,
               "max_iterations": self.cfg.neighborhood.max_iterations}
         result = solve_neighborhood(own, others, links, initial=self.neighborhood, **kw)
+        alpha = self.cfg.neighborhood.consistency_alpha
+        if alpha is not None and not self.known_association:
+            result, others, links = self._drop_inconsistent(result, own, others, links,
+                                                            float(alpha), kw)
         vote, radius = self.cfg.neighborhood.outvote, self.cfg.association.match_cluster_radius
         if vote is not None and radius is not None and not self.known_association:
             # (Known ids merge by truth: nothing to outvote.)
@@ -391,6 +397,25 @@ class Agent:
                                       self.cfg.neighborhood.outvote_centroid, **kw)
         self._nb_signature = signature
         return result
+
+    def _drop_inconsistent(
+        self, result: NeighborhoodResult, own: Condensed, others: list[Condensed],
+        links: list[FrameLink], alpha: float, kw: dict,
+    ) -> tuple[NeighborhoodResult, list[Condensed], list[FrameLink]]:
+        """Solve again without each map the fused solution contradicts
+        (:func:`robot_agent.neighborhood.inconsistent_map`, ``neighborhood.
+        consistency_alpha``), one at a time, worst first: a fusion that undoes the matches
+        of a distorted map instead of bending every neighbour's map to it. Counted in
+        ``inconsistent_drops``."""
+        while True:
+            maps = {int(own.robot): own, **{int(cm.robot): cm for cm in others}}
+            bad = inconsistent_map(result, maps, alpha)
+            if bad is None:
+                return result, others, links
+            self.inconsistent_drops += 1
+            others = [cm for cm in others if int(cm.robot) != bad]
+            links = [ln for ln in links if bad not in (int(ln.robot_a), int(ln.robot_b))]
+            result = solve_neighborhood(own, others, links, initial=self.neighborhood, **kw)
 
     def _chain(
         self, chosen: list[int], frame_of: dict[int, gtsam.Pose2], matched: set[int]

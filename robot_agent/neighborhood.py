@@ -423,6 +423,66 @@ def _optimize(
         return opt.optimize(), int(opt.iterations()), float(initial), float(opt.error())
 
 
+def map_residuals(
+    result: NeighborhoodResult, maps: Mapping[int, Condensed]
+) -> dict[int, tuple[float, int]]:
+    """Robot -> ``(chi2, dof)`` of its condensed map at the fused solution.
+
+    ``chi2`` = ``e' H e`` with ``e`` the map's landmarks of the solution, taken into the
+    robot's frame by its solved transform, minus the map's mean, ``H`` its information;
+    ``dof`` = 2 x (its landmarks merged with another robot's) - 3 (its frame): what the
+    others can contradict. A consistent map is chi2-distributed with about ``dof`` degrees
+    of freedom (fewer: the fused solution leans towards it). ``maps``: robot -> the map the
+    solve used (the owner's too)."""
+    out: dict[int, tuple[float, int]] = {}
+    for r in result.robots:
+        cm = maps.get(r)
+        if cm is None or cm.size == 0:
+            continue
+        rows = [result.row(r, int(lid)) for lid in cm.ids.tolist()]
+        ok = np.array([k is not None for k in rows])
+        if not ok.any():
+            continue
+        xy = np.array([result.xy[k] if k is not None else (0.0, 0.0) for k in rows], float)
+        tf = result.transforms.get(r)
+        if tf is not None and r != result.owner:
+            c, s = np.cos(tf.theta()), np.sin(tf.theta())
+            d = xy - np.array([tf.x(), tf.y()])
+            xy = np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]))
+        shared = sum(1 for k in rows if k is not None
+                     and len({q for q, _ in result.members[k]}) > 1)
+        sel = np.repeat(ok, 2)
+        e = (xy - cm.mean).reshape(-1)[sel]
+        out[r] = (float(e @ cm.information[np.ix_(sel, sel)] @ e), 2 * shared - 3)
+    return out
+
+
+def inconsistent_map(
+    result: NeighborhoodResult, maps: Mapping[int, Condensed], alpha: float
+) -> int | None:
+    """The other robot whose map the fused solution contradicts most, or None.
+
+    Each map's :func:`map_residuals` is tested against the chi2 quantile ``1 - alpha`` of
+    its dof, scaled by the a posteriori variance factor: the median chi2 / dof over the
+    neighborhood's maps (at least 1). Unlabeled association leaves every map somewhat
+    overconfident (blended members), which the factor absorbs; one distorted map (a robot
+    that re-localized onto the wrong cluster) stands out by orders of magnitude. Needs
+    three maps with dof >= 1 (with two, which one is wrong is undecidable). Returns the
+    failing robot (not the owner) with the largest chi2 over its threshold."""
+    from scipy.stats import chi2 as _chi2
+
+    res = {r: v for r, v in map_residuals(result, maps).items() if v[1] >= 1}
+    if len(res) < 3:
+        return None
+    factor = max(1.0, float(np.median([c / d for c, d in res.values()])))
+    worst, ratio = None, 1.0
+    for r, (c, d) in sorted(res.items()):
+        q = c / (factor * float(_chi2.ppf(1.0 - alpha, d)))
+        if r != result.owner and q > ratio:
+            worst, ratio = r, q
+    return worst
+
+
 def outvoted(result: NeighborhoodResult, radius: float, min_robots: int) -> dict[int, list[int]]:
     """Robot -> local ids of its copies of a cluster that the other maps outvote.
 

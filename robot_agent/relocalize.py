@@ -52,8 +52,12 @@ class RelocalizeParams:
     margin: float  # chi2; cost of the best different pose hypothesis above the best
     min_landmarks: int  # distinct landmarks the accepted hypothesis matches
     new_distance: float  # m; while lost, a detection this far from every landmark is new
-    sigma_theta: float = 0.3  # rad; prior std of the heading correction (drift)
-    sigma_xy: float = 1.0  # m; prior std of the position correction (drift)
+    sigma_theta: float = 0.3  # rad; prior std of the heading correction (drift), "fixed"
+    sigma_xy: float = 1.0  # m; prior std of the position correction (drift), "fixed"
+    # "fixed": the drift prior is sigma_theta / sigma_xy; "marginal": it is the ISAM2
+    # marginal covariance of the predicted pose (odometry noise integrated over the gap, so
+    # it follows from the calibrated odometry sigmas; cfg agent.relocalize_prior).
+    prior: str = "fixed"
     max_prior: float = 11.3  # chi2 (3 dof, 99 %); larger corrections are not considered
     outlier: float = 9.0  # chi2; cost of a buffered measurement matching no landmark
     point_sigma: float = 0.05  # m; isotropic std added to a buffered point (odometry, map)
@@ -88,6 +92,28 @@ class Relocalization:
         return gtsam.Pose2(float(xy[0]), float(xy[1]), pose.theta() + self.theta)
 
 
+def drift_information(p: RelocalizeParams, pose_cov: np.ndarray | None = None,
+                      heading: float = 0.0) -> np.ndarray:
+    """3x3 information of the drift prior on a correction ``[theta rad, tx m, ty m]``
+    (own frame, about the current position). ``pose_cov``: the predicted pose's 3x3
+    covariance, tangent ``[x, y, theta]`` in its body frame (gtsam's Pose2 convention) at
+    ``heading`` rad; None (or ``p.prior == "fixed"``): the fixed stds of ``p``."""
+    if pose_cov is None or p.prior == "fixed":
+        return np.diag([p.sigma_theta**-2, p.sigma_xy**-2, p.sigma_xy**-2])
+    c, s = np.cos(heading), np.sin(heading)
+    # body [x, y, theta] -> [theta, own x, own y] (a body shift rotated by the heading).
+    j = np.array([[0.0, 0.0, 1.0], [c, -s, 0.0], [s, c, 0.0]])
+    pc = j @ np.asarray(pose_cov, float).reshape(3, 3) @ j.T
+    return np.linalg.inv(0.5 * (pc + pc.T))
+
+
+def _prior_cost(w: np.ndarray, theta: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Drift prior chi2 of corrections ``theta`` (h,) rad, ``t`` (h, 2) m under information
+    ``w`` (3, 3) over ``[theta, tx, ty]``."""
+    v = np.column_stack((np.asarray(theta, float).reshape(-1), np.asarray(t, float).reshape(-1, 2)))
+    return np.einsum("hi,ij,hj->h", v, w, v)
+
+
 def relocalize(
     lxy: np.ndarray,
     pts: np.ndarray,
@@ -95,6 +121,7 @@ def relocalize(
     groups: np.ndarray,
     center: np.ndarray,
     p: RelocalizeParams,
+    prior_information: np.ndarray | None = None,
 ) -> Relocalization | None:
     """The pose correction that best aligns buffered detections with the map, or None.
 
@@ -106,12 +133,17 @@ def relocalize(
     apart on every pair of landmarks as far apart (within ``tolerance``); each is refined
     (assign each detection its nearest landmark by chi2, weighted rigid fit on the inliers)
     and costed: sum over detections of min(chi2, ``outlier``) plus the drift prior on the
-    correction. Accepted when the best different hypothesis costs ``margin`` more and the
-    best matches ``min_landmarks`` distinct landmarks (spanning ``min_span`` m, when set).
+    correction (``prior_information``, 3x3 over ``[theta, tx, ty]``: default
+    :func:`drift_information` of ``p``'s fixed stds). Accepted when the best different
+    hypothesis costs ``margin`` more and the best matches ``min_landmarks`` distinct
+    landmarks (spanning ``min_span`` m, when set).
     """
     n, m = lxy.shape[0], pts.shape[0]
     if n == 0 or m == 0:
         return None
+    wp = drift_information(p) if prior_information is None else np.asarray(prior_information)
+    # Rotation hypotheses are kept within 4 prior stds of the heading correction.
+    sig_theta = float(np.sqrt(np.linalg.inv(wp)[0, 0]))
     q = pts - center
     lq = lxy - center
     # Hypotheses (theta, t): translations, then pair rotations.
@@ -130,7 +162,7 @@ def relocalize(
         if pi.size:
             ang = np.arctan2(dl[pj, 1], dl[pj, 0]) - np.arctan2(dq[pi, 1], dq[pi, 0])
             ang = _wrap(ang)
-            ok = np.abs(ang) <= 4.0 * p.sigma_theta
+            ok = np.abs(ang) <= 4.0 * sig_theta
             pi, pj, ang = pi[ok], pj[ok], ang[ok]
             mid_q = 0.5 * (q[ia[pi]] + q[ib[pi]])
             mid_l = 0.5 * (lq[ja[pj]] + lq[jb[pj]])
@@ -143,7 +175,7 @@ def relocalize(
     theta = np.concatenate(th)
     t = np.concatenate(tt)
     # The drift prior bounds the correction (a robot is never this far off).
-    prior = (theta / p.sigma_theta) ** 2 + (t**2).sum(1) / p.sigma_xy**2
+    prior = _prior_cost(wp, theta, t)
     keep = prior <= p.max_prior
     theta, t = theta[keep], t[keep]
     if theta.shape[0] == 0:
@@ -163,7 +195,7 @@ def relocalize(
         best = d2.argmin(axis=2)
         bd = np.take_along_axis(d2, best[:, :, None], axis=2)[:, :, 0]
         cost = np.minimum(bd, p.outlier).sum(1)
-        cost += (theta / p.sigma_theta) ** 2 + (t**2).sum(1) / p.sigma_xy**2
+        cost += _prior_cost(wp, theta, t)
         return cost, best, bd
 
     # Coarse scoring in chunks (memory), then refine the best few distinct ones.
@@ -192,7 +224,7 @@ def relocalize(
             else:
                 r = _rot(th_h)
                 t_h = ((w[:, None] * (dst - src @ r.T)).sum(0)) / w.sum()
-        if (th_h / p.sigma_theta) ** 2 + (t_h**2).sum() / p.sigma_xy**2 > p.max_prior:
+        if float(_prior_cost(wp, np.array([th_h]), t_h[None, :])[0]) > p.max_prior:
             continue
         cost, best, bd = score(np.array([th_h]), t_h[None, :])
         inl = bd[0] < p.outlier
@@ -215,7 +247,7 @@ def relocalize(
         return None
     if p.min_span is not None and span0 < p.min_span:
         return None
-    pr0 = (th0 / p.sigma_theta) ** 2 + float((t0**2).sum()) / p.sigma_xy**2
+    pr0 = float(_prior_cost(wp, np.array([th0]), t0[None, :])[0])
     return Relocalization(th0, t0, np.asarray(center, float), c0, runner, nl, m, pr0, span0)
 
 
@@ -269,6 +301,7 @@ class LocalAssociator:
                 min_landmarks=int(a.relocalize_min_landmarks),
                 new_distance=float(a.relocalize_new_distance),
                 min_span=None if a.relocalize_min_span is None else float(a.relocalize_min_span),
+                prior=str(a.relocalize_prior),
             )
         return cls(
             a.association_gate, a.new_landmark_gate, params, a.split_same_step,
@@ -367,7 +400,11 @@ class LocalAssociator:
         center = np.array([pred.x(), pred.y()])
         # One group per (step, frame): a group reports each landmark at most once.
         group = np.unique(np.concatenate(groups), axis=0, return_inverse=True)[1].reshape(-1)
-        rel = relocalize(lxy, pts_a, cov, group, center, p)
+        w = None
+        if p.prior == "marginal":
+            w = drift_information(p, sam.predicted_joint_covariance(odometry, [])[1],
+                                  pred.theta())
+        rel = relocalize(lxy, pts_a, cov, group, center, p, w)
         if rel is not None:
             self.relocalizations.append((step, rel))
             pose = rel.apply(pred)

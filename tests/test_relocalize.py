@@ -16,6 +16,7 @@ from robot_agent.members import point_covariances
 from robot_agent.relocalize import (
     LocalAssociator,
     RelocalizeParams,
+    drift_information,
     relocalize,
 )
 
@@ -250,3 +251,49 @@ def test_joint_compatibility_untangles_a_cluster_the_greedy_pairing_swaps():
     assert pairing.tolist() == [0, 1]
     ids, is_new = _assign(d2, np.array([10, 11]), 9.21, 25.0, 12, pairing=pairing)
     assert ids.tolist() == [10, 11] and not is_new.any()
+
+
+def test_marginal_drift_prior_is_the_pose_covariance_in_correction_coordinates():
+    """Monte Carlo oracle: body-frame perturbations of a pose drawn from its covariance
+    (gtsam's Pose2 retraction) give corrections [theta, tx, ty] (own frame, about the
+    pose's position) whose covariance is the inverse of the marginal drift information."""
+    rng = np.random.default_rng(4)
+    pose = gtsam.Pose2(1.5, -0.7, 2.2)
+    m = rng.normal(size=(3, 3))
+    p_body = m @ m.T * 1e-4 + np.diag([1e-4, 4e-4, 9e-4])
+    xi = rng.multivariate_normal(np.zeros(3), p_body, 20000)
+    moved = [pose.retract(x) for x in xi]
+    corr = np.array([[q.theta() - pose.theta(), q.x() - pose.x(), q.y() - pose.y()]
+                     for q in moved])
+    marginal = RelocalizeParams(**{**PARAMS.__dict__, "prior": "marginal"})
+    w = drift_information(marginal, p_body, pose.theta())
+    np.testing.assert_allclose(np.cov(corr.T), np.linalg.inv(w), rtol=0.05, atol=2e-6)
+    # "fixed" ignores the covariance.
+    np.testing.assert_allclose(drift_information(PARAMS, p_body, pose.theta()),
+                               np.diag([0.3**-2, 1.0, 1.0]))
+
+
+def test_marginal_prior_refuses_a_correction_odometry_cannot_explain():
+    """The scene of the first test, a 0.4 rad / 0.5 m drift: inside the fixed prior
+    (0.3 rad, 1 m stds) it is re-localized; with the marginal prior of a pose whose
+    odometry integrated 0.05 rad and 5 cm over the gap the same correction is a 9-sigma
+    event and is refused, while a drift the covariance allows is still corrected."""
+    rng = np.random.default_rng(0)
+    true = gtsam.Pose2(2.2, -2.0, 1.25)
+    z = np.concatenate([_measure(true, MAP, rng) for _ in range(3)])
+    groups = np.repeat(np.arange(3), MAP.shape[0])
+    p_body = np.diag([0.05**2, 0.05**2, 0.05**2])
+    marginal = RelocalizeParams(**{**PARAMS.__dict__, "prior": "marginal"})
+    for drift, fixed_ok, marginal_ok in (((0.4, [0.3, -0.4]), True, False),
+                                        ((0.06, [0.05, -0.04]), True, True)):
+        est = _drifted(true, drift[0], np.array(drift[1]))
+        pts = measurement_points(est, z)
+        cov = point_covariances(np.full(len(z), est.theta()), z, SB, SR, PARAMS.point_sigma)
+        c = np.array([est.x(), est.y()])
+        assert (relocalize(MAP, pts, cov, groups, c, PARAMS) is not None) == fixed_ok
+        w = drift_information(marginal, p_body, est.theta())
+        rel = relocalize(MAP, pts, cov, groups, c, marginal, w)
+        assert (rel is not None) == marginal_ok
+        if rel is not None:
+            fixed = rel.apply(est)
+            assert abs(fixed.theta() - true.theta()) < 0.02
