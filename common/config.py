@@ -612,6 +612,80 @@ def dump(cfg: Config, path: Path) -> None:
     Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
+# Upper bounds where a larger value would not be an experiment but a hang (start and
+# landmark placement, plots): far above every shipped config and issue-33 scale (1,000
+# robots), far below what stalls the world.
+MAX_ROBOTS = 10_000
+MAX_LANDMARKS = 100_000
+MAX_OBSTACLES = 10_000
+MAX_WORLD_SIZE = 100_000.0  # m
+
+# A launch config is a few KB: anything larger is not one (and is not parsed).
+MAX_CONFIG_BYTES = 1 << 20
+# Sections hold keys, keys hold scalars: deeper nesting is no config (and, unchecked, a
+# deep enough one exhausts the YAML composer's recursion).
+MAX_CONFIG_DEPTH = 8
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """PyYAML's safe loader without aliases (one ``*a`` can stand for a billion nodes: the
+    "billion laughs") and with a nesting bound (``MAX_CONFIG_DEPTH``)."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):  # noqa: ANN001, ANN201 - PyYAML's signature
+        if self.check_event(yaml.AliasEvent):
+            ev = self.peek_event()
+            raise yaml.YAMLError(f"line {ev.start_mark.line + 1}: a YAML alias (*{ev.anchor}); "
+                                 "configs may not use aliases")
+        if self._depth >= MAX_CONFIG_DEPTH:
+            ev = self.peek_event()
+            raise yaml.YAMLError(f"line {ev.start_mark.line + 1}: nested deeper than "
+                                 f"{MAX_CONFIG_DEPTH} levels (sections hold keys, keys values)")
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _parse_yaml(text: str, where: str) -> Any:
+    """``text`` parsed by :class:`_ConfigLoader`; ConfigError naming ``where`` and the
+    line when it is not YAML or is refused."""
+    try:
+        return yaml.load(text, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as exc:
+        line = getattr(exc.problem_mark, "line", None)
+        at = f" (line {line + 1})" if line is not None else ""
+        raise ConfigError(f"{where}: not valid YAML{at}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _read_config(path: Path, where: str) -> Any:
+    """The parsed YAML of config file ``path`` (at most ``MAX_CONFIG_BYTES``, UTF-8);
+    ConfigError naming ``where`` otherwise."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read config: {exc.strerror}") from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{where}: larger than {MAX_CONFIG_BYTES} bytes: not a config")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: not UTF-8 text (byte {exc.start})") from None
+    return _parse_yaml(text, where)
+
+
+def _names(body: dict, where: str) -> None:
+    """Refuse a mapping whose keys are not all strings (``1: x`` parses as an int key)."""
+    for k in body:
+        if not isinstance(k, str):
+            raise ConfigError(f"{where}: names must be strings, got {k!r}")
+
+
 def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
          overrides_source: str = "--set") -> Config:
     """Load a launch config (default: ``launch_configs/default.yaml``), apply overrides.
@@ -625,21 +699,13 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.exists() and not path.is_absolute() and (LAUNCH_DIR / path).exists():
         path = LAUNCH_DIR / path
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        where = f" (line {line + 1})" if line is not None else ""
-        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    raw = _read_config(path, str(path))
     if raw is None:
         # An empty (or comment-only) file is a mistake, not a request for every default.
         raise ConfigError(f"{path}: empty config (no sections, only comments or nothing)")
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: top level must be a mapping of sections")
+    _names(raw, str(path))
     raw = _resolve_base(raw, path, seen=(path.resolve(),))
     cfg = from_dict(raw, str(path))
     if overrides:
@@ -660,16 +726,14 @@ def _resolve_base(raw: dict, path: Path, seen: tuple[Path, ...]) -> dict:
     bpath = (path.parent / base).resolve()
     if bpath in seen:
         raise ConfigError(f"{path}: base: {base} includes itself")
-    try:
-        braw = yaml.safe_load(bpath.read_text())
-    except OSError:
-        raise ConfigError(f"{path}: base: cannot read {bpath}") from None
-    except yaml.YAMLError:
-        raise ConfigError(f"{path}: base: {bpath} is not valid YAML") from None
+    if not bpath.is_file():
+        raise ConfigError(f"{path}: base: cannot read {bpath}")
+    braw = _read_config(bpath, f"{path}: base: {bpath}")
     if braw is None:
         raise ConfigError(f"{path}: base: {bpath} is an empty config (no sections)")
     if not isinstance(braw, dict):
         raise ConfigError(f"{bpath}: top level must be a mapping of sections")
+    _names(braw, str(bpath))
     braw = _resolve_base(braw, bpath, seen + (bpath,))
     merged = {k: dict(v) if isinstance(v, dict) else v for k, v in braw.items()}
     for section, body in raw.items():
@@ -688,7 +752,7 @@ def parse_set(items: list[str] | None) -> dict[str, Any]:
             raise ConfigError(f"--set {item}: expected section.key=value")
         key, value = item.split("=", 1)
         try:
-            out[key.strip()] = yaml.safe_load(value)
+            out[key.strip()] = yaml.load(value, Loader=_ConfigLoader)  # noqa: S506
         except yaml.YAMLError:
             raise ConfigError(f"--set {item}: value is not a YAML scalar") from None
     return out
@@ -742,6 +806,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
 def from_dict(raw: dict[str, Any], source: str = "<config>") -> Config:
     """Build and validate a Config from a nested dict."""
     sections: dict[str, Any] = {}
+    _names(raw, source)
     for name, body in raw.items():
         if name not in SECTIONS:
             raise ConfigError(f"{source}: unknown section '{name}'{_suggest(name, list(SECTIONS))}")
@@ -749,6 +814,7 @@ def from_dict(raw: dict[str, Any], source: str = "<config>") -> Config:
             body = {}
         if not isinstance(body, dict):
             raise ConfigError(f"{source}: {name}: expected a mapping of keys")
+        _names(body, f"{source}: {name}")
         cls = SECTIONS[name]
         hints = typing.get_type_hints(cls)
         kwargs = {}
@@ -791,9 +857,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     """Reject values that cannot make a world; one line naming file and key."""
     w, r, m, e, s, c = cfg.world, cfg.robots, cfg.motion, cfg.exploration, cfg.sensing, cfg.comms
     a, n, asc, run = cfg.agent, cfg.neighborhood, cfg.association, cfg.run
-    _check(w.size > 0, source, "world.size", f"must be > 0 m, got {w.size}")
-    _check(w.obstacles >= 0, source, "world.obstacles", f"must be >= 0, got {w.obstacles}")
-    _check(w.landmarks >= 0, source, "world.landmarks", f"must be >= 0, got {w.landmarks}")
+    _check(0 < w.size <= MAX_WORLD_SIZE, source, "world.size",
+           f"must be in (0, {MAX_WORLD_SIZE:g}] m, got {w.size}")
+    _check(0 <= w.obstacles <= MAX_OBSTACLES, source, "world.obstacles",
+           f"must be in [0, {MAX_OBSTACLES}], got {w.obstacles}")
+    _check(0 <= w.landmarks <= MAX_LANDMARKS, source, "world.landmarks",
+           f"must be in [0, {MAX_LANDMARKS}], got {w.landmarks}")
     _check(0 <= w.rectangle_fraction <= 1, source, "world.rectangle_fraction", "must be in [0, 1]")
     _check(w.obstacle_edge_mean > 0, source, "world.obstacle_edge_mean", "must be > 0 m")
     _check(w.obstacle_edge_std >= 0, source, "world.obstacle_edge_std", "must be >= 0 m")
@@ -812,7 +881,8 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         f"{w.landmarks} free) cannot be placed {w.min_landmark_separation} m apart in a "
         f"{w.size} m square (at most {cap})",
     )
-    _check(r.count > 0, source, "robots.count", f"must be > 0, got {r.count}")
+    _check(0 < r.count <= MAX_ROBOTS, source, "robots.count",
+           f"must be in [1, {MAX_ROBOTS}], got {r.count}")
     _check(r.speed >= 0, source, "robots.speed", f"must be >= 0 m/s, got {r.speed}")
     _check(r.start_distance_min >= 0, source, "robots.start_distance_min", "must be >= 0 m")
     _check(r.start_distance_max >= 0, source, "robots.start_distance_max", "must be >= 0 m")
@@ -864,6 +934,9 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(
         e.radius is None or e.radius > 0, source, "exploration.radius", "must be > 0 m or null"
     )
+    _check(e.radius is None or e.radius <= w.size * math.sqrt(2), source, "exploration.radius",
+           f"must be at most the world's diagonal ({w.size * math.sqrt(2):g} m): a larger one "
+           "bounds nothing (use null)")
     _check(e.circle_bias >= 0, source, "exploration.circle_bias", "must be >= 0")
     _check(s.range > 0, source, "sensing.range", f"must be > 0 m, got {s.range}")
     _check(
