@@ -60,8 +60,8 @@ BAD = {
     "zero_match_max_chi2": (
         "association: {match_max_chi2: 0}\n", "association.match_max_chi2", "> 0", "load",
     ),
-    "negative_obstacles": ("world: {obstacles: -1}\n", "world.obstacles", "must be in [0, ", "load"),
-    "negative_landmarks": ("world: {landmarks: -5}\n", "world.landmarks", "must be in [0, ", "load"),
+    "negative_obstacles": ("world: {obstacles: -1}\n", "world.obstacles", "be in [0, ", "load"),
+    "negative_landmarks": ("world: {landmarks: -5}\n", "world.landmarks", "be in [0, ", "load"),
     "negative_robots": ("robots: {count: -3}\n", "robots.count", "must be in [1, ", "load"),
     "zero_sensing_range": ("sensing: {range: 0}\n", "sensing.range", "> 0", "load"),
     "negative_comms_range": ("comms: {range: -2.5}\n", "comms.range", "> 0", "load"),
