@@ -6,6 +6,7 @@ All keys sit under a per-run prefix so two runs sharing a router never mix::
     ddf/{run}/robot/{id}/out      agent -> world   Outgoing
     ddf/{run}/robot/{id}/report   agent -> world   StepReport (the barrier)
     ddf/{run}/alive/{id}          liveliness token of an agent
+    ddf/{run}/world               liveliness token of the world server
     ddf/{run}/control             world -> all     Control (start / stop)
 
 Run ids match ``[A-Za-z0-9_-]{1,64}`` and robot ids are integers in ``[0, 10**6)``,
@@ -33,8 +34,9 @@ OUT: Final = "out"
 REPORT: Final = "report"
 ALIVE: Final = "alive"
 CONTROL: Final = "control"
+WORLD: Final = "world"
 ROBOT_CHANNELS: Final = (IN, OUT, REPORT)
-KINDS: Final = (IN, OUT, REPORT, ALIVE, CONTROL)
+KINDS: Final = (IN, OUT, REPORT, ALIVE, CONTROL, WORLD)
 
 MAX_ROBOT: Final = 10**6 - 1
 # Longest key this module builds is well under this; anything longer is not ours.
@@ -52,7 +54,7 @@ class KeyFormatError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class ParsedKey:
-    """A concrete ddfsim key taken apart: ``robot`` is None for ``control``."""
+    """A concrete ddfsim key taken apart: ``robot`` is None for ``control`` and ``world``."""
 
     run: str
     kind: str
@@ -118,6 +120,12 @@ def control_key(run: str) -> str:
     return f"{PREFIX}/{check_run(run)}/{CONTROL}"
 
 
+def world_key(run: str) -> str:
+    """``ddf/{run}/world``: the liveliness token the world server holds while it runs (its
+    end, without a stop, tells the agents the world is gone)."""
+    return f"{PREFIX}/{check_run(run)}/{WORLD}"
+
+
 # --- wildcard expressions (subscriptions, liveliness watches) ---------------------------
 
 
@@ -167,6 +175,8 @@ def parse(key: object) -> ParsedKey | None:
     run, rest = parts[1], parts[2:]
     if rest == [CONTROL]:
         return ParsedKey(run, CONTROL, None)
+    if rest == [WORLD]:
+        return ParsedKey(run, WORLD, None)
     if len(rest) == 2 and rest[0] == ALIVE:
         rid = _parse_robot(rest[1])
         return None if rid is None else ParsedKey(run, ALIVE, rid)
@@ -179,7 +189,7 @@ def parse(key: object) -> ParsedKey | None:
 def robot_of(key: object, *, run: str | None = None, kind: str | None = None) -> int | None:
     """The robot id a concrete robot or alive key names; None if the key is malformed.
 
-    None also for ``control`` keys and, when ``run`` / ``kind`` are given, for keys of
+    None also for ``control`` and ``world`` keys and, when ``run`` / ``kind`` are given, for keys of
     another run or kind. Meant for keys from the network: the caller drops the message
     and counts it, nothing raises. :func:`expect_robot` is the raising variant.
     """

@@ -19,8 +19,13 @@ The world's start Control carries its config; an agent whose own config differs 
 forgotten ``--set``; the seed is not compared) refuses to step, names the differing keys and exits 2
 (the world then sees its token go and runs on without it).
 
+The world holds a liveliness token (``ddf/{run}/world``); once an agent has seen it, its
+end without a stop Control (the world process died) makes the agent exit 3 within about a
+second, naming the world and the last step, instead of idling out.
+
 Exit codes: 0 stopped by the world; 1 idle timeout or cannot connect; 2 bad config or
-robot ids, or a config that differs from the world's; 130 / 143 interrupted.
+robot ids, or a config that differs from the world's; 3 the world server went away
+mid-run; 130 / 143 interrupted.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from ddfsim.cli import add_world_arguments, load_config
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_IDLE = 1
 EXIT_CONFIG = 2
+EXIT_WORLD_LOST = 3
 EXIT_SIGTERM = 143
 
 
@@ -153,6 +159,11 @@ def run(args: argparse.Namespace) -> int:
                   "--set", file=sys.stderr)
             return EXIT_CONFIG
         steps = max(pool.last_step.values()) + 1
+        if pool.world_lost:
+            print(f"ddfsim agent: {name}: the world server of run {args.run_id} went away "
+                  f"(its liveliness token ended without a stop) after {steps} steps",
+                  file=sys.stderr, flush=True)
+            return EXIT_WORLD_LOST
         print(f"{name}: {'stopped by the world' if stopped else 'idle timeout'} after "
               f"{steps} steps; {pool.rejected} messages rejected", flush=True)
         return 0 if stopped else EXIT_IDLE

@@ -40,6 +40,9 @@ CONTROL_COMMANDS = ("start", "stop")
 # Config keys an agent's estimates do not depend on (the world alone decides when the run
 # ends), so an agent started without the world's --steps still runs.
 CONFIG_KEYS_NOT_CHECKED = frozenset({("run", "steps")})
+# s; after the world's token ends, how long a stop Control may still arrive (it is
+# published just before a normal exit, on another channel than liveliness).
+WORLD_GRACE_S = 1.0
 
 
 class AgentPool:
@@ -94,6 +97,12 @@ class AgentPool:
         self.steps_run = 0
         self.last_step = {rid: -1 for rid in self.agents}
         self._last_done = time.perf_counter()
+        # The world's liveliness token (process modes): seen alive, then gone without a
+        # stop, the world is dead and the pool leaves (``world_lost``) instead of idling.
+        self._world = bus.liveliness(keys.world_key(run_id)) if declare_tokens else None
+        self._world_seen = False
+        self._world_gone_at: float | None = None
+        self.world_lost = False
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1
@@ -241,12 +250,25 @@ class AgentPool:
                 1e3 * m.neighborhood_time_s, 1e3 * (done - t0),
             )
 
+    def _world_gone(self, now: float) -> bool:
+        """Whether the world's token ended ``WORLD_GRACE_S`` ago with no stop since (the
+        grace lets a stop published just before a normal exit arrive)."""
+        if self._world is None:
+            return False
+        for _, alive in self._world.drain():
+            if alive:
+                self._world_seen, self._world_gone_at = True, None
+            elif self._world_seen and self._world_gone_at is None:
+                self._world_gone_at = now
+        return self._world_gone_at is not None and now - self._world_gone_at > WORLD_GRACE_S
+
     def serve(self, idle_timeout_s: float | None = None) -> bool:
         """Step agents as inputs arrive until the world says stop (or an idle timeout).
 
         Returns True when stopped by the world's stop Control, False on the idle timeout
-        (no input for ``idle_timeout_s`` seconds; None = wait forever) or when the pool
-        refused the world's config (``refused`` says why).
+        (no input for ``idle_timeout_s`` seconds; None = wait forever), when the world's
+        liveliness token ended without a stop (``world_lost``: the world process died), or
+        when the pool refused the world's config (``refused`` says why).
         """
         last = time.monotonic()
         subs = list(self._subs.values())
@@ -254,6 +276,13 @@ class AgentPool:
             if self.poll():
                 last = time.monotonic()
                 continue
+            if self._world_gone(time.monotonic()):
+                self.poll()  # a stop that came in the grace wins
+                if not self.stopped:
+                    self.world_lost = True
+                    log.warning("the world server is gone (its liveliness token ended "
+                                "without a stop)")
+                    return False
             if idle_timeout_s is not None and time.monotonic() - last > idle_timeout_s:
                 log.warning("no input for %.0f s: stopping", idle_timeout_s)
                 return False
@@ -273,3 +302,5 @@ class AgentPool:
         self._tokens = []
         for sub in (*self._subs.values(), self._control):
             sub.close()
+        if self._world is not None:
+            self._world.close()

@@ -21,6 +21,7 @@ import re
 import shlex
 import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -399,3 +400,59 @@ def test_detached_robot_run_by_hand_gives_the_same_estimates(tmp_path):
     assert re.search(r"robot 3 step 0 in: odometry none, \d+ measurements", debug)
     assert re.search(r"robot 3 step 99 out: .* step total [\d.]+ ms", debug)
     assert "agent 3: stopped by the world after 100 steps" in debug
+
+
+def _popen(args: list[str], log) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "ddfsim", *args], stdout=log,
+                            stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **CHILD_ENV})
+
+
+@pytest.mark.slow
+def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
+    """The by-hand topology (router, world, two agent processes). The world is SIGKILLed
+    at about step 120 of 400: both agents exit 3 within 5 s naming the world (they used to
+    idle up to 600 s), and metrics.csv, flushed as it is written, holds every step from 0
+    on up to the checkpoint whose centralized reference was still being solved (a row
+    waits for its checkpoint's reference RMSE: at least steps 0-49 here)."""
+    from e2e_util import set_args
+
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("router", "world", "a", "b")}
+    watch = None
+    run_id = "worldkill"
+    sets = set_args(LIGHT)
+    try:
+        procs["router"] = subprocess.Popen(
+            [sys.executable, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+            env={**os.environ, **CHILD_ENV})
+        line = procs["router"].stdout.readline()
+        endpoint = re.search(r"router listening on (\S+)", line).group(1)
+        common = ["default.yaml", *sets, "--connect", endpoint, "--run-id", run_id]
+        procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
+                                 str(tmp_path / "run")], logs["world"])
+        procs["a"] = _popen(["agent", *common, "--robots", "0-2"], logs["a"])
+        procs["b"] = _popen(["agent", *common, "--robots", "3-4"], logs["b"])
+        watch = StepWatch(endpoint, run_id, 4)
+        watch.wait_step(120, timeout_s=120)
+        os.kill(procs["world"].pid, signal.SIGKILL)
+        killed = time.monotonic()
+        codes = {n: procs[n].wait(timeout=30) for n in ("a", "b")}
+        took = time.monotonic() - killed
+    finally:
+        if watch is not None:
+            watch.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert codes == {"a": 3, "b": 3}, codes
+    assert took < 5.0, took
+    for n in ("a", "b"):
+        logs[n].seek(0)
+        text = logs[n].read()
+        assert f"the world server of run {run_id} went away" in text, text
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]
+    written = sorted({int(r.split(",")[0]) for r in rows})
+    assert written == list(range(len(written))) and len(written) >= 50, written[-3:]
+    assert all(len([r for r in rows if r.startswith(f"{k},")]) == 5 for k in written)

@@ -229,6 +229,8 @@ class Recorder:
                     row[_CENTRAL_COLUMN] = _fmt(c_rmse)
             self._unwritten.popleft()
             self._csv.writerows(rows)
+            # On disk at once: a killed world keeps every step written so far.
+            self._csv_file.flush()
             for sink in self.sinks:
                 sink.record_step(*sink_args, rows)
 

@@ -88,6 +88,9 @@ class WorldServer:
         self._reports = bus.subscribe(keys.report_wildcard(run_id))
         self._outs = bus.subscribe(keys.out_wildcard(run_id))
         self._alive = bus.liveliness(keys.alive_wildcard(run_id))
+        # Agents in other processes watch it: its end without a stop is the world's death.
+        self._token = bus.declare_token(keys.world_key(run_id)) if self.opt.wait_for_tokens \
+            else None
         self._alive_ids: set[int] = set()
         self._pending_reports: dict[tuple[int, int], StepReport] = {}
         self._pending_outs: dict[tuple[int, int], Outgoing] = {}
