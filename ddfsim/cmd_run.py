@@ -23,8 +23,9 @@ files are removed first and one output line says so. An ``--out`` that cannot be
 (a file, a path under a file, a folder without write permission) is refused too, before
 any process starts.
 
-Exit codes: 0 done; 1 a process of the run failed (named on stderr); 2 bad config,
-arguments or ``--out``; 130 interrupted.
+Exit codes: 0 done; 1 a process of the run failed (named on stderr; in the process modes
+also when every robot died: the world exits 4); 2 bad config, arguments or ``--out``; 4
+(memory mode) every robot died, the run stopped there; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from ddfsim.cli import (
 MODES = ("pool", "processes", "memory")
 DEFAULT_MODE = "pool"
 DEFAULT_POOLS = 2
+EXIT_ALL_DEAD = 4
 
 
 def default_out(args: argparse.Namespace, cfg) -> Path:
@@ -85,7 +87,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--detach-robot needs --mode pool or processes")
     outdir.check(out, args.force)
     if args.mode == "memory":
-        summary = _run_memory(args, cfg, out)
+        from world_server.server import AllRobotsDeadError
+
+        try:
+            summary = _run_memory(args, cfg, out)
+        except AllRobotsDeadError as exc:
+            print(f"ddfsim run: {exc}; metrics.csv keeps the steps run, no summary",
+                  file=sys.stderr)
+            return EXIT_ALL_DEAD
     else:
         summary = _run_processes(args, cfg, out)
         if summary is None:

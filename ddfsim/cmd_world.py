@@ -17,7 +17,8 @@ The run folder is checked before connecting: it must be writable and hold no pre
 ``--force`` is given (then those files are removed first; one line says so).
 
 Exit codes: 0 done; 1 cannot connect; 2 bad config, arguments or ``--out``; 3 agents did
-not join in time; 130 / 143 interrupted (SIGINT / SIGTERM).
+not join in time; 4 every robot died (the run stops there; metrics.csv keeps the steps run,
+no summary); 130 / 143 interrupted (SIGINT / SIGTERM).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from ddfsim.cli import UsageError, add_rerun_arguments, add_world_arguments, loa
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONNECT = 1
 EXIT_JOIN = 3
+EXIT_ALL_DEAD = 4
 EXIT_SIGTERM = 143
 MODES = ("processes", "pool")
 
@@ -93,7 +95,12 @@ def run(args: argparse.Namespace) -> int:
     from common.viz import RerunSink
     from ddfsim.cmd_run import default_out
     from world_server.recorder import METRIC_COLUMNS, Recorder
-    from world_server.server import ServerOptions, WorldServer, summary_table
+    from world_server.server import (
+        AllRobotsDeadError,
+        ServerOptions,
+        WorldServer,
+        summary_table,
+    )
     from world_server.world import World
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -161,6 +168,10 @@ def run(args: argparse.Namespace) -> int:
         except TimeoutError as exc:
             print(f"ddfsim world: {exc}", file=sys.stderr)
             return EXIT_JOIN
+        except AllRobotsDeadError as exc:
+            print(f"ddfsim world: {exc}; metrics.csv keeps the steps run, no summary",
+                  file=sys.stderr)
+            return EXIT_ALL_DEAD
     finally:
         if recorder is not None and not completed:
             recorder.abort()  # keep the steps scored so far (their rows may wait)

@@ -456,3 +456,37 @@ def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
     written = sorted({int(r.split(",")[0]) for r in rows})
     assert written == list(range(len(written))) and len(written) >= 50, written[-3:]
     assert all(len([r for r in rows if r.startswith(f"{k},")]) == 5 for k in written)
+
+
+def test_a_run_whose_every_robot_died_stops_and_says_so(tmp_path, monkeypatch):
+    """Every agent fails from step 3 on (memory mode, report timeout 0.2 s): the world stops
+    after step 3 with AllRobotsDeadError naming the last robot and the step, instead of
+    running the remaining steps alone and reporting a run; metrics.csv keeps steps 0-2 (step 3
+    has no report to score)."""
+    from robot_agent.agent import Agent
+    from world_server.recorder import Recorder
+    from world_server.server import AllRobotsDeadError, ServerOptions, WorldServer
+    from world_server.world import World
+
+    real = Agent.step
+
+    def failing(self, si):
+        if si.step >= 3:
+            raise RuntimeError("injected")
+        return real(self, si)
+
+    monkeypatch.setattr(Agent, "step", failing)
+    cfg = load_cfg(LIGHT, steps=20)
+    bus = MemoryBus()
+    pool = AgentPool(cfg, list(range(cfg.robots.count)), bus, "r1", declare_tokens=False)
+    world = World(cfg)
+    rec = Recorder(cfg, tmp_path, world, mode="memory")
+    server = WorldServer(cfg, bus, "r1", world, rec, ServerOptions(
+        wait_for_tokens=False, pump=pool.poll, report_timeout_s=0.2))
+    with pytest.raises(AllRobotsDeadError, match=r"robot 4, from step 3\): the run stops "
+                                                 r"after step 3 of 20"):
+        server.run()
+    rec.abort()
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
+    assert sorted({int(r.split(",")[0]) for r in rows}) == [0, 1, 2]
+    assert not (tmp_path / "summary.json").exists()

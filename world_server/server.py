@@ -62,6 +62,11 @@ class Counters:
     reject_reasons: list[str] = field(default_factory=list)
 
 
+class AllRobotsDeadError(RuntimeError):
+    """Every robot of the run is dead: the world stops (stepping on would measure nothing and
+    report it as a run). Its message says since when and which robot went last."""
+
+
 class WorldServer:
     """Runs one experiment's ``world`` over ``bus`` and records it with ``recorder``."""
 
@@ -318,6 +323,11 @@ class WorldServer:
             self.recorder.record_step(ws, reports, inbound, live)
             if self.opt.on_step is not None:
                 self.opt.on_step(k)
+            if not self.live:
+                last = max(self.dead_since, key=lambda r: (self.dead_since[r], r))
+                raise AllRobotsDeadError(
+                    f"every robot is dead (the last, robot {last}, from step "
+                    f"{self.dead_since[last]}): the run stops after step {k} of {steps}")
             if i + 1 < steps:
                 if nxt is None:
                     nxt = self.world.step()
