@@ -24,6 +24,8 @@ from typing import Any
 
 import yaml
 
+from common.atomic import write_atomic
+
 LAUNCH_DIR = Path(__file__).resolve().parents[1] / "launch_configs"
 DEFAULT_CONFIG = LAUNCH_DIR / "default.yaml"
 
@@ -609,7 +611,7 @@ def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
 
 def dump(cfg: Config, path: Path) -> None:
     """Write the resolved config as YAML (written beside every run's outputs)."""
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    write_atomic(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
 # Upper bounds where a larger value would not be an experiment but a hang (start and

@@ -4,7 +4,8 @@ Each sub-command lives in its own module ``ddfsim/cmd_<name>.py`` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``. Known errors map to exit codes here and
 only here: a bad config (:class:`~common.config.ConfigError`) or another bad input
 (:class:`UsageError`: a flag, a path) is exit code 2 with its one-line message, before
-anything starts.
+anything starts; an output file that could not be written completely
+(:class:`~common.atomic.OutputError`: disk full, read-only) is exit code 5, naming it.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import importlib
 import sys
 
 from common import gc_policy
+from common.atomic import OutputError
 from common.config import ConfigError
 
 # name -> (module, one-line help)
@@ -35,6 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_CONFIG = 2
+# An output file could not be written completely (disk full, read-only): common/atomic.py.
+EXIT_OUTPUT = 5
 
 
 class UsageError(ValueError):
@@ -173,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"ddfsim {args.command}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except OutputError as exc:
+        print(f"ddfsim {args.command}: output error: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT
     except KeyboardInterrupt:
         print(f"ddfsim {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -59,6 +59,7 @@ import sys
 import time
 from pathlib import Path
 
+from common.atomic import write_atomic
 from ddfsim import outdir
 from ddfsim.cli import UsageError, add_rerun_arguments
 
@@ -248,7 +249,7 @@ def finish_summary(summary: dict, kind: str, path: Path, world, out: Path,
     again (the recorder wrote it before its sinks added their entries)."""
     summary["cpu_s"] = cpu_s
     summary["dataset"] = dataset_summary(kind, path, world)
-    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_atomic(Path(out) / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

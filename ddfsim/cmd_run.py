@@ -36,6 +36,7 @@ import signal
 import sys
 from pathlib import Path
 
+from common.atomic import write_atomic
 from common.config import ConfigError
 from ddfsim import outdir
 from ddfsim.cli import (
@@ -104,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"ddfsim run: {out}")
     print(summary_table(summary))
     if args.mode == "memory":
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2))
     return 0
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import write_atomic
 from ddfsim import outdir
 from ddfsim.cli import add_world_arguments, load_config
 
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     doc["robots"] = robots
     if last_links is not None:
         doc["links_last_step"] = last_links.tolist()
-    (out / "scenario.json").write_text(json.dumps(doc, indent=1))
+    write_atomic(out / "scenario.json", json.dumps(doc, indent=1))
 
     title = (
         f"{Path(str(args.config)).name}: seed {cfg.run.seed}, {scen.robots} robots, "

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+from common.atomic import write_atomic
 from common.config import DEFAULT_CONFIG, LAUNCH_DIR, Config
 from ddfsim import outdir
 from ddfsim.cmd_agent import format_robots
@@ -422,7 +423,7 @@ class Launcher:
         summary["processes"] = [c.record() for c in self.children]
         if self.detach_robot is not None:
             summary["detached_robots"] = [self.detach_robot]
-        path.write_text(json.dumps(summary, indent=2))
+        write_atomic(path, json.dumps(summary, indent=2))
         return summary
 
     def stop(self) -> None:

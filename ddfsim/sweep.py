@@ -39,6 +39,7 @@ from typing import Any
 import yaml
 
 from common import gc_policy
+from common.atomic import write_atomic
 from common.config import Config, ConfigError
 from ddfsim.figures import GROUP_KEYS, format_value
 from world_server.scenario import PlacementError, make_scenario
@@ -259,7 +260,7 @@ def run_sweep(
         "failed": sorted(set(results) - ok),
     }
     report["points"] = point_rows(report)
-    (out / "sweep.json").write_text(json.dumps(report, indent=2, default=str))
+    write_atomic(out / "sweep.json", json.dumps(report, indent=2, default=str))
     if figures and ok:
         from ddfsim.figures import write_figures
 

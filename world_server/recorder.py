@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from common import config as cfgmod
+from common.atomic import OutputError, write_atomic
 from common.config import Config
 from common.messages import StepReport
 from world_server import scoring_kernels
@@ -228,9 +229,13 @@ class Recorder:
                 for row in rows:
                     row[_CENTRAL_COLUMN] = _fmt(c_rmse)
             self._unwritten.popleft()
-            self._csv.writerows(rows)
-            # On disk at once: a killed world keeps every step written so far.
-            self._csv_file.flush()
+            try:
+                self._csv.writerows(rows)
+                # On disk at once: a killed world keeps every step written so far.
+                self._csv_file.flush()
+            except OSError as exc:
+                raise OutputError(f"{self.out / 'metrics.csv'}: cannot write: "
+                                  f"{exc.strerror or exc}") from None
             for sink in self.sinks:
                 sink.record_step(*sink_args, rows)
 
@@ -329,10 +334,10 @@ class Recorder:
             "dead_since": {str(k): v for k, v in sorted(dead_since.items())},
         }
         summary.update(self.extra)
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
-        (self.out / "final_estimates.json").write_text(
-            json.dumps(final, indent=1, sort_keys=True)
-        )
+        # The summary last: a folder with a summary.json holds a complete run.
+        write_atomic(self.out / "final_estimates.json",
+                     json.dumps(final, indent=1, sort_keys=True))
+        write_atomic(self.out / "summary.json", json.dumps(summary, indent=2))
         for sink in self.sinks:
             sink.finish(summary)
         return summary

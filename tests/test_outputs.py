@@ -1,0 +1,63 @@
+"""Outputs written whole or not at all (common/atomic.py): a full disk is exit code 5 naming
+the file, and never leaves a truncated summary or a temporary file behind."""
+
+from __future__ import annotations
+
+import errno
+import os
+
+import pytest
+
+from common import atomic
+from common.atomic import OutputError, write_atomic
+from ddfsim import cli
+
+
+def _full_for(monkeypatch, name: str) -> None:
+    """Make the fsync of any temporary file of ``name`` fail as a full disk would."""
+    real = os.fsync
+
+    def fsync(fd):
+        if os.readlink(f"/proc/self/fd/{fd}").rsplit("/", 1)[-1].startswith(f".{name}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+
+
+def test_write_atomic_replaces_whole_or_keeps_the_old(tmp_path, monkeypatch):
+    path = tmp_path / "summary.json"
+    write_atomic(path, "old")
+    write_atomic(path, "new")
+    assert path.read_text() == "new"
+    _full_for(monkeypatch, "summary.json")
+    with pytest.raises(OutputError, match=rf"{path}: cannot write: No space left on device"):
+        write_atomic(path, "x" * 10_000)
+    assert path.read_text() == "new"  # not truncated, not replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+
+
+def test_a_run_whose_summary_cannot_be_written_exits_5_naming_it(tmp_path, monkeypatch,
+                                                                    capsys):
+    _full_for(monkeypatch, "summary.json")
+    out = tmp_path / "run"
+    code = cli.main(["run", "--mode", "memory", "--quiet", "--steps", "3", "--set",
+                     "robots.count=2", "--set", "world.landmarks=10", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == cli.EXIT_OUTPUT == 5
+    assert f"output error: {out / 'summary.json'}: cannot write: No space left" in err, err
+    assert not (out / "summary.json").exists()
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    # What was written whole stays: the metrics of the 3 steps and the final estimates
+    # (written before the summary, which marks a complete run).
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3 * 2
+    assert (out / "final_estimates.json").exists()
+
+
+def test_a_path_that_cannot_hold_a_file_names_it(tmp_path):
+    """A parent that is a file (as a read-only or vanished folder would): OutputError naming
+    the file, nothing left behind."""
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(OutputError, match=rf"{tmp_path / 'afile' / 'x.json'}: cannot write"):
+        write_atomic(tmp_path / "afile" / "x.json", "{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
