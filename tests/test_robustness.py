@@ -264,6 +264,7 @@ def test_sigkill_one_agent_mid_run(tmp_path):
             watch.close()
     assert summary["steps"] == 60 and summary["dead_robots"] == [2]
     assert summary["dead_since"] == {"2": last + 1}
+    assert summary["scored_until"] == {"2": last}  # its scores are of its last report
     assert 20 <= last + 1 <= 23
     codes = {p["role"]: p["exit_code"] for p in summary["processes"]}
     assert codes.pop("agent 2") == -signal.SIGKILL

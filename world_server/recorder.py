@@ -156,6 +156,8 @@ class Recorder:
         self.last_reports: dict[int, StepReport] = {}
         self.neighborhood_times: list[float] = []
         self.steps = 0
+        # Truth ids of every landmark some robot has detected so far: what a map could cover.
+        self._observed: set[int] = set()
 
     def own_map(self, robot: int, cm) -> None:
         """The newest condensed map ``robot`` sent of itself (its local map with the poses
@@ -167,6 +169,8 @@ class Recorder:
     def record_step(self, ws, reports: dict[int, StepReport], inbound: dict, live: set) -> None:
         """Score one step's reports and append the metrics rows."""
         cfg = self.cfg
+        for tid in ws.truth_ids:
+            self._observed.update(int(t) for t in np.unique(tid) if t >= 0)
         self.central.add_step(ws.step, [
             (rid, ws.odometry[rid], ws.measurements[rid], ws.truth_ids[rid])
             for rid in range(cfg.robots.count)
@@ -257,6 +261,7 @@ class Recorder:
         c_rmse = landmark_rmse(central, self.truth, fit=self._fit)
         # Centralized error restricted to each robot's final neighborhood landmarks.
         per_robot_c = []
+        coverage: dict[int, tuple[int, int, int]] = {}  # robot -> (local, neighborhood, step)
         final: dict[str, Any] = {"robots": {}}
         for rid, rep in sorted(self.last_reports.items()):
             sc = self.scorer.last.get(rid)
@@ -270,6 +275,9 @@ class Recorder:
                         break
             sub = {t: central[t] for t in truths if t in central}
             per_robot_c.append(landmark_rmse(sub, self.truth, fit=self._fit))
+            own = {self.scorer.truth_of(rid, int(lid))
+                   for lid in rep.local_ids.numpy(check=False).tolist()} - {None}
+            coverage[rid] = (len(own), len(truths), rep.step)
             final["robots"][str(rid)] = {
                 "step": rep.step,
                 "frame_to_world": list(sc.transform) if sc else None,
@@ -332,6 +340,10 @@ class Recorder:
             "bad_relabels": self.scorer.bad_relabels,
             "dead_robots": sorted(dead_since),
             "dead_since": {str(k): v for k, v in sorted(dead_since.items())},
+            # A dead robot's scores are those of its last report (that step, said here).
+            "scored_until": {str(k): coverage[k][2] for k in sorted(dead_since)
+                             if k in coverage},
+            "landmark_coverage": _coverage(coverage, len(self._observed)),
         }
         summary.update(self.extra)
         # The summary last: a folder with a summary.json holds a complete run.
@@ -341,6 +353,22 @@ class Recorder:
         for sink in self.sinks:
             sink.finish(summary)
         return summary
+
+
+def _coverage(per_robot: dict[int, tuple[int, int, int]], observed: int) -> dict:
+    """Landmark coverage: each robot's local and neighborhood map's distinct true landmarks
+    over those the team detected in the run (``observed``), and their means. An RMSE over
+    fewer landmarks can look better: a map that dropped half the room is shown here."""
+    def frac(n: int) -> float | None:
+        return n / observed if observed else None
+
+    rows = {str(r): {"local": frac(lo), "neighborhood": frac(nb)}
+            for r, (lo, nb, _) in sorted(per_robot.items())}
+    def mean(key: str) -> float | None:
+        return _finite(_mean(v[key] for v in rows.values() if v[key] is not None))
+
+    return {"observed": observed, "local": mean("local"), "neighborhood": mean("neighborhood"),
+            "per_robot": rows}
 
 
 def _fmt(x: float) -> str:

@@ -381,6 +381,14 @@ def _nees_text(summary: dict, key: str = "nees_neighborhood") -> str:
     return text
 
 
+def _coverage_text(summary: dict) -> str:
+    cov = summary.get("landmark_coverage") or {}
+    if not cov.get("observed"):
+        return "-"
+    return (f"{_num(cov['local'], '.2f')} / {_num(cov['neighborhood'], '.2f')} of the "
+            f"{cov['observed']} landmarks the team detected")
+
+
 def summary_table(summary: dict) -> str:
     """A short human-readable table of a run's summary."""
     rm = summary["landmark_rmse_m"]
@@ -392,6 +400,7 @@ def summary_table(summary: dict) -> str:
         ("landmark RMSE local", _num(rm["local"], ".3f", " m")),
         ("landmark RMSE neighborhood", _num(rm["neighborhood"], ".3f", " m")),
         ("landmark RMSE centralized", _num(rm["centralized"], ".3f", " m")),
+        ("landmark coverage local / nb", _coverage_text(summary)),
         ("NEES neighborhood", _nees_text(summary)),
         ("NEES local", _nees_text(summary, "nees_local")),
         (
