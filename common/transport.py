@@ -597,10 +597,15 @@ class ZenohBus(Bus):
     Thread-safe; publishers are declared once per (key, block) and reused.
     """
 
-    def __init__(self, config: zenoh.Config, *, fifo_capacity: int = DEFAULT_FIFO_CAPACITY):
+    def __init__(self, config: zenoh.Config, *, fifo_capacity: int = DEFAULT_FIFO_CAPACITY,
+                 publishers: bool = True):
         if fifo_capacity < 1:
             raise ValueError(f"fifo_capacity: {fifo_capacity} must be >= 1")
         self._fifo_capacity = fifo_capacity
+        # Declared publishers (one per key), or plain session puts: a router with access
+        # control drops every put of a declared publisher (zenoh 1.10.2, measured: the
+        # session's puts on the same key pass), so an authenticated session puts directly.
+        self._use_publishers = bool(publishers)
         self.session = zenoh.open(config)
         self._lock = threading.Lock()
         self._closed = False
@@ -611,8 +616,10 @@ class ZenohBus(Bus):
 
     @classmethod
     def connect(cls, endpoint: str, **config_kw: Any) -> ZenohBus:
-        """A client session on ``endpoint``: ``ZenohBus(zenoh_client_config(...))``."""
-        return cls(zenoh_client_config(endpoint, **config_kw))
+        """A client session on ``endpoint``: ``ZenohBus(zenoh_client_config(...))`` (with
+        ``auth``, without declared publishers: see ``__init__``)."""
+        return cls(zenoh_client_config(endpoint, **config_kw),
+                   publishers=config_kw.get("auth") is None)
 
     def _check_open(self) -> None:
         if self._closed:
@@ -636,6 +643,11 @@ class ZenohBus(Bus):
     def publish(self, key: str, payload: bytes, *, block: bool = True) -> None:
         check_key_expr(key, concrete=True)
         data = _check_payload(payload)
+        if not self._use_publishers:
+            self._check_open()
+            self.session.put(key, data, congestion_control=(
+                zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP))
+            return
         self._publisher(key, block).put(data)
 
     def _add_reader(self, reader: _FifoReader[Any]) -> None:
@@ -741,6 +753,7 @@ def zenoh_client_config(
     *,
     connect_timeout_ms: int | None = None,
     base: str | Path = CLIENT_CONFIG,
+    auth: tuple[str, str] | None = None,
 ) -> zenoh.Config:
     """Config of a client session connecting to the router at ``endpoint``.
 
@@ -750,7 +763,8 @@ def zenoh_client_config(
     session, and its liveliness tokens, gone: a SIGKILLed process goes at once, a hung
     one after about ``lease_ms``) and ``transport/shared_memory/enabled``.
     ``connect_timeout_ms``: how long opening retries while no router listens (the file
-    says 10 s; 0 fails at once). Raises ValueError on a malformed endpoint or value.
+    says 10 s; 0 fails at once). ``auth``: ``(user, password)`` for a router with access
+    control (common/credentials.py). Raises ValueError on a malformed endpoint or value.
     """
     if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < MIN_LEASE_MS:
         raise ValueError(f"lease_ms: {lease_ms!r} must be an integer >= {MIN_LEASE_MS}")
@@ -763,18 +777,29 @@ def zenoh_client_config(
     _insert(cfg, "transport/shared_memory/enabled", bool(shm))
     if connect_timeout_ms is not None:
         _insert(cfg, "connect/timeout_ms", int(connect_timeout_ms))
+    if auth is not None:
+        _insert(cfg, "transport/auth/usrpwd", {"user": auth[0], "password": auth[1]})
     return cfg
 
 
-def zenoh_router_config(listen: str, *, base: str | Path = ROUTER_CONFIG) -> zenoh.Config:
+def zenoh_router_config(listen: str, *, base: str | Path = ROUTER_CONFIG,
+                        auth: dict | None = None) -> zenoh.Config:
     """Config of the run's router session listening on ``listen`` (e.g. tcp/127.0.0.1:7447).
 
     Loads ``launch_configs/zenoh/router.json5`` (router mode, multicast scouting and
-    gossip off) then sets ``listen/endpoints``. Raises ValueError on a malformed endpoint.
+    gossip off) then sets ``listen/endpoints``. ``auth``: a router credentials document
+    (:func:`common.credentials.load_router`): user and password authentication against its
+    dictionary file, and its access control block. Raises ValueError on a malformed
+    endpoint.
     """
     if not isinstance(listen, str) or "/" not in listen:
         raise ValueError(f"listen: {listen!r} is not of the form proto/address")
     cfg = _load(base)
     _insert(cfg, "mode", "router")
     _insert(cfg, "listen/endpoints", [listen])
+    if auth is not None:
+        _insert(cfg, "transport/auth/usrpwd", {
+            "user": auth["user"], "password": auth["password"],
+            "dictionary_file": auth["dictionary_file"]})
+        _insert(cfg, "access_control", auth["access_control"])
     return cfg

@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("ddfsim.cmd_view", "open a run's Rerun recording (DIR/recording.rrd) in the viewer"),
     "sweep": ("ddfsim.cmd_sweep", "run a parameter grid x seeds in parallel; table and figures"),
     "plot": ("ddfsim.cmd_plot", "redraw the sweep figures (paper Fig. 3-6, accuracy) from DIR"),
+    "credentials": ("ddfsim.cmd_credentials",
+                    "write a run's Zenoh users and the router's access control list"),
 }
 
 EXIT_CONFIG = 2

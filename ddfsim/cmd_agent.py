@@ -34,6 +34,7 @@ import argparse
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from common.config import ConfigError
 from ddfsim.cli import add_world_arguments, load_config
@@ -93,6 +94,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
     p.add_argument("--rerun-save", default=None, metavar="FILE",
                    help="also write the debug stream to this .rrd file")
+    p.add_argument("--credentials", type=Path, default=None, metavar="FILE",
+                   help="this process's credentials (agent-N.json or pool-A-B.json of "
+                   "`ddfsim credentials`) for a router with access control")
     p.add_argument("--idle-timeout", type=float, default=600.0, metavar="S",
                    help="exit (code 1) when no input came for S seconds; 0 = wait forever "
                    "(default 600)")
@@ -126,9 +130,21 @@ def run(args: argparse.Namespace) -> int:
                             datefmt="%H:%M:%S")
     else:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    auth = None
+    if args.credentials is not None:
+        from common.credentials import CredentialsError, load_identity
+
+        try:
+            ident = load_identity(args.credentials)
+        except CredentialsError as exc:
+            raise ConfigError(f"--credentials {exc}") from None
+        if ident.robots is None or sorted(ident.robots) != sorted(robots):
+            raise ConfigError(f"--credentials {args.credentials}: they are for robots "
+                              f"{ident.robots}, this process runs {sorted(robots)}")
+        auth = (ident.user, ident.password)
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        bus = ZenohBus.connect(args.connect)
+        bus = ZenohBus.connect(args.connect, auth=auth)
     except (zenoh.ZError, ValueError) as exc:
         print(f"ddfsim agent: cannot connect to {args.connect}: {exc}", file=sys.stderr)
         return 1

@@ -16,6 +16,7 @@ import json
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import zenoh
 
@@ -24,13 +25,13 @@ from common.transport import zenoh_router_config
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def start_router(listen: str = DEFAULT_LISTEN) -> zenoh.Session:
+def start_router(listen: str = DEFAULT_LISTEN, auth: dict | None = None) -> zenoh.Session:
     """Open a router session listening on ``listen``; the caller closes it.
 
     Raises ValueError for a malformed endpoint and zenoh.ZError when it cannot listen
     (e.g. the port is taken).
     """
-    return zenoh.open(zenoh_router_config(listen))
+    return zenoh.open(zenoh_router_config(listen, auth=auth))
 
 
 def router_locators(session: zenoh.Session, timeout_s: float = 2.0) -> list[str]:
@@ -71,6 +72,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"endpoint to listen on (default {DEFAULT_LISTEN}; port 0 = any free port, "
         "printed on start; tcp/0.0.0.0:7447 to accept other hosts or containers)",
     )
+    p.add_argument(
+        "--credentials", type=Path, default=None, metavar="FILE",
+        help="router.json of `ddfsim credentials`: accept only the run's users and enforce "
+        "its access control list (default: anyone who reaches the router may join)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,9 +88,18 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    auth = None
+    if args.credentials is not None:
+        from common.credentials import CredentialsError, load_router
+
+        try:
+            auth = load_router(args.credentials)
+        except CredentialsError as exc:
+            print(f"ddfsim router: --credentials {exc}", file=sys.stderr)
+            return 2
     try:
         try:
-            session = start_router(args.listen)
+            session = start_router(args.listen, auth)
         except (ValueError, zenoh.ZError) as exc:
             print(f"ddfsim router: cannot listen on {args.listen}: {exc}", file=sys.stderr)
             return 1

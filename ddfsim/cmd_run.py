@@ -67,6 +67,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pools", type=int, default=DEFAULT_POOLS, metavar="P",
                    help=f"pool mode: agent processes, robots split in contiguous ranges "
                    f"(default {DEFAULT_POOLS})")
+    p.add_argument("--acl", action="store_true",
+                   help="pool / processes: per-run credentials (DIR/credentials, mode 0600) "
+                   "and a router access control list: only the run's processes may join, "
+                   "each on its own keys (docs/reliability.md)")
     p.add_argument("--detach-robot", type=int, default=None, metavar="ID",
                    help="pool / processes: do not start robot ID's agent; print the command "
                    "to run it yourself (e.g. under a debugger) in another terminal")
@@ -86,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_out(args, cfg)
     if args.mode == "memory" and args.detach_robot is not None:
         raise UsageError("--detach-robot needs --mode pool or processes")
+    if args.mode == "memory" and args.acl:
+        raise UsageError("--acl needs --mode pool or processes (memory mode has no mesh)")
     outdir.check(out, args.force)
     if args.mode == "memory":
         from world_server.server import AllRobotsDeadError
@@ -150,6 +156,7 @@ def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
         overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
         detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
         rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet, force=args.force,
+        acl=args.acl,
     )
 
 

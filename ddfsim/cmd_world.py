@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from common.config import ConfigError
 from ddfsim import outdir
 from ddfsim.cli import UsageError, add_rerun_arguments, add_world_arguments, load_run_config
 
@@ -51,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run folder (default: runs/<config>_s<seed>)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a previous run in the run folder (refused without it)")
+    p.add_argument("--credentials", type=Path, default=None, metavar="FILE",
+                   help="the world's credentials (world.json of `ddfsim credentials`) for a "
+                   "router with access control")
     p.add_argument("--report-timeout", type=float, default=30.0, metavar="S",
                    help="a live agent that sends no report for S seconds is marked dead from "
                    "that step on; the run goes on (default 30)")
@@ -110,6 +114,17 @@ def run(args: argparse.Namespace) -> int:
         keys.check_run(args.run_id)
     except ValueError as exc:
         raise UsageError(f"--run-id: {exc}") from None
+    auth = None
+    if args.credentials is not None:
+        from common.credentials import CredentialsError, load_identity
+
+        try:
+            ident = load_identity(args.credentials)
+        except CredentialsError as exc:
+            raise ConfigError(f"--credentials {exc}") from None
+        if ident.robots is not None:
+            raise ConfigError(f"--credentials {args.credentials}: an agent's, not the world's")
+        auth = (ident.user, ident.password)
     out = args.out or default_out(args, cfg)
     outdir.check(out, args.force)
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -129,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         world = World(cfg, source=args.config)
     outdir.prepare(out, "ddfsim world", force=args.force)
     try:
-        bus = ZenohBus.connect(args.connect)
+        bus = ZenohBus.connect(args.connect, auth=auth)
     except (zenoh.ZError, ValueError) as exc:
         print(f"ddfsim world: cannot connect to {args.connect}: {exc}", file=sys.stderr)
         return EXIT_CONNECT

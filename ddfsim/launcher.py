@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+from common import credentials
 from common.atomic import write_atomic
 from common.config import DEFAULT_CONFIG, LAUNCH_DIR, Config
 from ddfsim import outdir
@@ -199,6 +200,9 @@ class Launcher:
     endpoint: str | None = None
     world_extra: Sequence[str] = ()  # more arguments of the world only (e.g. --replay)
     force: bool = False
+    # Per-run credentials and the router's ACL (common/credentials.py) in out/credentials:
+    # only the run's processes may join, each on its own keys.
+    acl: bool = False
     children: list[Child] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -254,11 +258,20 @@ class Launcher:
             join = 60.0 + 2.0 * len(self.agent_groups())
         return join, report
 
+    @property
+    def credentials_dir(self) -> Path:
+        """Where :meth:`start` writes the run's credentials with ``acl``."""
+        return self.out / "credentials"
+
+    def _credentials(self, name: str) -> list[str]:
+        return ["--credentials", str(self.credentials_dir / f"{name}.json")] if self.acl else []
+
     def world_command(self) -> list[str]:
         join, report = self._timeouts()
         cmd = [self.python, "-m", "ddfsim", "world", *self._world_args(),
                "--connect", self._endpoint(), "--run-id", self.run_id, "--out", str(self.out),
-               "--mode", self.mode, "--no-table", "--rerun", self.rerun, *self.world_extra]
+               "--mode", self.mode, "--no-table", "--rerun", self.rerun, *self.world_extra,
+               *self._credentials("world")]
         if join is not None:
             cmd += ["--join-timeout", str(join)]
         if report is not None:
@@ -279,7 +292,7 @@ class Launcher:
         # The launcher owns the agents' lifetime (it stops them with the run): no idle
         # timeout, a slow join of 50 processes must not make the first ones give up.
         cmd = [*prog, "agent", *self._world_args(seed=False), *who, "--connect", self._endpoint(),
-               "--run-id", self.run_id]
+               "--run-id", self.run_id, *self._credentials(credentials.group_user(robots))]
         if debug:
             cmd.append("--debug")
         else:
@@ -335,8 +348,13 @@ class Launcher:
 
         Raises LaunchError if the router does not come up.
         """
-        router = self._spawn("router", [self.python, "-m", "ddfsim", "router", "--listen",
-                                        "tcp/127.0.0.1:0"])
+        router_cmd = [self.python, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"]
+        if self.acl:
+            groups = self.agent_groups() + ([[self.detach_robot]]
+                                            if self.detach_robot is not None else [])
+            credentials.write(self.credentials_dir, self.run_id, groups)
+            router_cmd += ["--credentials", str(self.credentials_dir / "router.json")]
+        router = self._spawn("router", router_cmd)
         deadline = time.monotonic() + ROUTER_START_TIMEOUT_S
         while not self._ready.wait(POLL_S):
             if router.poll() is not None:
