@@ -67,10 +67,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pools", type=int, default=DEFAULT_POOLS, metavar="P",
                    help=f"pool mode: agent processes, robots split in contiguous ranges "
                    f"(default {DEFAULT_POOLS})")
-    p.add_argument("--acl", action="store_true",
-                   help="pool / processes: per-run credentials (DIR/credentials, mode 0600) "
-                   "and a router access control list: only the run's processes may join, "
-                   "each on its own keys (docs/reliability.md)")
+    p.add_argument("--no-acl", dest="acl", action="store_false",
+                   help="pool / processes: no credentials and no access control on the router "
+                   "(by default the run's credentials go to DIR/credentials, mode 0600, and "
+                   "only the run's processes may join, each on its own keys: "
+                   "docs/reliability.md)")
     p.add_argument("--detach-robot", type=int, default=None, metavar="ID",
                    help="pool / processes: do not start robot ID's agent; print the command "
                    "to run it yourself (e.g. under a debugger) in another terminal")
@@ -90,8 +91,6 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_out(args, cfg)
     if args.mode == "memory" and args.detach_robot is not None:
         raise UsageError("--detach-robot needs --mode pool or processes")
-    if args.mode == "memory" and args.acl:
-        raise UsageError("--acl needs --mode pool or processes (memory mode has no mesh)")
     outdir.check(out, args.force)
     if args.mode == "memory":
         from world_server.server import AllRobotsDeadError

@@ -202,7 +202,7 @@ class Launcher:
     force: bool = False
     # Per-run credentials and the router's ACL (common/credentials.py) in out/credentials:
     # only the run's processes may join, each on its own keys.
-    acl: bool = False
+    acl: bool = True
     children: list[Child] = field(default_factory=list)
 
     def __post_init__(self) -> None:

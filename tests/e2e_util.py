@@ -116,5 +116,16 @@ def launcher(tmp_path: Path, mode: str, overrides: list[str], steps: int, **kw) 
                     steps=steps, **kw)
 
 
+def auth(la: Launcher, name: str = "world") -> tuple[str, str] | None:
+    """The ``(user, password)`` of identity ``name`` of a launched run with access control
+    (the world's may read and publish every key of the run: the tests' observer), else None."""
+    if not la.acl:
+        return None
+    from common.credentials import load_identity
+
+    ident = load_identity(la.credentials_dir / f"{name}.json")
+    return ident.user, ident.password
+
+
 def summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())

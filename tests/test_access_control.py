@@ -119,12 +119,14 @@ def test_an_agent_sees_the_worlds_token(mesh):
 
 @pytest.mark.slow
 def test_a_run_with_acl_gives_the_same_estimates_and_refuses_an_outsider(tmp_path):
-    """``ddfsim run --acl`` (pool mode, 100 steps of the light default.yaml): every process
+    """A launched run (pool mode, 100 steps of the light default.yaml; access control is the
+    launcher's default): every process
     joins with its own credentials, final_estimates.json is byte-identical to the memory
     run's, and a client without credentials cannot open a session on the run's router."""
     from e2e_util import LIGHT, launcher, memory_run
 
-    la = launcher(tmp_path, "pool", LIGHT, steps=100, acl=True)
+    la = launcher(tmp_path, "pool", LIGHT, steps=100)
+    assert la.acl
     try:
         la.start()
         with pytest.raises(zenoh.ZError):

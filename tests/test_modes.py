@@ -75,7 +75,8 @@ def test_launcher_commands(tmp_path):
     assert world[world.index("--report-timeout") + 1] == "600.0"
     cmd = la.detached_command()
     assert cmd.startswith("ddfsim agent ") and cmd.endswith(
-        "--robot 3 --connect tcp/127.0.0.1:1234 --run-id r1 --debug")
+        "--robot 3 --connect tcp/127.0.0.1:1234 --run-id r1 --credentials "
+        f"{tmp_path.resolve() / 'credentials' / 'agent-3.json'} --debug")
     for item in LIGHT:
         assert f"--set {item}" in cmd
     # Every command parses with the real CLI parser.

@@ -28,7 +28,7 @@ import time
 import msgspec
 import numpy as np
 import pytest
-from e2e_util import CAP, LIGHT, ROOT, launcher, load_cfg, memory_run
+from e2e_util import CAP, LIGHT, ROOT, auth, launcher, load_cfg, memory_run
 
 from common import keys
 from common.messages import (
@@ -212,8 +212,9 @@ def test_pool_refuses_a_config_other_than_the_worlds():
 class StepWatch:
     """A test-side Zenoh client following one robot's reports (the step it has done)."""
 
-    def __init__(self, endpoint: str, run: str, robot: int) -> None:
-        self.bus = ZenohBus.connect(endpoint)
+    def __init__(self, endpoint: str, run: str, robot: int,
+                 auth: tuple[str, str] | None = None) -> None:
+        self.bus = ZenohBus.connect(endpoint, auth=auth)
         self.robot = robot
         self.sub = self.bus.subscribe(keys.report_key(run, robot))
         self.last = -1
@@ -253,7 +254,7 @@ def test_sigkill_one_agent_mid_run(tmp_path):
     watch = None
     try:
         la.start()
-        watch = StepWatch(la.endpoint, la.run_id, 2)
+        watch = StepWatch(la.endpoint, la.run_id, 2, auth(la))
         watch.wait_step(20)
         os.kill(la.child("agent 2").pid, signal.SIGKILL)
         summary = la.wait()
@@ -286,7 +287,7 @@ def test_silent_agent_is_marked_dead_by_the_report_timeout(tmp_path):
     bus = pool = None
     try:
         la.start()
-        bus = ZenohBus.connect(la.endpoint)
+        bus = ZenohBus.connect(la.endpoint, auth=auth(la, "agent-2"))
         pool = AgentPool(load_cfg(overrides, steps=30), [2], bus, la.run_id)
         deadline = time.monotonic() + 60
         while pool.last_step[2] < 4:
@@ -322,7 +323,7 @@ def test_failed_process_stops_the_run_and_is_named(tmp_path):
     watch = None
     try:
         la.start()
-        watch = StepWatch(la.endpoint, la.run_id, 1)
+        watch = StepWatch(la.endpoint, la.run_id, 1, auth(la))
         watch.wait_step(2)
         pid = la.child("agent 1").pid
         os.kill(pid, signal.SIGKILL)
@@ -347,7 +348,7 @@ def test_bad_messages_on_every_key_are_rejected_and_counted(tmp_path):
     sent = {"agents": 0, "world": 0, "control": 0}
     try:
         la.start()
-        watch = StepWatch(la.endpoint, la.run_id, 0)
+        watch = StepWatch(la.endpoint, la.run_id, 0, auth(la))
         for at in (10, 40):
             step = watch.wait_step(at) + 1
             for audience, msgs in forgeries(la.run_id, 5, step).items():
