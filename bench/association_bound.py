@@ -3,6 +3,7 @@
     python bench/association_bound.py [--config launch_configs/mrclam_like.yaml]
                                       [--seeds 3] [--first 0] [--confidence 0.9]
     python bench/association_bound.py --mrclam PATH   # a real run, against its Vicon truth
+    python bench/association_bound.py --set sensing.range=7.1   # any config override
 
 An oracle, not an agent: every detection of every robot is assigned by maximum likelihood
 to a true landmark from the robot's *true* pose and the *true* map (chi2 of the innovation
@@ -61,6 +62,8 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--confidence", type=float, default=0.9)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override (repeatable)")
     ap.add_argument("--mrclam", type=Path, default=None,
                     help="an MRCLAM run folder: its replay (mrclam.yaml) instead of seeds")
     args = ap.parse_args()
@@ -71,7 +74,7 @@ def main() -> int:
     margin = 2.0 * math.log(args.confidence / (1.0 - args.confidence))
     full, sure = np.zeros(3), np.zeros(3)
     for seed in range(args.first, args.first + args.seeds):
-        cfg = config.load(args.config, {"run.seed": seed})
+        cfg = config.load(args.config, {**config.parse_set(args.set), "run.seed": seed})
         if args.mrclam is not None:
             cfg, world = build_world("mrclam", cfg, args.mrclam)
         else:
