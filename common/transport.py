@@ -209,6 +209,10 @@ class Bus(abc.ABC):
     def alive_now(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
         """Keys of the tokens matching ``key_expr`` alive now (a one-off query)."""
 
+    def router_connected(self) -> bool:
+        """Whether the session is connected to a router now (in memory: always)."""
+        return True
+
     @abc.abstractmethod
     def close(self) -> None:
         """Undeclare everything this bus declared and disconnect (idempotent)."""
@@ -684,6 +688,11 @@ class ZenohBus(Bus):
         watch = _ZenohWatch(zsub, key_expr, _sample_alive)
         self._add_reader(watch)
         return watch
+
+    def router_connected(self) -> bool:
+        """Whether this client session has a router now (zenoh's ``info.routers_zid``)."""
+        self._check_open()
+        return any(True for _ in self.session.info.routers_zid())
 
     def alive_now(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
         """Keys of the tokens matching ``key_expr`` alive now (a liveliness get).

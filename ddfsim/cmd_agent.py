@@ -25,7 +25,7 @@ second, naming the world and the last step, instead of idling out.
 
 Exit codes: 0 stopped by the world; 1 idle timeout or cannot connect; 2 bad config or
 robot ids, or a config that differs from the world's; 3 the world server went away
-mid-run; 130 / 143 interrupted.
+mid-run; 6 the router went away mid-run (named); 130 / 143 interrupted.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_IDLE = 1
 EXIT_CONFIG = 2
 EXIT_WORLD_LOST = 3
+EXIT_ROUTER_LOST = 6
 EXIT_SIGTERM = 143
 
 
@@ -175,6 +176,10 @@ def run(args: argparse.Namespace) -> int:
                   "--set", file=sys.stderr)
             return EXIT_CONFIG
         steps = max(pool.last_step.values()) + 1
+        if pool.router_lost:
+            print(f"ddfsim agent: {name}: lost the router at {args.connect} after {steps} "
+                  "steps", file=sys.stderr, flush=True)
+            return EXIT_ROUTER_LOST
         if pool.world_lost:
             print(f"ddfsim agent: {name}: the world server of run {args.run_id} went away "
                   f"(its liveliness token ended without a stop) after {steps} steps",

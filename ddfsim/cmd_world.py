@@ -18,7 +18,8 @@ The run folder is checked before connecting: it must be writable and hold no pre
 
 Exit codes: 0 done; 1 cannot connect; 2 bad config, arguments or ``--out``; 3 agents did
 not join in time; 4 every robot died (the run stops there; metrics.csv keeps the steps run,
-no summary); 130 / 143 interrupted (SIGINT / SIGTERM).
+no summary); 6 the router went away mid-run (named; nothing waits for it to return yet);
+130 / 143 interrupted (SIGINT / SIGTERM).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONNECT = 1
 EXIT_JOIN = 3
 EXIT_ALL_DEAD = 4
+EXIT_ROUTER_LOST = 6
 EXIT_SIGTERM = 143
 MODES = ("processes", "pool")
 
@@ -101,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from world_server.recorder import METRIC_COLUMNS, Recorder
     from world_server.server import (
         AllRobotsDeadError,
+        RouterLostError,
         ServerOptions,
         WorldServer,
         summary_table,
@@ -183,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
         except TimeoutError as exc:
             print(f"ddfsim world: {exc}", file=sys.stderr)
             return EXIT_JOIN
+        except RouterLostError as exc:
+            print(f"ddfsim world: {exc} ({args.connect}); metrics.csv keeps the steps run, "
+                  "no summary", file=sys.stderr)
+            return EXIT_ROUTER_LOST
         except AllRobotsDeadError as exc:
             print(f"ddfsim world: {exc}; metrics.csv keeps the steps run, no summary",
                   file=sys.stderr)

@@ -103,6 +103,7 @@ class AgentPool:
         self._world_seen = False
         self._world_gone_at: float | None = None
         self.world_lost = False
+        self.router_lost = False  # the world's token went because the router did
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1
@@ -280,6 +281,7 @@ class AgentPool:
                 self.poll()  # a stop that came in the grace wins
                 if not self.stopped:
                     self.world_lost = True
+                    self.router_lost = not self.bus.router_connected()
                     log.warning("the world server is gone (its liveliness token ended "
                                 "without a stop)")
                     return False

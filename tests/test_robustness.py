@@ -492,3 +492,50 @@ def test_a_run_whose_every_robot_died_stops_and_says_so(tmp_path, monkeypatch):
     rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
     assert sorted({int(r.split(",")[0]) for r in rows}) == [0, 1, 2]
     assert not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_every_process_names_the_router_when_it_dies(tmp_path):
+    """The by-hand topology; the router is SIGKILLed at about step 60 of 400: the world
+    exits 6 and both agents exit 6 within 5 s, each naming the router (before, the world
+    marked every robot dead in 41 ms, ran on alone and exited 0; the agents idled)."""
+    from e2e_util import set_args
+
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("world", "a", "b")}
+    watch = None
+    run_id = "routerkill"
+    try:
+        procs["router"] = subprocess.Popen(
+            [sys.executable, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+            env={**os.environ, **CHILD_ENV})
+        line = procs["router"].stdout.readline()
+        endpoint = re.search(r"router listening on (\S+)", line).group(1)
+        common = ["default.yaml", *set_args(LIGHT), "--connect", endpoint, "--run-id", run_id]
+        procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
+                                 str(tmp_path / "run")], logs["world"])
+        procs["a"] = _popen(["agent", *common, "--robots", "0-2"], logs["a"])
+        procs["b"] = _popen(["agent", *common, "--robots", "3-4"], logs["b"])
+        watch = StepWatch(endpoint, run_id, 4)
+        watch.wait_step(60, timeout_s=120)
+        watch.close()
+        watch = None
+        os.kill(procs["router"].pid, signal.SIGKILL)
+        killed = time.monotonic()
+        codes = {n: procs[n].wait(timeout=30) for n in ("world", "a", "b")}
+        took = time.monotonic() - killed
+    finally:
+        if watch is not None:
+            watch.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert codes == {"world": 6, "a": 6, "b": 6}, codes
+    assert took < 5.0, took
+    for n in ("world", "a", "b"):
+        logs[n].seek(0)
+        text = logs[n].read()
+        assert "lost the router" in text and (n == "world" or endpoint in text), text
+    assert not (tmp_path / "run" / "summary.json").exists()

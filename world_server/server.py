@@ -62,6 +62,11 @@ class Counters:
     reject_reasons: list[str] = field(default_factory=list)
 
 
+class RouterLostError(RuntimeError):
+    """The world's session lost its router: robots whose tokens went with it are not dead,
+    the mesh is. The run stops here (nothing waits for the router to come back yet)."""
+
+
 class AllRobotsDeadError(RuntimeError):
     """Every robot of the run is dead: the world stops (stepping on would measure nothing and
     report it as a run). Its message says since when and which robot went last."""
@@ -182,13 +187,18 @@ class WorldServer:
                 if (r, step) not in self._pending_reports or (r, step) not in self._pending_outs
             ]
             if self.opt.wait_for_tokens:
-                for rid in waiting:
-                    if rid not in self._alive_ids:
-                        self._mark_dead(rid, step, "liveliness token gone")
+                gone = [r for r in waiting if r not in self._alive_ids]
+                if gone and not self.bus.router_connected():
+                    raise RouterLostError(f"lost the router at step {step} (robots "
+                                          f"{gone} vanished with it)")
+                for rid in gone:
+                    self._mark_dead(rid, step, "liveliness token gone")
                 waiting = [r for r in waiting if r in self.live]
             if not waiting:
                 return
             if time.monotonic() > deadline:
+                if self.opt.wait_for_tokens and not self.bus.router_connected():
+                    raise RouterLostError(f"lost the router at step {step}")
                 for rid in waiting:
                     self._mark_dead(rid, step, f"no report within {self.opt.report_timeout_s} s")
                 return
