@@ -273,8 +273,8 @@ class AgentConfig:
     relocalize_prior: str = _k(
         "fixed",
         "fixed or marginal; the drift prior on a re-localization's pose correction: fixed "
-        "stds (0.3 rad, 1 m), or the ISAM2 marginal covariance of the predicted pose (the "
-        "odometry noise integrated over the gap: follows from motion.odometry_sigma_*)",
+        "stds (0.3 rad, 1 m), or the ISAM2 marginal covariance of the predicted pose (its "
+        "whole uncertainty in the own frame, grown by motion.odometry_sigma_* over the gap)",
     )
     relocalize_min_span: float | None = _k(
         None,

@@ -112,17 +112,30 @@ def acl(run: str, world: Identity, agents: list[Identity]) -> dict:
 
 
 def _write_private(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
+    """Write ``text`` to ``path`` readable by its owner alone, at no moment otherwise: a
+    fresh temporary file (``O_EXCL``, no symlink followed, mode 0600 from the start), then
+    a rename over ``path`` (an existing file's looser mode never applies to the secret)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    try:
+        with os.fdopen(fd, "w") as f:
+            os.fchmod(f.fileno(), 0o600)  # whatever the umask
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write(folder: str | Path, run: str, groups: list[list[int]]) -> Path:
     """Make fresh credentials for run ``run`` with agent processes ``groups`` and write
     them to ``folder`` (created mode 0700); returns the folder."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    if folder.is_symlink():
+        raise OSError(f"{folder}: a symlink; credentials go to a real folder")
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
     router, world, agents = make(groups)
     dictionary = folder / "dictionary.txt"

@@ -606,9 +606,12 @@ class ZenohBus(Bus):
         if fifo_capacity < 1:
             raise ValueError(f"fifo_capacity: {fifo_capacity} must be >= 1")
         self._fifo_capacity = fifo_capacity
-        # Declared publishers (one per key), or plain session puts: a router with access
-        # control drops every put of a declared publisher (zenoh 1.10.2, measured: the
-        # session's puts on the same key pass), so an authenticated session puts directly.
+        # Declared publishers (one per key), or plain session puts. A declared publisher
+        # sends only while it knows of a matching subscriber, and a router with access
+        # control (default deny) does not pass the world's subscriber declarations on to
+        # an agent, so an agent's declared publishers drop their puts (zenoh 1.10.2,
+        # measured); a session put always goes to the router, which applies the ACL. So
+        # an authenticated session puts directly.
         self._use_publishers = bool(publishers)
         self.session = zenoh.open(config)
         self._lock = threading.Lock()

@@ -352,7 +352,11 @@ class Launcher:
         if self.acl:
             groups = self.agent_groups() + ([[self.detach_robot]]
                                             if self.detach_robot is not None else [])
-            credentials.write(self.credentials_dir, self.run_id, groups)
+            try:
+                credentials.write(self.credentials_dir, self.run_id, groups)
+            except OSError as exc:
+                raise LaunchError(f"{self.credentials_dir}: cannot write the run's "
+                                  f"credentials: {exc.strerror or exc}") from None
             router_cmd += ["--credentials", str(self.credentials_dir / "router.json")]
         router = self._spawn("router", router_cmd)
         deadline = time.monotonic() + ROUTER_START_TIMEOUT_S

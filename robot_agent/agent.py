@@ -406,7 +406,9 @@ class Agent:
         (:func:`robot_agent.neighborhood.inconsistent_map`, ``neighborhood.
         consistency_alpha``), one at a time, worst first: a fusion that undoes the matches
         of a distorted map instead of bending every neighbour's map to it. Counted in
-        ``inconsistent_drops``."""
+        ``inconsistent_drops``. The owner's own map is never left out: when it is the
+        distorted one, its neighbours fail the test against it and go one by one (its
+        neighborhood is then little more than its own map, which is what it has)."""
         while True:
             maps = {int(own.robot): own, **{int(cm.robot): cm for cm in others}}
             bad = inconsistent_map(result, maps, alpha)

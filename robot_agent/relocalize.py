@@ -55,8 +55,8 @@ class RelocalizeParams:
     sigma_theta: float = 0.3  # rad; prior std of the heading correction (drift), "fixed"
     sigma_xy: float = 1.0  # m; prior std of the position correction (drift), "fixed"
     # "fixed": the drift prior is sigma_theta / sigma_xy; "marginal": it is the ISAM2
-    # marginal covariance of the predicted pose (odometry noise integrated over the gap, so
-    # it follows from the calibrated odometry sigmas; cfg agent.relocalize_prior).
+    # marginal covariance of the predicted pose (its whole uncertainty in the own frame,
+    # grown by the calibrated odometry sigmas over the gap; cfg agent.relocalize_prior).
     prior: str = "fixed"
     max_prior: float = 11.3  # chi2 (3 dof, 99 %); larger corrections are not considered
     outlier: float = 9.0  # chi2; cost of a buffered measurement matching no landmark

@@ -67,6 +67,45 @@ def test_files_are_private_and_name_each_process(mesh):
     assert json.loads((folder / "pool-0-1.json").read_text())["robots"] == [0, 1]
 
 
+def test_rewriting_never_keeps_a_looser_mode(tmp_path):
+    """Credentials written over files a user left readable (0644) and a folder left open
+    (0755) come out 0600 / 0700, written through fresh 0600 temporary files and a rename
+    (an existing file's mode never applies to the new secret), none left behind."""
+    folder = tmp_path / "c"
+    folder.mkdir(mode=0o755)
+    (folder / "world.json").write_text("{}")
+    (folder / "world.json").chmod(0o644)
+    credentials.write(folder, RUN, [[0]])
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    assert stat.S_IMODE((folder / "world.json").stat().st_mode) == 0o600
+    assert credentials.load_identity(folder / "world.json").user == "world"
+    assert not [p for p in folder.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_the_launcher_names_a_credentials_folder_it_cannot_write(tmp_path):
+    from e2e_util import LIGHT, launcher
+
+    from ddfsim.launcher import LaunchError
+
+    la = launcher(tmp_path, "pool", LIGHT, steps=5)
+    la.out.mkdir(parents=True)
+    (la.out / "credentials").write_text("a file, not a folder")
+    with pytest.raises(LaunchError, match=r"credentials: cannot write the run's credentials"):
+        la.start()
+    assert la.children == []  # nothing was started
+
+
+def test_the_routers_admin_space_is_closed_to_clients(mesh):
+    """An agent's session asks the admin space (``@/**``): the router answers nothing (the
+    ACL's default deny); only the client's own session may reply about itself."""
+    _, _, opened = mesh
+    r2 = opened("agent-2")
+    own = str(r2.session.info.zid())
+    keys_seen = [str(rep.ok.key_expr) for rep in r2.session.get("@/**", timeout=1.5)
+                 if rep.ok is not None]
+    assert all(own in k for k in keys_seen), keys_seen
+
+
 def test_an_outsider_cannot_open_a_session(mesh):
     _, endpoint, _ = mesh
     with pytest.raises(zenoh.ZError):
