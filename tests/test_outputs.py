@@ -61,3 +61,36 @@ def test_a_path_that_cannot_hold_a_file_names_it(tmp_path):
     with pytest.raises(OutputError, match=rf"{tmp_path / 'afile' / 'x.json'}: cannot write"):
         write_atomic(tmp_path / "afile" / "x.json", "{}")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_metrics_that_cannot_be_written_are_an_output_error_naming_the_file(tmp_path,
+                                                                           monkeypatch):
+    """A full disk under metrics.csv (its flush fails) ends the run with OutputError naming
+    metrics.csv, not an OSError traceback."""
+    from common import config as cfgmod
+    from ddfsim.runner import run_memory
+    from world_server import recorder as rec
+
+    real_open = open
+
+    class Full:
+        def __init__(self, f):
+            self._f = f
+
+        def write(self, s):
+            return self._f.write(s)
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def close(self):
+            self._f.close()
+
+    def fake_open(path, *a, **kw):
+        f = real_open(path, *a, **kw)
+        return Full(f) if str(path).endswith("metrics.csv") else f
+
+    monkeypatch.setattr(rec, "open", fake_open, raising=False)
+    cfg = cfgmod.load(None, {"run.steps": 3, "robots.count": 2, "world.landmarks": 10})
+    with pytest.raises(OutputError, match=r"metrics\.csv: cannot write: No space left"):
+        run_memory(cfg, tmp_path / "run")

@@ -169,8 +169,8 @@ class Recorder:
     def record_step(self, ws, reports: dict[int, StepReport], inbound: dict, live: set) -> None:
         """Score one step's reports and append the metrics rows."""
         cfg = self.cfg
-        for tid in ws.truth_ids:
-            self._observed.update(int(t) for t in np.unique(tid) if t >= 0)
+        for rid in live:  # a dead robot's detections reach no one: they count for nothing
+            self._observed.update(int(t) for t in np.unique(ws.truth_ids[rid]) if t >= 0)
         self.central.add_step(ws.step, [
             (rid, ws.odometry[rid], ws.measurements[rid], ws.truth_ids[rid])
             for rid in range(cfg.robots.count)
@@ -349,9 +349,9 @@ class Recorder:
         # The summary last: a folder with a summary.json holds a complete run.
         write_atomic(self.out / "final_estimates.json",
                      json.dumps(final, indent=1, sort_keys=True))
-        write_atomic(self.out / "summary.json", json.dumps(summary, indent=2))
         for sink in self.sinks:
             sink.finish(summary)
+        write_atomic(self.out / "summary.json", json.dumps(summary, indent=2))
         return summary
 
 
