@@ -412,8 +412,9 @@ def _popen(args: list[str], log) -> subprocess.Popen:
 @pytest.mark.slow
 def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
     """The by-hand topology (router, world, two agent processes). The world is SIGKILLed
-    at about step 120 of 400: both agents exit 3 within 5 s naming the world (they used to
-    idle up to 600 s), and metrics.csv, flushed as it is written, holds every step from 0
+    at about step 120 of 400: both agents exit 3 within 5 s naming the world (without the
+    world's token they would idle to their 600 s timeout), and metrics.csv, flushed as it is
+    written, holds every step from 0
     on up to the checkpoint whose centralized reference was still being solved (a row
     waits for its checkpoint's reference RMSE: at least steps 0-49 here)."""
     from e2e_util import set_args
@@ -497,8 +498,8 @@ def test_a_run_whose_every_robot_died_stops_and_says_so(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_every_process_names_the_router_when_it_dies(tmp_path):
     """The by-hand topology; the router is SIGKILLed at about step 60 of 400: the world
-    exits 6 and both agents exit 6 within 5 s, each naming the router (before, the world
-    marked every robot dead in 41 ms, ran on alone and exited 0; the agents idled)."""
+    exits 6 and both agents exit 6 within 5 s, each naming the router (the robots' tokens
+    vanish with the router: without the check the world would take them all for dead)."""
     from e2e_util import set_args
 
     procs: dict[str, subprocess.Popen] = {}
