@@ -631,7 +631,7 @@ MAX_CONFIG_DEPTH = 8
 
 class _ConfigLoader(yaml.SafeLoader):
     """PyYAML's safe loader without aliases (one ``*a`` can stand for a billion nodes: the
-    "billion laughs") and with a nesting bound (``MAX_CONFIG_DEPTH``)."""
+    "billion laughs"), with a nesting bound (``MAX_CONFIG_DEPTH``) and no key given twice."""
 
     _depth = 0
 
@@ -649,6 +649,20 @@ class _ConfigLoader(yaml.SafeLoader):
             return super().compose_node(parent, index)
         finally:
             self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):  # noqa: ANN001, ANN201 - PyYAML's
+        # A key given twice would silently keep the last value: refused, with both lines.
+        seen: dict[object, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark.line)
+            except TypeError:  # an unhashable key: PyYAML's own error follows
+                continue
+            if first != key_node.start_mark.line:
+                raise yaml.YAMLError(f"line {key_node.start_mark.line + 1}: key {key!r} given "
+                                     f"twice (first on line {first + 1})")
+        return super().construct_mapping(node, deep=deep)
 
 
 def _parse_yaml(text: str, where: str) -> Any:

@@ -430,10 +430,12 @@ def map_residuals(
 
     ``chi2`` = ``e' H e`` with ``e`` the map's landmarks of the solution, taken into the
     robot's frame by its solved transform, minus the map's mean, ``H`` its information;
-    ``dof`` = 2 x (its landmarks merged with another robot's) - 3 (its frame): what the
-    others can contradict. A consistent map is chi2-distributed with about ``dof`` degrees
-    of freedom (fewer: the fused solution leans towards it). ``maps``: robot -> the map the
-    solve used (the owner's too)."""
+    ``dof`` = 2 x (its landmarks merged with another robot's), less 3 for a solved frame
+    (not the owner's, the reference): what the others can contradict. Landmarks of the map
+    missing from the solution are marginalized out of ``H`` (Schur complement). A
+    consistent map is chi2-distributed with about ``dof`` degrees of freedom (fewer: the
+    fused solution leans towards it). ``maps``: robot -> the map the solve used (the
+    owner's too)."""
     out: dict[int, tuple[float, int]] = {}
     for r in result.robots:
         cm = maps.get(r)
@@ -453,7 +455,14 @@ def map_residuals(
                      and len({q for q, _ in result.members[k]}) > 1)
         sel = np.repeat(ok, 2)
         e = (xy - cm.mean).reshape(-1)[sel]
-        out[r] = (float(e @ cm.information[np.ix_(sel, sel)] @ e), 2 * shared - 3)
+        h = cm.information
+        info = h[np.ix_(sel, sel)]
+        if not sel.all():  # the marginal of the landmarks in the solution (Schur complement)
+            info = info - h[np.ix_(sel, ~sel)] @ np.linalg.solve(h[np.ix_(~sel, ~sel)],
+                                                                 h[np.ix_(~sel, sel)])
+        # A solved frame absorbs 3 of the dof; the owner's frame is the reference.
+        frame = 0 if r == result.owner or r not in result.transforms else 3
+        out[r] = (float(e @ info @ e), 2 * shared - frame)
     return out
 
 

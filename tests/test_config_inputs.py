@@ -42,6 +42,10 @@ PROBES = {
     "exploration.radius 1e9": (f"base: {DEFAULT}\nexploration: {{radius: 1.0e+9}}\n",
                                "exploration.radius"),
     "not UTF-8": (b"robots: {count: \xff}\n", "not UTF-8"),
+    "key twice": ("robots:\n  count: 3\n  speed: 0.5\n  count: 40\n",
+                  "line 4: key 'count' given twice (first on line 2)"),
+    "section twice": ("robots: {count: 3}\nrun: {steps: 5}\nrobots: {count: 4}\n",
+                      "line 3: key 'robots' given twice (first on line 1)"),
 }
 
 

@@ -46,13 +46,16 @@ def test_residuals_sum_to_the_chi2_of_the_fused_problem():
     """Linear-Gaussian oracle: four maps of the same 10 landmarks in unknown frames. The
     fused solution's residuals sum to a chi2 with (maps - 1) x (2 n - 3) degrees of freedom
     (4 x 2n measurements, 2n landmark and 3 x 3 frame unknowns); over 200 seeds their mean
-    is that within 4 standard errors, and each map's dof is 2 n - 3."""
+    is that within 4 standard errors, and each map's dof is 2 n less 3 for a solved frame
+    (the owner's is the reference)."""
     sums = []
     for seed in range(200):
         res, cms = _maps(np.random.default_rng(seed))
         r = map_residuals(res, cms)
         assert sorted(r) == [0, 1, 2, 3]
-        assert all(d == 2 * N_LANDMARKS - 3 for _, d in r.values())
+        assert {q: d for q, (_, d) in r.items()} == {
+            0: 2 * N_LANDMARKS, 1: 2 * N_LANDMARKS - 3, 2: 2 * N_LANDMARKS - 3,
+            3: 2 * N_LANDMARKS - 3}
         sums.append(sum(c for c, _ in r.values()))
     k = 3 * (2 * N_LANDMARKS - 3)
     assert abs(np.mean(sums) - k) < 4 * np.sqrt(2 * k / len(sums)), np.mean(sums)
@@ -96,6 +99,27 @@ def test_overconfident_maps_alike_are_not_flagged_but_one_outlier_is():
         assert inconsistent_map(*scaled(_maps(np.random.default_rng(300 + seed))), 1e-3) is None
         res, cms = scaled(_maps(np.random.default_rng(400 + seed), distort=2, shift=0.6))
         assert inconsistent_map(res, cms, 1e-3) == 2
+
+
+def test_a_landmark_missing_from_the_solution_is_marginalized_out():
+    """A map scored with one of its landmarks absent from the solution: its chi2 is that of
+    the marginal of the others (the inverse of the covariance's sub-block), not of the
+    information's sub-block (a conditional, too tight)."""
+    res, cms = _maps(np.random.default_rng(7))
+    cm = cms[2]
+    full = map_residuals(res, cms)[2][0]
+    k = res.row(2, 0)
+    res._row.pop((2, 0))  # landmark 0 of robot 2 absent
+    res.members[k] = [m for m in res.members[k] if m != (2, 0)]
+    c, d = map_residuals(res, cms)[2]
+    t = res.transforms[2]
+    c_, s_ = np.cos(t.theta()), np.sin(t.theta())
+    rot = np.array([[c_, s_], [-s_, c_]])
+    xy = (res.xy[[res.row(2, i) for i in range(1, N_LANDMARKS)]] - [t.x(), t.y()]) @ rot.T
+    e = (xy - cm.mean[1:]).reshape(-1)
+    marginal = np.linalg.inv(np.linalg.inv(cm.information)[2:, 2:])
+    assert c == pytest.approx(float(e @ marginal @ e), rel=1e-9)
+    assert c < full and d == 2 * (N_LANDMARKS - 1) - 3
 
 
 def test_two_maps_decide_nothing():
