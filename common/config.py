@@ -24,7 +24,7 @@ from typing import Any
 
 import yaml
 
-from common.atomic import write_atomic
+from common.atomic import FileTooLarge, read_capped, write_atomic
 
 LAUNCH_DIR = Path(__file__).resolve().parents[1] / "launch_configs"
 DEFAULT_CONFIG = LAUNCH_DIR / "default.yaml"
@@ -682,12 +682,11 @@ def _read_config(path: Path, where: str) -> Any:
     """The parsed YAML of config file ``path`` (at most ``MAX_CONFIG_BYTES``, UTF-8);
     ConfigError naming ``where`` otherwise."""
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_CONFIG_BYTES + 1)
+        data = read_capped(path, MAX_CONFIG_BYTES)
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read config: {exc.strerror}") from None
-    if len(data) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{where}: larger than {MAX_CONFIG_BYTES} bytes: not a config")
+    except FileTooLarge:
+        raise ConfigError(f"{where}: larger than {MAX_CONFIG_BYTES} bytes: not a config") from None
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:

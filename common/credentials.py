@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common import keys
+from common.atomic import FileTooLarge, read_capped
 
 # Zenoh 1.10's ACL message kinds (zenoh-config AclMessage).
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -154,12 +155,11 @@ def write(folder: str | Path, run: str, groups: list[list[int]]) -> Path:
 def _read(path: str | Path) -> dict:
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_CREDENTIAL_BYTES + 1)
+        data = read_capped(path, MAX_CREDENTIAL_BYTES)
     except OSError as exc:
         raise CredentialsError(f"{path}: cannot read credentials: {exc.strerror}") from None
-    if len(data) > MAX_CREDENTIAL_BYTES:
-        raise CredentialsError(f"{path}: larger than {MAX_CREDENTIAL_BYTES} bytes")
+    except FileTooLarge:
+        raise CredentialsError(f"{path}: larger than {MAX_CREDENTIAL_BYTES} bytes") from None
     try:
         doc = json.loads(data)
     except (ValueError, UnicodeDecodeError):
@@ -178,6 +178,19 @@ def load_identity(path: str | Path) -> Identity:
             isinstance(r, int) and not isinstance(r, bool) for r in robots)):
         raise CredentialsError(f"{path}: robots: expected null or a list of robot ids")
     return Identity(doc["user"], doc["password"], None if robots is None else tuple(robots))
+
+
+def auth_for(path: str | Path, robots: list[int] | None) -> tuple[str, str]:
+    """``(user, password)`` of the credentials file ``path`` for the world (``robots``
+    None) or for an agent process running exactly ``robots``; CredentialsError naming the
+    file when it is another process's."""
+    ident = load_identity(path)
+    if robots is None and ident.robots is not None:
+        raise CredentialsError(f"{path}: an agent's, not the world's")
+    if robots is not None and (ident.robots is None or sorted(ident.robots) != sorted(robots)):
+        raise CredentialsError(f"{path}: they are for robots {ident.robots}, this process "
+                               f"runs {sorted(robots)}")
+    return ident.user, ident.password
 
 
 def load_router(path: str | Path) -> dict:

@@ -148,6 +148,18 @@ def config_source(args: argparse.Namespace, cfg) -> str:
     return f"{config_file(args)}{' ' + flags if flags else ''} (seed {cfg.run.seed})"
 
 
+def credentials_auth(path, robots: list[int] | None) -> tuple[str, str]:
+    """``--credentials FILE`` of the world (``robots`` None) or of an agent process: its
+    ``(user, password)``; a ConfigError (exit code 2, before anything starts) when the file
+    is unreadable or another process's (:func:`common.credentials.auth_for`)."""
+    from common.credentials import CredentialsError, auth_for
+
+    try:
+        return auth_for(path, robots)
+    except CredentialsError as exc:
+        raise ConfigError(f"--credentials {exc}") from None
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``only`` the named command's module alone is imported (a broken or
     slow-to-import command never costs another one)."""

@@ -37,7 +37,7 @@ import sys
 from pathlib import Path
 
 from common.config import ConfigError
-from ddfsim.cli import add_world_arguments, load_config
+from ddfsim.cli import add_world_arguments, credentials_auth, load_config
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_IDLE = 1
@@ -131,18 +131,7 @@ def run(args: argparse.Namespace) -> int:
                             datefmt="%H:%M:%S")
     else:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    auth = None
-    if args.credentials is not None:
-        from common.credentials import CredentialsError, load_identity
-
-        try:
-            ident = load_identity(args.credentials)
-        except CredentialsError as exc:
-            raise ConfigError(f"--credentials {exc}") from None
-        if ident.robots is None or sorted(ident.robots) != sorted(robots):
-            raise ConfigError(f"--credentials {args.credentials}: they are for robots "
-                              f"{ident.robots}, this process runs {sorted(robots)}")
-        auth = (ident.user, ident.password)
+    auth = None if args.credentials is None else credentials_auth(args.credentials, robots)
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         bus = ZenohBus.connect(args.connect, auth=auth)

@@ -31,9 +31,14 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import ConfigError
 from ddfsim import outdir
-from ddfsim.cli import UsageError, add_rerun_arguments, add_world_arguments, load_run_config
+from ddfsim.cli import (
+    UsageError,
+    add_rerun_arguments,
+    add_world_arguments,
+    credentials_auth,
+    load_run_config,
+)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_CONNECT = 1
@@ -117,17 +122,7 @@ def run(args: argparse.Namespace) -> int:
         keys.check_run(args.run_id)
     except ValueError as exc:
         raise UsageError(f"--run-id: {exc}") from None
-    auth = None
-    if args.credentials is not None:
-        from common.credentials import CredentialsError, load_identity
-
-        try:
-            ident = load_identity(args.credentials)
-        except CredentialsError as exc:
-            raise ConfigError(f"--credentials {exc}") from None
-        if ident.robots is not None:
-            raise ConfigError(f"--credentials {args.credentials}: an agent's, not the world's")
-        auth = (ident.user, ident.password)
+    auth = None if args.credentials is None else credentials_auth(args.credentials, None)
     out = args.out or default_out(args, cfg)
     outdir.check(out, args.force)
     signal.signal(signal.SIGTERM, _on_sigterm)

@@ -28,7 +28,7 @@ import time
 import msgspec
 import numpy as np
 import pytest
-from e2e_util import CAP, LIGHT, ROOT, auth, launcher, load_cfg, memory_run
+from e2e_util import CAP, LIGHT, ROOT, auth, launcher, load_cfg, memory_run, set_args
 
 from common import keys
 from common.messages import (
@@ -409,52 +409,82 @@ def _popen(args: list[str], log) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **CHILD_ENV})
 
 
+class ByHand:
+    """The README's by-hand topology without credentials: a router on a free port, the
+    world (400 steps of the light default.yaml, run folder ``tmp/run``) and two agent
+    processes ``a`` (robots 0-2) and ``b`` (3-4), each logging to ``tmp/NAME.log``; robot
+    4's reports followed by ``watch``. A context manager: every process still up is killed
+    on exit."""
+
+    def __init__(self, tmp_path, run_id: str) -> None:
+        self.tmp, self.run_id = tmp_path, run_id
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.watch: StepWatch | None = None
+        self.logs = {n: open(tmp_path / f"{n}.log", "w+") for n in ("world", "a", "b")}
+        try:
+            self._start(run_id)
+        except BaseException:
+            self.__exit__()
+            raise
+
+    def _start(self, run_id: str) -> None:
+        tmp_path = self.tmp
+        self.procs["router"] = subprocess.Popen(
+            [sys.executable, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+            env={**os.environ, **CHILD_ENV})
+        line = self.procs["router"].stdout.readline()
+        self.endpoint = re.search(r"router listening on (\S+)", line).group(1)
+        common = ["default.yaml", *set_args(LIGHT), "--connect", self.endpoint,
+                  "--run-id", run_id]
+        self.procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
+                                      str(tmp_path / "run")], self.logs["world"])
+        self.procs["a"] = _popen(["agent", *common, "--robots", "0-2"], self.logs["a"])
+        self.procs["b"] = _popen(["agent", *common, "--robots", "3-4"], self.logs["b"])
+        self.watch = StepWatch(self.endpoint, run_id, 4)
+
+    def kill_at(self, step: int, role: str, wait_for: tuple[str, ...]) -> tuple[dict, float]:
+        """SIGKILL ``role`` once robot 4 reported ``step``; the exit codes of ``wait_for``
+        and the seconds from the kill until the last of them exited."""
+        self.watch.wait_step(step, timeout_s=120)
+        self.watch.close()
+        self.watch = None
+        os.kill(self.procs[role].pid, signal.SIGKILL)
+        killed = time.monotonic()
+        codes = {n: self.procs[n].wait(timeout=30) for n in wait_for}
+        return codes, time.monotonic() - killed
+
+    def log(self, name: str) -> str:
+        self.logs[name].seek(0)
+        return self.logs[name].read()
+
+    def __enter__(self) -> ByHand:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.watch is not None:
+            self.watch.close()
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 @pytest.mark.slow
 def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
     """The by-hand topology (router, world, two agent processes). The world is SIGKILLed
     at about step 120 of 400: both agents exit 3 within 5 s naming the world (without the
     world's token they would idle to their 600 s timeout), and metrics.csv, flushed as it is
-    written, holds every step from 0
-    on up to the checkpoint whose centralized reference was still being solved (a row
-    waits for its checkpoint's reference RMSE: at least steps 0-49 here)."""
-    from e2e_util import set_args
-
-    procs: dict[str, subprocess.Popen] = {}
-    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("router", "world", "a", "b")}
-    watch = None
-    run_id = "worldkill"
-    sets = set_args(LIGHT)
-    try:
-        procs["router"] = subprocess.Popen(
-            [sys.executable, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-            env={**os.environ, **CHILD_ENV})
-        line = procs["router"].stdout.readline()
-        endpoint = re.search(r"router listening on (\S+)", line).group(1)
-        common = ["default.yaml", *sets, "--connect", endpoint, "--run-id", run_id]
-        procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
-                                 str(tmp_path / "run")], logs["world"])
-        procs["a"] = _popen(["agent", *common, "--robots", "0-2"], logs["a"])
-        procs["b"] = _popen(["agent", *common, "--robots", "3-4"], logs["b"])
-        watch = StepWatch(endpoint, run_id, 4)
-        watch.wait_step(120, timeout_s=120)
-        os.kill(procs["world"].pid, signal.SIGKILL)
-        killed = time.monotonic()
-        codes = {n: procs[n].wait(timeout=30) for n in ("a", "b")}
-        took = time.monotonic() - killed
-    finally:
-        if watch is not None:
-            watch.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    written, holds every step from 0 on up to the checkpoint whose centralized reference was
+    still being solved (a row waits for its checkpoint's reference RMSE: at least steps 0-49
+    here)."""
+    with ByHand(tmp_path, "worldkill") as run:
+        codes, took = run.kill_at(120, "world", ("a", "b"))
     assert codes == {"a": 3, "b": 3}, codes
     assert took < 5.0, took
     for n in ("a", "b"):
-        logs[n].seek(0)
-        text = logs[n].read()
-        assert f"the world server of run {run_id} went away" in text, text
+        text = run.log(n)
+        assert f"the world server of run {run.run_id} went away" in text, text
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]
     written = sorted({int(r.split(",")[0]) for r in rows})
     assert written == list(range(len(written))) and len(written) >= 50, written[-3:]
@@ -500,43 +530,11 @@ def test_every_process_names_the_router_when_it_dies(tmp_path):
     """The by-hand topology; the router is SIGKILLed at about step 60 of 400: the world
     exits 6 and both agents exit 6 within 5 s, each naming the router (the robots' tokens
     vanish with the router: without the check the world would take them all for dead)."""
-    from e2e_util import set_args
-
-    procs: dict[str, subprocess.Popen] = {}
-    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("world", "a", "b")}
-    watch = None
-    run_id = "routerkill"
-    try:
-        procs["router"] = subprocess.Popen(
-            [sys.executable, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-            env={**os.environ, **CHILD_ENV})
-        line = procs["router"].stdout.readline()
-        endpoint = re.search(r"router listening on (\S+)", line).group(1)
-        common = ["default.yaml", *set_args(LIGHT), "--connect", endpoint, "--run-id", run_id]
-        procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
-                                 str(tmp_path / "run")], logs["world"])
-        procs["a"] = _popen(["agent", *common, "--robots", "0-2"], logs["a"])
-        procs["b"] = _popen(["agent", *common, "--robots", "3-4"], logs["b"])
-        watch = StepWatch(endpoint, run_id, 4)
-        watch.wait_step(60, timeout_s=120)
-        watch.close()
-        watch = None
-        os.kill(procs["router"].pid, signal.SIGKILL)
-        killed = time.monotonic()
-        codes = {n: procs[n].wait(timeout=30) for n in ("world", "a", "b")}
-        took = time.monotonic() - killed
-    finally:
-        if watch is not None:
-            watch.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    with ByHand(tmp_path, "routerkill") as run:
+        codes, took = run.kill_at(60, "router", ("world", "a", "b"))
     assert codes == {"world": 6, "a": 6, "b": 6}, codes
     assert took < 5.0, took
     for n in ("world", "a", "b"):
-        logs[n].seek(0)
-        text = logs[n].read()
-        assert "lost the router" in text and (n == "world" or endpoint in text), text
+        text = run.log(n)
+        assert "lost the router" in text and (n == "world" or run.endpoint in text), text
     assert not (tmp_path / "run" / "summary.json").exists()
