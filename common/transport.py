@@ -182,6 +182,10 @@ class Token(abc.ABC):
         """Withdraw the token (idempotent)."""
 
 
+# The router id of an in-process bus: it has none to lose.
+MEMORY_ROUTER = frozenset({"memory"})
+
+
 class Bus(abc.ABC):
     """Publish/subscribe plus liveliness; every transport of ddfsim implements this."""
 
@@ -209,9 +213,16 @@ class Bus(abc.ABC):
     def alive_now(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
         """Keys of the tokens matching ``key_expr`` alive now (a one-off query)."""
 
+    def router_ids(self) -> frozenset[str]:
+        """The ids of the routers this session is connected to now (in memory: one fixed
+        id). A router that restarts comes back under a new id, so a change of this set
+        tells an outage apart from a robot's death even when the outage was too short to
+        be seen empty."""
+        return MEMORY_ROUTER
+
     def router_connected(self) -> bool:
-        """Whether the session is connected to a router now (in memory: always)."""
-        return True
+        """Whether the session is connected to a router now."""
+        return bool(self.router_ids())
 
     @abc.abstractmethod
     def close(self) -> None:
@@ -692,10 +703,11 @@ class ZenohBus(Bus):
         self._add_reader(watch)
         return watch
 
-    def router_connected(self) -> bool:
-        """Whether this client session has a router now (zenoh's ``info.routers_zid``)."""
+    def router_ids(self) -> frozenset[str]:
+        """zenoh's ``info.routers_zid``: empty while the router is lost (the session keeps
+        retrying it, and re-declares its subscribers and tokens once it is back)."""
         self._check_open()
-        return any(True for _ in self.session.info.routers_zid())
+        return frozenset(str(z) for z in self.session.info.routers_zid())
 
     def alive_now(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
         """Keys of the tokens matching ``key_expr`` alive now (a liveliness get).

@@ -82,6 +82,17 @@ def add_rerun_arguments(p: argparse.ArgumentParser) -> None:
                    help="viewer of --rerun connect (default rerun+http://127.0.0.1:9876/proxy)")
 
 
+# s; the default of --router-wait (world and agents wait as long).
+ROUTER_WAIT_S = 15.0
+
+
+def add_router_wait_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--router-wait", type=float, default=ROUTER_WAIT_S, metavar="S",
+                   help="when the router goes, wait up to S seconds for it to come back "
+                   "and resume the step (`ddfsim run` restarts it); past that, exit 6 "
+                   f"naming it (default {ROUTER_WAIT_S:g})")
+
+
 def override_flags(args: argparse.Namespace) -> str:
     """The command-line flags that override the config file, e.g. ``"--set/--seed"``
     (empty when none was given)."""

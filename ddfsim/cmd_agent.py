@@ -25,7 +25,13 @@ second, naming the world and the last step, instead of idling out.
 
 Exit codes: 0 stopped by the world; 1 idle timeout or cannot connect; 2 bad config or
 robot ids, or a config that differs from the world's; 3 the world server went away
-mid-run; 6 the router went away mid-run (named); 130 / 143 interrupted.
+mid-run; 6 the router went away mid-run and did not come back within ``--router-wait``
+(named); 130 / 143 interrupted.
+
+When the router goes, so does the world's token: the agent waits up to ``--router-wait``
+seconds for the router and then for the world; the world resumes the step it was at and
+sends its input again, and an agent that had already stepped it sends the same answer
+again (never a second step).
 """
 
 from __future__ import annotations
@@ -37,7 +43,12 @@ import sys
 from pathlib import Path
 
 from common.config import ConfigError
-from ddfsim.cli import add_world_arguments, credentials_auth, load_config
+from ddfsim.cli import (
+    add_router_wait_argument,
+    add_world_arguments,
+    credentials_auth,
+    load_config,
+)
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 EXIT_IDLE = 1
@@ -98,6 +109,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--credentials", type=Path, default=None, metavar="FILE",
                    help="this process's credentials (agent-N.json or pool-A-B.json of "
                    "`ddfsim credentials`) for a router with access control")
+    add_router_wait_argument(p)
     p.add_argument("--idle-timeout", type=float, default=600.0, metavar="S",
                    help="exit (code 1) when no input came for S seconds; 0 = wait forever "
                    "(default 600)")
@@ -157,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
             )
     try:
         pool = AgentPool(cfg, robots, bus, args.run_id, declare_tokens=True, debug=args.debug,
-                         on_step=on_step)
+                         on_step=on_step, router_wait_s=args.router_wait)
         print(f"{name}: ready on run {args.run_id} via {args.connect}", flush=True)
         stopped = pool.serve(idle_timeout_s=args.idle_timeout or None)
         if pool.refused is not None:
@@ -167,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
         steps = max(pool.last_step.values()) + 1
         if pool.router_lost:
             print(f"ddfsim agent: {name}: lost the router at {args.connect} after {steps} "
-                  "steps", file=sys.stderr, flush=True)
+                  f"steps; it did not come back within {args.router_wait:g} s",
+                  file=sys.stderr, flush=True)
             return EXIT_ROUTER_LOST
         if pool.world_lost:
             print(f"ddfsim agent: {name}: the world server of run {args.run_id} went away "

@@ -40,6 +40,7 @@ from common.atomic import write_atomic
 from common.config import ConfigError
 from ddfsim import outdir
 from ddfsim.cli import (
+    ROUTER_WAIT_S,
     UsageError,
     add_rerun_arguments,
     add_world_arguments,
@@ -78,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report-timeout", type=float, default=None, metavar="S",
                    help="pool / processes: the world marks an agent silent for S seconds "
                    "dead (default 30; 600 with --detach-robot)")
+    p.add_argument("--router-wait", type=float, default=None, metavar="S",
+                   help="pool / processes: a router that exits mid-run is started again on "
+                   "its endpoint; world and agents wait up to S seconds for it and resume "
+                   f"the step (default {ROUTER_WAIT_S:g})")
+    p.add_argument("--no-router-restart", dest="restart_router", action="store_false",
+                   help="pool / processes: a router that exits mid-run ends the run (world "
+                   "and agents exit 6 after --router-wait)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/<config>_s<seed>)")
     p.add_argument("--force", action="store_true",
@@ -155,7 +163,7 @@ def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
         overrides=args.set, seed=args.seed, steps=args.steps, pools=args.pools,
         detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
         rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet, force=args.force,
-        acl=args.acl,
+        acl=args.acl, router_wait_s=args.router_wait, restart_router=args.restart_router,
     )
 
 

@@ -18,7 +18,8 @@ The run folder is checked before connecting: it must be writable and hold no pre
 
 Exit codes: 0 done; 1 cannot connect; 2 bad config, arguments or ``--out``; 3 agents did
 not join in time; 4 every robot died (the run stops there; metrics.csv keeps the steps run,
-no summary); 6 the router went away mid-run (named; nothing waits for it to return yet);
+no summary); 6 the router went away mid-run and did not come back within ``--router-wait``
+(named);
 130 / 143 interrupted (SIGINT / SIGTERM).
 """
 
@@ -35,6 +36,7 @@ from ddfsim import outdir
 from ddfsim.cli import (
     UsageError,
     add_rerun_arguments,
+    add_router_wait_argument,
     add_world_arguments,
     credentials_auth,
     load_run_config,
@@ -65,6 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report-timeout", type=float, default=30.0, metavar="S",
                    help="a live agent that sends no report for S seconds is marked dead from "
                    "that step on; the run goes on (default 30)")
+    add_router_wait_argument(p)
     p.add_argument("--join-timeout", type=float, default=60.0, metavar="S",
                    help="how long to wait for every robot's liveliness token before step 0 "
                    "(default 60)")
@@ -169,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
             ServerOptions(
                 report_timeout_s=args.report_timeout,
                 join_timeout_s=args.join_timeout,
+                router_wait_s=args.router_wait,
                 wait_for_tokens=True,
                 on_step=_progress(cfg.run.steps, args.quiet),
             ),

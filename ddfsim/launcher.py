@@ -59,6 +59,9 @@ DETACH_TIMEOUT_S = 600.0  # join and report timeout of the world while a robot i
 AGENT_EXIT_GRACE_S = 5.0  # after the world is done (it waited for the agents to leave already)
 TERM_GRACE_S = 5.0  # between SIGTERM and SIGKILL when stopping
 POLL_S = 0.05
+# A router that exits mid-run is started again on its endpoint (world and agents wait
+# --router-wait seconds for it and resume the step); more exits than this end the run.
+MAX_ROUTER_RESTARTS = 3
 CHILD_ENV = {
     "OPENBLAS_NUM_THREADS": "1",
     "OMP_NUM_THREADS": "1",
@@ -191,6 +194,8 @@ class Launcher:
     detach_robot: int | None = None
     report_timeout_s: float | None = None
     join_timeout_s: float | None = None
+    router_wait_s: float | None = None  # --router-wait of world and agents (None: theirs)
+    restart_router: bool = True  # start a router that exited mid-run again, same endpoint
     rerun: str = "none"
     rerun_url: str | None = None
     quiet: bool = False
@@ -276,6 +281,7 @@ class Launcher:
             cmd += ["--join-timeout", str(join)]
         if report is not None:
             cmd += ["--report-timeout", str(report)]
+        cmd += self._router_wait()
         if self.rerun_url:
             cmd += ["--rerun-url", self.rerun_url]
         if self.quiet:
@@ -297,7 +303,10 @@ class Launcher:
             cmd.append("--debug")
         else:
             cmd += ["--idle-timeout", "0"]
-        return cmd
+        return cmd + self._router_wait()
+
+    def _router_wait(self) -> list[str]:
+        return [] if self.router_wait_s is None else ["--router-wait", str(self.router_wait_s)]
 
     def detached_command(self) -> str | None:
         """The shell command that runs the detached robot's agent (None if none is)."""
@@ -343,12 +352,30 @@ class Launcher:
         self.children.append(child)
         return child
 
+    def _router_command(self, listen: str) -> list[str]:
+        cmd = [self.python, "-m", "ddfsim", "router", "--listen", listen]
+        if self.acl:
+            cmd += ["--credentials", str(self.credentials_dir / "router.json")]
+        return cmd
+
+    def _restart_router(self, old: Child) -> None:
+        """Start the router again on the endpoint world and agents use (they wait
+        --router-wait seconds for it); raises LaunchError past MAX_ROUTER_RESTARTS."""
+        restarts = sum(1 for c in self.children if c.role == "router") - 1
+        if not self.restart_router or restarts >= MAX_ROUTER_RESTARTS:
+            self.stop()
+            raise LaunchError(f"router (pid {old.pid}) {describe_exit(old.returncode)}"
+                              + (f" (restarted {restarts} times already)" if restarts else ""))
+        old.tolerated = True  # seen and handled: the run goes on
+        self._emit(f"[run] router (pid {old.pid}) {describe_exit(old.returncode)}: "
+                   f"starting it again on {self.endpoint}")
+        self._spawn("router", self._router_command(self._endpoint()))
+
     def start(self) -> None:
         """Start router, world and agents; returns once all are spawned.
 
         Raises LaunchError if the router does not come up.
         """
-        router_cmd = [self.python, "-m", "ddfsim", "router", "--listen", "tcp/127.0.0.1:0"]
         if self.acl:
             groups = self.agent_groups() + ([[self.detach_robot]]
                                             if self.detach_robot is not None else [])
@@ -357,8 +384,7 @@ class Launcher:
             except OSError as exc:
                 raise LaunchError(f"{self.credentials_dir}: cannot write the run's "
                                   f"credentials: {exc.strerror or exc}") from None
-            router_cmd += ["--credentials", str(self.credentials_dir / "router.json")]
-        router = self._spawn("router", router_cmd)
+        router = self._spawn("router", self._router_command("tcp/127.0.0.1:0"))
         deadline = time.monotonic() + ROUTER_START_TIMEOUT_S
         while not self._ready.wait(POLL_S):
             if router.poll() is not None:
@@ -394,8 +420,9 @@ class Launcher:
             )
 
     def child(self, role: str) -> Child:
-        """The child of ``role`` (``world``, ``agent 3``, ``pool 0-2``, ``router``)."""
-        for c in self.children:
+        """The child of ``role`` (``world``, ``agent 3``, ``pool 0-2``, ``router``); the
+        latest one of a router started again."""
+        for c in reversed(self.children):
             if c.role == role:
                 return c
         raise KeyError(role)
@@ -414,10 +441,12 @@ class Launcher:
                     self.stop()
                     raise LaunchError(f"world (pid {world.pid}) {describe_exit(code)}")
                 break
-            for c in self.children:
-                if c is world or c.poll() is None:
+            for c in list(self.children):
+                if c is world or c.poll() is None or c.tolerated:
                     continue
-                if c.role == "router" or (c.returncode != 0 and not c.tolerated):
+                if c.role == "router":
+                    self._restart_router(c)
+                elif c.returncode != 0:
                     self.stop()
                     raise LaunchError(f"{c.role} (pid {c.pid}) {describe_exit(c.returncode)}")
             time.sleep(POLL_S)

@@ -13,6 +13,7 @@ liveliness tokens, so once the world sees a robot's token its input key is routa
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 
@@ -43,6 +44,13 @@ CONFIG_KEYS_NOT_CHECKED = frozenset({("run", "steps")})
 # s; after the world's token ends, how long a stop Control may still arrive (it is
 # published just before a normal exit, on another channel than liveliness).
 WORLD_GRACE_S = 1.0
+# s; how long a lost router may take to come back, and the world's token after it, before
+# the pool gives up (exit code 6: lost the router); the world waits as long.
+ROUTER_WAIT_S = 15.0
+
+
+def _digest(payload: bytes) -> bytes:
+    return hashlib.blake2b(payload, digest_size=16).digest()
 
 
 class AgentPool:
@@ -64,6 +72,7 @@ class AgentPool:
         declare_tokens: bool = True,
         debug: bool = False,
         on_step=None,
+        router_wait_s: float = ROUTER_WAIT_S,
     ) -> None:
         """``on_step(agent, step_input, report)``: called after each agent step (the debug
         viewer stream hooks in here; the pool stays free of viewer code)."""
@@ -96,6 +105,15 @@ class AgentPool:
         self.refused: str | None = None
         self.steps_run = 0
         self.last_step = {rid: -1 for rid in self.agents}
+        # Per robot: the digest of the last input stepped and the bytes sent for it. The
+        # world sends an input again after a router outage (its first copy or the answer
+        # may be lost): the same bytes get the same answer again, never a second step.
+        self._answered: dict[int, tuple[bytes, bytes | None, bytes | None]] = {}
+        self.resent = 0
+        self.router_wait_s = router_wait_s
+        self._routers = bus.router_ids()
+        self._router_lost_at: float | None = None
+        self._world_grace = WORLD_GRACE_S
         self._last_done = time.perf_counter()
         # The world's liveliness token (process modes): seen alive, then gone without a
         # stop, the world is dead and the pool leaves (``world_lost``) instead of idling.
@@ -123,6 +141,10 @@ class AgentPool:
             return 0
         for rid, sub in self._subs.items():
             for key, payload in sub.drain():
+                answered = self._answered.get(rid)
+                if answered is not None and answered[0] == _digest(payload):
+                    self._answer_again(rid, answered)
+                    continue
                 try:
                     si = decode(payload, StepInput, robot=rid, max_bytes=cap)
                 except MessageError as exc:
@@ -143,11 +165,23 @@ class AgentPool:
                                  f"{'missing' if si.odometry is None else 'at step 0'}")
                     continue
                 batch.add((rid, si.step))
-                inputs.append(si)
-        inputs.sort(key=lambda s: (s.step, s.robot))
-        for si in inputs:
-            self._step(si)
+                inputs.append((si, _digest(payload)))
+        inputs.sort(key=lambda s: (s[0].step, s[0].robot))
+        for si, dig in inputs:
+            self._step(si, dig)
         return len(inputs)
+
+    def _answer_again(self, rid: int, answered: tuple[bytes, bytes | None, bytes | None]) -> None:
+        """Publish the Outgoing and StepReport of the last input again (nothing if that
+        step failed: the world marks the robot dead either way)."""
+        _, out_bytes, report_bytes = answered
+        if out_bytes is None or report_bytes is None:
+            return
+        self.resent += 1
+        log.info("robot %d: step %d's input came again: sending its answer again", rid,
+                 self.last_step[rid])
+        self.bus.publish(keys.out_key(self.run_id, rid), out_bytes)
+        self.bus.publish(keys.report_key(self.run_id, rid), report_bytes)
 
     def _poll_control(self, cap: int) -> None:
         first = next(iter(self.agents))
@@ -193,7 +227,7 @@ class AgentPool:
         log.error("robots %s: %s", list(self.agents), self.refused)
         self.stopped = True
 
-    def _step(self, si: StepInput) -> None:
+    def _step(self, si: StepInput, dig: bytes) -> None:
         agent = self.agents[si.robot]
         t0 = time.perf_counter()
         waited = t0 - self._last_done
@@ -204,6 +238,7 @@ class AgentPool:
             # marks it dead (report timeout) while the pool's other robots go on.
             self._reject(si.robot, f"step {si.step} failed: {type(exc).__name__}: {exc}")
             self.last_step[si.robot] = si.step
+            self._answered[si.robot] = (dig, None, None)
             return
         self.last_step[si.robot] = si.step
         self.steps_run += 1
@@ -220,6 +255,7 @@ class AgentPool:
         # Outgoing first, then the report the world's barrier waits on.
         out_bytes = encode(out)
         report_bytes = encode(report)
+        self._answered[si.robot] = (dig, out_bytes, report_bytes)
         self.bus.publish(keys.out_key(self.run_id, si.robot), out_bytes)
         self.bus.publish(keys.report_key(self.run_id, si.robot), report_bytes)
         done = time.perf_counter()
@@ -253,15 +289,41 @@ class AgentPool:
 
     def _world_gone(self, now: float) -> bool:
         """Whether the world's token ended ``WORLD_GRACE_S`` ago with no stop since (the
-        grace lets a stop published just before a normal exit arrive)."""
+        grace lets a stop published just before a normal exit arrive).
+
+        The token also ends when the router goes: then the pool waits up to
+        ``router_wait_s`` for the router and, once it is back, as long again for the
+        world's token to return (the world resumes the step it was at and sends its input
+        again). Past the first wait it sets ``router_lost``.
+        """
         if self._world is None:
             return False
         for _, alive in self._world.drain():
             if alive:
                 self._world_seen, self._world_gone_at = True, None
+                self._world_grace = WORLD_GRACE_S
+                self._routers, self._router_lost_at = self.bus.router_ids(), None
             elif self._world_seen and self._world_gone_at is None:
                 self._world_gone_at = now
-        return self._world_gone_at is not None and now - self._world_gone_at > WORLD_GRACE_S
+        if self._world_gone_at is None:
+            return False
+        routers = self.bus.router_ids()
+        if not routers:
+            if self._router_lost_at is None:
+                self._router_lost_at = now
+                log.warning("robots %s: lost the router; waiting up to %.0f s for it",
+                            list(self.agents), self.router_wait_s)
+            if now - self._router_lost_at > self.router_wait_s:
+                self.router_lost = True
+                return True
+            return False
+        if self._router_lost_at is not None or routers != self._routers:
+            log.warning("robots %s: the router is back; waiting for the world",
+                        list(self.agents))
+            self._routers, self._router_lost_at = routers, None
+            self._world_gone_at, self._world_grace = now, self.router_wait_s
+            return False
+        return now - self._world_gone_at > self._world_grace
 
     def serve(self, idle_timeout_s: float | None = None) -> bool:
         """Step agents as inputs arrive until the world says stop (or an idle timeout).
@@ -281,9 +343,9 @@ class AgentPool:
                 self.poll()  # a stop that came in the grace wins
                 if not self.stopped:
                     self.world_lost = True
-                    self.router_lost = not self.bus.router_connected()
-                    log.warning("the world server is gone (its liveliness token ended "
-                                "without a stop)")
+                    if not self.router_lost:
+                        log.warning("the world server is gone (its liveliness token ended "
+                                    "without a stop)")
                     return False
             if idle_timeout_s is not None and time.monotonic() - last > idle_timeout_s:
                 log.warning("no input for %.0f s: stopping", idle_timeout_s)

@@ -156,16 +156,25 @@ def test_pool_runs_a_step_once_and_reports_its_rejections():
     bus.publish(keys.in_key("r1", 0), b"garbage")
     assert pool.poll() == 1
     assert pool.rejected == 2 and pool.rejected_by_robot == {0: 2, 1: 0}
+    first = [p for _, p in reports.drain()]
     odo = Odometry(dx=0.5, dy=0.0, dtheta=0.0, sigma_xy=0.05, sigma_theta=0.01)
-    bus.publish(keys.in_key("r1", 0), si)  # a step already run
+    # The step just run, sent again byte for byte (the world does after a router outage):
+    # answered again with the same bytes, not stepped again, not a rejection.
+    bus.publish(keys.in_key("r1", 0), si)
+    assert pool.poll() == 0 and pool.steps_run == 1 and pool.rejected == 2
+    assert [p for _, p in reports.drain()] == first
+    bus.publish(keys.in_key("r1", 0), encode(step_input(0, 0, contacts=[1])))  # step 0 again,
+    # other bytes: not the world's
     bus.publish(keys.in_key("r1", 0), encode(step_input(0, 2, odometry=odo)))  # a skip
     bus.publish(keys.in_key("r1", 0), encode(step_input(0, 1)))  # no odometry after step 0
     assert pool.poll() == 0
+    assert reports.drain() == []
     bus.publish(keys.in_key("r1", 0), encode(step_input(0, 1, odometry=odo)))
     assert pool.poll() == 1
     got = [decode(p, StepReport, robot=0) for _, p in reports.drain()]
-    assert [(r.step, r.metrics.rejected) for r in got] == [(0, 2), (1, 5)]
-    assert pool.rejected_by_robot == {0: 5, 1: 0}
+    assert [(r.step, r.metrics.rejected) for r in got] == [(1, 5)]
+    assert [decode(p, StepReport, robot=0).metrics.rejected for p in first] == [2]
+    assert pool.rejected_by_robot == {0: 5, 1: 0} and pool.resent == 1
 
 
 def test_pool_control_rules():
@@ -416,8 +425,8 @@ class ByHand:
     4's reports followed by ``watch``. A context manager: every process still up is killed
     on exit."""
 
-    def __init__(self, tmp_path, run_id: str) -> None:
-        self.tmp, self.run_id = tmp_path, run_id
+    def __init__(self, tmp_path, run_id: str, extra: tuple[str, ...] = ()) -> None:
+        self.tmp, self.run_id, self.extra = tmp_path, run_id, list(extra)
         self.procs: dict[str, subprocess.Popen] = {}
         self.watch: StepWatch | None = None
         self.logs = {n: open(tmp_path / f"{n}.log", "w+") for n in ("world", "a", "b")}
@@ -436,7 +445,7 @@ class ByHand:
         line = self.procs["router"].stdout.readline()
         self.endpoint = re.search(r"router listening on (\S+)", line).group(1)
         common = ["default.yaml", *set_args(LIGHT), "--connect", self.endpoint,
-                  "--run-id", run_id]
+                  "--run-id", run_id, *self.extra]
         self.procs["world"] = _popen(["world", *common, "--steps", "400", "--out",
                                       str(tmp_path / "run")], self.logs["world"])
         self.procs["a"] = _popen(["agent", *common, "--robots", "0-2"], self.logs["a"])
@@ -527,14 +536,52 @@ def test_a_run_whose_every_robot_died_stops_and_says_so(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_every_process_names_the_router_when_it_dies(tmp_path):
-    """The by-hand topology; the router is SIGKILLed at about step 60 of 400: the world
-    exits 6 and both agents exit 6 within 5 s, each naming the router (the robots' tokens
-    vanish with the router: without the check the world would take them all for dead)."""
-    with ByHand(tmp_path, "routerkill") as run:
+    """The by-hand topology with ``--router-wait 3``; the router is SIGKILLed at about step
+    60 of 400 and not started again: the world and both agents exit 6 after waiting for it,
+    within the wait plus 5 s, each naming the router (the robots' tokens vanish with the
+    router: without the check the world would take them all for dead)."""
+    with ByHand(tmp_path, "routerkill", extra=("--router-wait", "3")) as run:
         codes, took = run.kill_at(60, "router", ("world", "a", "b"))
     assert codes == {"world": 6, "a": 6, "b": 6}, codes
-    assert took < 5.0, took
+    assert 3.0 < took < 3.0 + 5.0, took
     for n in ("world", "a", "b"):
         text = run.log(n)
-        assert "lost the router" in text and (n == "world" or run.endpoint in text), text
+        assert "lost the router" in text and "did not come back within 3 s" in text, text
+        assert n == "world" or run.endpoint in text, text
     assert not (tmp_path / "run" / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_a_router_started_again_within_the_wait_changes_no_estimate(tmp_path):
+    """``ddfsim run`` (pool mode, access control on): the router is SIGKILLed once robot 4
+    reported step 24 of 100; the launcher starts it again on the same endpoint, world and
+    agents resume the step they were at (inputs and answers lost with the router are sent
+    again), and the run completes with final_estimates.json byte for byte the undisturbed
+    memory run's; no step is lost or doubled, no robot is dead, and the summary says when
+    the router was down."""
+    la = launcher(tmp_path, "pool", LIGHT, steps=100)
+    watch = None
+    try:
+        la.start()
+        watch = StepWatch(la.endpoint, la.run_id, 4, auth(la))
+        watch.wait_step(24, timeout_s=120)
+        watch.close()
+        watch = None
+        os.kill(la.child("router").pid, signal.SIGKILL)
+        summary = la.wait()
+    finally:
+        la.stop()
+        if watch is not None:
+            watch.close()
+    assert summary["steps"] == 100 and summary["dead_robots"] == []
+    assert summary["messages_rejected"] == 0
+    outages = summary["router_outages"]
+    assert len(outages) == 1 and 24 <= outages[0]["step"] <= 27, outages
+    routers = [p for p in summary["processes"] if p["role"] == "router"]
+    assert [p["exit_code"] for p in routers] == [-signal.SIGKILL, 0]
+    assert "starting it again on " + la.endpoint in la.stream.text()
+    assert (la.out / "final_estimates.json").read_bytes() == (
+        memory_run() / "final_estimates.json").read_bytes()
+    rows = (la.out / "metrics.csv").read_text().splitlines()[1:]
+    assert sorted(tuple(map(int, r.split(",")[:2])) for r in rows) == [
+        (k, r) for k in range(100) for r in range(5)]

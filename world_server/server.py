@@ -12,6 +12,7 @@ An adapter over the pure world: it takes a Bus, never opens one itself.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections.abc import Callable
@@ -47,6 +48,9 @@ class ServerOptions:
 
     report_timeout_s: float = 30.0  # s; a live agent silent this long is marked dead
     join_timeout_s: float = 60.0  # s; to wait for every agent's liveliness token
+    # s; a lost router may come back this long after it went (``ddfsim run`` restarts it),
+    # and after it is back the robots' tokens this long after that.
+    router_wait_s: float = 15.0
     wait_for_tokens: bool = True  # False in memory mode, where no agent declares one
     pump: Callable[[], None] | None = None  # memory mode: step the in-process agents
     on_step: Callable[[int], None] | None = None  # progress callback
@@ -62,9 +66,23 @@ class Counters:
     reject_reasons: list[str] = field(default_factory=list)
 
 
+# s; a robot's token gone this long while the router stayed the same is the robot's death,
+# not an outage (zenoh may report the tokens' end a moment before the router's).
+TOKEN_GRACE_S = 0.25
+# s; after a router outage, how often a step's input is sent again to a robot that has
+# not answered it (the first copy, or the answer, may have been lost with the router).
+RESEND_S = 0.5
+
+
+def digest(payload: bytes) -> bytes:
+    """What tells an identical retransmission from another message of the same step."""
+    return hashlib.blake2b(payload, digest_size=16).digest()
+
+
 class RouterLostError(RuntimeError):
-    """The world's session lost its router: robots whose tokens went with it are not dead,
-    the mesh is. The run stops here (nothing waits for the router to come back yet)."""
+    """The world's session lost its router and it did not come back within
+    ``ServerOptions.router_wait_s``: robots whose tokens went with it are not dead, the
+    mesh is. The run stops here."""
 
 
 class AllRobotsDeadError(RuntimeError):
@@ -102,6 +120,14 @@ class WorldServer:
         self._token = bus.declare_token(keys.world_key(run_id)) if self.opt.wait_for_tokens \
             else None
         self._alive_ids: set[int] = set()
+        self._lost_token_at: dict[int, float] = {}  # robot -> monotonic s its token ended
+        self._routers = bus.router_ids()
+        # Per robot: the step and encoded bytes of the last input sent (to send it again
+        # after a router outage) and the digests of the messages kept for a step (an
+        # identical copy is a retransmission, not a duplicate).
+        self._inputs: dict[int, tuple[int, bytes]] = {}
+        self._digests: dict[tuple[str, int, int], bytes] = {}
+        self.router_outages: list[dict] = []
         self._pending_reports: dict[tuple[int, int], StepReport] = {}
         self._pending_outs: dict[tuple[int, int], Outgoing] = {}
         # Last cumulative Metrics.rejected of each robot: what its agent process dropped.
@@ -122,8 +148,10 @@ class WorldServer:
                 continue
             if alive:
                 self._alive_ids.add(rid)
+                self._lost_token_at.pop(rid, None)
             else:
                 self._alive_ids.discard(rid)
+                self._lost_token_at.setdefault(rid, time.monotonic())
 
     def _drain_agents(self, step: int | None = None) -> None:
         """Decode what the agents sent; with ``step``, only messages of that step are kept
@@ -143,6 +171,11 @@ class WorldServer:
                 except MessageError as exc:
                     self._reject(key, str(exc))
                     continue
+                tag = (kind.__name__, rid, msg.step)
+                if self._digests.get(tag) == digest(payload):
+                    # The agent answered an input sent again after a router outage: the
+                    # same bytes as kept (or gated, a step ago), nothing new.
+                    continue
                 if step is not None and msg.step != step:
                     self._reject(key, f"{kind.__name__} for step {msg.step} while at {step}")
                     continue
@@ -150,6 +183,7 @@ class WorldServer:
                     self._reject(key, f"duplicate {kind.__name__} for step {msg.step}")
                     continue
                 store[(rid, msg.step)] = msg
+                self._digests[tag] = digest(payload)
 
     def wait_for_agents(self) -> None:
         """Block until every robot's liveliness token is seen (process modes)."""
@@ -177,7 +211,18 @@ class WorldServer:
         before dying keeps that step and is marked dead from the next one.
         """
         deadline = time.monotonic() + self.opt.report_timeout_s
+        recovering_until = None  # after an outage: the robots' tokens may still return
+        resend_at = None
         while True:
+            if self.opt.wait_for_tokens and self.bus.router_ids() != self._routers:
+                # The router went (and maybe came back under a new id): no robot is dead
+                # for that. Wait for it, then give every robot the outage's wait to come
+                # back and answer this step, its input sent again until it does.
+                self._wait_for_router(step)
+                now = time.monotonic()
+                recovering_until = now + self.opt.router_wait_s
+                deadline = max(deadline, recovering_until + self.opt.report_timeout_s)
+                resend_at = now
             if self.opt.wait_for_tokens:
                 self._drain_alive()
             self._drain_agents(step)
@@ -186,23 +231,45 @@ class WorldServer:
                 for r in sorted(self.live)
                 if (r, step) not in self._pending_reports or (r, step) not in self._pending_outs
             ]
+            now = time.monotonic()
             if self.opt.wait_for_tokens:
-                gone = [r for r in waiting if r not in self._alive_ids]
-                if gone and not self.bus.router_connected():
-                    raise RouterLostError(f"lost the router at step {step} (robots "
-                                          f"{gone} vanished with it)")
-                for rid in gone:
-                    self._mark_dead(rid, step, "liveliness token gone")
+                gone = [r for r in waiting if r not in self._alive_ids
+                        and now - self._lost_token_at.get(r, now) >= TOKEN_GRACE_S]
+                if gone and (recovering_until is None or now > recovering_until) \
+                        and self.bus.router_ids() == self._routers:
+                    for rid in gone:
+                        self._mark_dead(rid, step, "liveliness token gone")
                 waiting = [r for r in waiting if r in self.live]
             if not waiting:
                 return
-            if time.monotonic() > deadline:
-                if self.opt.wait_for_tokens and not self.bus.router_connected():
-                    raise RouterLostError(f"lost the router at step {step}")
+            if resend_at is not None and now >= resend_at:
+                for rid in waiting:
+                    sent = self._inputs.get(rid)
+                    if rid in self._alive_ids and sent is not None and sent[0] == step:
+                        self.bus.publish(keys.in_key(self.run_id, rid), sent[1])
+                resend_at = now + RESEND_S
+            if now > deadline:
                 for rid in waiting:
                     self._mark_dead(rid, step, f"no report within {self.opt.report_timeout_s} s")
                 return
             self._reports.wait(0.02)
+
+    def _wait_for_router(self, step: int) -> None:
+        """Block until the session has a router again (a new one, or the same one after a
+        short break); raise RouterLostError past ``router_wait_s``. Logs the outage and
+        keeps it for the summary."""
+        lost = time.monotonic()
+        log.warning("step %d: lost the router; waiting up to %.0f s for it to come back",
+                    step, self.opt.router_wait_s)
+        while not self.bus.router_connected():
+            if time.monotonic() - lost > self.opt.router_wait_s:
+                raise RouterLostError(f"lost the router at step {step}; it did not come "
+                                      f"back within {self.opt.router_wait_s:g} s")
+            time.sleep(0.02)
+        self._routers = self.bus.router_ids()
+        down = time.monotonic() - lost
+        self.router_outages.append({"step": step, "down_s": round(down, 3)})
+        log.warning("step %d: the router is back after %.1f s; resuming the step", step, down)
 
     def _mark_dead(self, rid: int, step: int, why: str) -> None:
         if rid in self.live:
@@ -234,7 +301,9 @@ class WorldServer:
                     si, contacts=[c for c in si.contacts if c in self.live]
                 )
             inbound[rid] = (sum(n for _, n in msgs), len(msgs))
-            self.bus.publish(keys.in_key(self.run_id, rid), encode(si))
+            payload = encode(si)
+            self._inputs[rid] = (k, payload)
+            self.bus.publish(keys.in_key(self.run_id, rid), payload)
         for rid, msgs in delivered.items():
             if rid not in self.live:
                 self.counters.messages_dropped += len(msgs)
@@ -280,6 +349,8 @@ class WorldServer:
             del self._pending_reports[key]
         for key in [key for key in self._pending_outs if key[1] <= k]:
             del self._pending_outs[key]
+        for tag in [tag for tag in self._digests if tag[2] < k]:
+            del self._digests[tag]
         return reports
 
     def run(self) -> dict:
@@ -347,6 +418,8 @@ class WorldServer:
                 ws, inbound = nxt, nxt_inbound
         wall = time.perf_counter() - wall_start
         self.recorder.extra["agent_messages_rejected"] = sum(self.agent_rejected.values())
+        if self.router_outages:
+            self.recorder.extra["router_outages"] = self.router_outages
         return self.recorder.finish(
             counters=self.counters,
             dead_since=self.dead_since,
