@@ -29,7 +29,7 @@ import numpy as np
 # The wire schema's version, in every message's ``v``: decode refuses any other, so two
 # processes built from different schemas fail loudly instead of misreading each other.
 # Raised whenever a message's fields or their meaning change.
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 MAX_FRAME = 65535
 """The largest sensor frame index a StepInput may carry (``StepInput.frames``)."""
@@ -150,6 +150,9 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     (m,) int64 sensor frame of each measurement within the step, in time order (0, 1, ...;
     None = one frame): a frame reports each landmark at most once, two frames of one step
     may report the same landmark (a camera faster than the step, as in MRCLAM).
+    ``resume_from``: set on the first input of a robot the world re-admits after it died
+    (robot_agent/checkpoint.py): the last step it completed before, from whose pose
+    ``odometry`` runs (the motion of the steps it missed, composed); None: from step - 1.
     """
 
     v: int
@@ -164,6 +167,7 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     landmark_ids: Array | None = None
     start: list[float] | None = None
     frames: Array | None = None
+    resume_from: int | None = None
 
 
 class MapRef(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -486,6 +490,10 @@ def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
         _check_sigma(msg.sigma_bearing, "StepInput.sigma_bearing")
         _check_sigma(msg.sigma_range, "StepInput.sigma_range")
         o = msg.odometry
+        if msg.resume_from is not None and not (
+                0 <= msg.resume_from < msg.step - 1 and o is not None):
+            raise MessageError(f"StepInput.resume_from: {msg.resume_from} must be in "
+                               f"0..step - 2 ({msg.step - 2}), with odometry")
         if o is not None:
             _check_magnitude([o.dx, o.dy, o.dtheta], "StepInput.odometry")
             for name, v in (("sigma_xy", o.sigma_xy), ("sigma_theta", o.sigma_theta),

@@ -32,6 +32,11 @@ When the router goes, so does the world's token: the agent waits up to ``--route
 seconds for the router and then for the world; the world resumes the step it was at and
 sends its input again, and an agent that had already stepped it sends the same answer
 again (never a second step).
+
+``--checkpoint-dir DIR``: each robot's inputs are journaled there (robot_agent/checkpoint.py).
+An agent started again with the same DIR (same run id and config) replays its journal
+before it declares its token; the world sees the token return, re-admits the robot from
+the next step and sends it the motion it missed since its last completed step.
 """
 
 from __future__ import annotations
@@ -110,6 +115,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="this process's credentials (agent-N.json or pool-A-B.json of "
                    "`ddfsim credentials`) for a router with access control")
     add_router_wait_argument(p)
+    p.add_argument("--checkpoint-dir", type=Path, default=None, metavar="DIR",
+                   help="journal each robot's inputs in DIR (robot_<id>.journal); started again "
+                   "after a crash, the agent replays it and the world re-admits the robot")
+    p.add_argument("--checkpoint-every", type=int, default=10, metavar="N",
+                   help="fsync the journals every N steps (default 10; each step reaches the "
+                   "OS at once, so a killed process loses nothing)")
     p.add_argument("--idle-timeout", type=float, default=600.0, metavar="S",
                    help="exit (code 1) when no input came for S seconds; 0 = wait forever "
                    "(default 600)")
@@ -169,7 +180,9 @@ def run(args: argparse.Namespace) -> int:
             )
     try:
         pool = AgentPool(cfg, robots, bus, args.run_id, declare_tokens=True, debug=args.debug,
-                         on_step=on_step, router_wait_s=args.router_wait)
+                         on_step=on_step, router_wait_s=args.router_wait,
+                         checkpoint_dir=args.checkpoint_dir,
+                         checkpoint_every=args.checkpoint_every)
         print(f"{name}: ready on run {args.run_id} via {args.connect}", flush=True)
         stopped = pool.serve(idle_timeout_s=args.idle_timeout or None)
         if pool.refused is not None:

@@ -86,6 +86,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-router-restart", dest="restart_router", action="store_false",
                    help="pool / processes: a router that exits mid-run ends the run (world "
                    "and agents exit 6 after --router-wait)")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="pool / processes: agents journal their inputs in DIR/checkpoints "
+                   "(fsynced every N steps), so an agent started again with the printed "
+                   "command resumes and rejoins (default 0: off)")
     p.add_argument("--out", type=Path, default=None,
                    help="run folder (default: runs/<config>_s<seed>)")
     p.add_argument("--force", action="store_true",
@@ -164,6 +168,7 @@ def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
         detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
         rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet, force=args.force,
         acl=args.acl, router_wait_s=args.router_wait, restart_router=args.restart_router,
+        checkpoint_every=args.checkpoint_every,
     )
 
 

@@ -196,6 +196,7 @@ class Launcher:
     join_timeout_s: float | None = None
     router_wait_s: float | None = None  # --router-wait of world and agents (None: theirs)
     restart_router: bool = True  # start a router that exited mid-run again, same endpoint
+    checkpoint_every: int = 0  # > 0: agents journal their inputs in out/checkpoints
     rerun: str = "none"
     rerun_url: str | None = None
     quiet: bool = False
@@ -303,6 +304,9 @@ class Launcher:
             cmd.append("--debug")
         else:
             cmd += ["--idle-timeout", "0"]
+        if self.checkpoint_every > 0:
+            cmd += ["--checkpoint-dir", str(self.out / "checkpoints"),
+                    "--checkpoint-every", str(self.checkpoint_every)]
         return cmd + self._router_wait()
 
     def _router_wait(self) -> list[str]:

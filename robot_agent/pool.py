@@ -30,7 +30,7 @@ from common.messages import (
     decode,
     encode,
 )
-from robot_agent import kernels
+from robot_agent import checkpoint, kernels
 from robot_agent.agent import Agent
 from robot_agent.decoded_maps import DecodedMaps
 
@@ -73,9 +73,16 @@ class AgentPool:
         debug: bool = False,
         on_step=None,
         router_wait_s: float = ROUTER_WAIT_S,
+        checkpoint_dir=None,
+        checkpoint_every: int = 10,
     ) -> None:
         """``on_step(agent, step_input, report)``: called after each agent step (the debug
-        viewer stream hooks in here; the pool stays free of viewer code)."""
+        viewer stream hooks in here; the pool stays free of viewer code).
+
+        ``checkpoint_dir``: each robot's journal of inputs (robot_agent/checkpoint.py),
+        fsynced every ``checkpoint_every`` steps. A journal of this run and config found
+        there is replayed before the tokens are declared, so a restarted process comes back
+        as it was and the world re-admits it (``StepInput.resume_from``)."""
         if not robot_ids:
             raise ValueError("robot_ids: an agent pool needs at least one robot")
         self.cfg = cfgmod.agent_config(cfg)  # never the world's seed
@@ -88,15 +95,10 @@ class AgentPool:
         # One numpy form per received map version for all of this pool's agents: a version
         # reaches many of them, and each decoded and factored its own copy.
         self.maps = DecodedMaps()
+        self._agent_cfg = cfg
         self.agents = {rid: Agent(rid, cfg, self.maps) for rid in sorted(robot_ids)}
         self._subs = {rid: bus.subscribe(keys.in_key(run_id, rid)) for rid in self.agents}
         self._control = bus.subscribe(keys.control_key(run_id))
-        # Tokens last: see the module docstring.
-        self._tokens = (
-            [bus.declare_token(keys.alive_key(run_id, rid)) for rid in self.agents]
-            if declare_tokens
-            else []
-        )
         self.rejected = 0
         self.rejected_by_robot = {rid: 0 for rid in self.agents}
         self.stopped = False
@@ -122,6 +124,93 @@ class AgentPool:
         self._world_gone_at: float | None = None
         self.world_lost = False
         self.router_lost = False  # the world's token went because the router did
+        self.checkpoint_dir = checkpoint_dir
+        self.checkpoint_every = checkpoint_every
+        self._journals: dict[int, checkpoint.Journal] = {}
+        self._digest = checkpoint.config_digest(yaml.safe_dump(
+            cfgmod.to_dict(self.cfg), sort_keys=False))
+        self.restored: dict[int, int] = {}  # robot -> the step its journal brought it to
+        if checkpoint_dir is not None:
+            for rid in self.agents:
+                why = self._restore(rid)
+                if why is not None and checkpoint.journal_path(checkpoint_dir, rid).exists():
+                    log.warning("robot %d: starts afresh: %s", rid, why)
+        # Tokens last: see the module docstring.
+        self._tokens = (
+            {rid: bus.declare_token(keys.alive_key(run_id, rid)) for rid in self.agents}
+            if declare_tokens
+            else {}
+        )
+
+    # --- checkpoints -----------------------------------------------------------------
+
+    def _restore(self, rid: int, upto: int | None = None) -> str | None:
+        """Rebuild robot ``rid`` from its journal (steps up to ``upto``; None: all);
+        returns why it could not (None when the agent now holds the journal's last step,
+        or ``upto``). The journal is reopened after the last step replayed."""
+        if self.checkpoint_dir is None:
+            return "no checkpoint (--checkpoint-dir)"
+        path = checkpoint.journal_path(self.checkpoint_dir, rid)
+        if not path.exists():
+            return f"no checkpoint ({path})"
+        agent = Agent(rid, self._agent_cfg, self.maps)
+        prev, keep = -1, None
+        try:
+            for payload, end in checkpoint.read(path, self.run_id, rid, self._digest,
+                                                self.cfg.comms.max_message_bytes):
+                si = decode(payload, StepInput, robot=rid,
+                            max_bytes=self.cfg.comms.max_message_bytes)
+                if upto is not None and si.step > upto:
+                    break
+                chained = (si.step == prev + 1 and si.resume_from is None) or (
+                    si.resume_from is not None and si.resume_from == prev)
+                if not chained:
+                    return f"{path}: step {si.step} does not follow step {prev}"
+                agent.step(si)
+                prev, keep = si.step, end
+        except (OSError, ValueError, MessageError) as exc:
+            # JournalError is a ValueError; a step that fails is one too (or a gtsam error).
+            return f"{path}: {exc}"
+        except Exception as exc:  # noqa: BLE001 - a journal is input: it must not end the pool
+            return f"{path}: replay failed: {type(exc).__name__}: {exc}"
+        if keep is None or (upto is not None and prev != upto):
+            return f"{path} reaches step {prev}, not {upto}"
+        old = self._journals.pop(rid, None)
+        if old is not None:
+            old.close()
+        self._journals[rid] = checkpoint.Journal.reopen(path, keep, self.checkpoint_every)
+        self.agents[rid] = agent
+        self.last_step[rid] = prev
+        self._answered.pop(rid, None)
+        self.restored[rid] = prev
+        log.warning("robot %d: rebuilt from its checkpoint %s up to step %d", rid, path, prev)
+        return None
+
+    def _journal(self, si: StepInput, payload: bytes) -> None:
+        """Append ``payload`` (the input just stepped) to the robot's journal; step 0 starts
+        a new one."""
+        if self.checkpoint_dir is None:
+            return
+        rid = si.robot
+        if si.step == 0 or rid not in self._journals:
+            old = self._journals.pop(rid, None)
+            if old is not None:
+                old.close()
+            self._journals[rid] = checkpoint.Journal.create(
+                self.checkpoint_dir, rid, self.run_id, self._digest, self.checkpoint_every)
+        self._journals[rid].append(payload)
+
+    def _resumable(self, si: StepInput) -> str | None:
+        """Make robot ``si.robot`` hold step ``si.resume_from`` for a resume input (rebuilt
+        from its journal if it holds another step); returns why it cannot (None: it can)."""
+        rid, r = si.robot, si.resume_from
+        if self.last_step[rid] == r:
+            return None
+        why = self._restore(rid, upto=r)
+        if why is None:
+            return None
+        return (f"the world resumes it after step {r}, but it holds step "
+                f"{self.last_step[rid]} and {why}")
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1
@@ -155,6 +244,26 @@ class AgentPool:
                 # second copy in this batch, a skip) is not the world's and is dropped.
                 # So is a step that contradicts itself (odometry exactly after step 0),
                 # which the agent would otherwise fail on.
+                if si.resume_from is not None and (rid, si.step) not in batch \
+                        and si.step > self.last_step[rid]:
+                    # Re-admitted after it died: the odometry runs from resume_from.
+                    why = self._resumable(si)
+                    if why is not None:
+                        self._reject(rid, f"input for step {si.step} on {key}: {why}")
+                        # It cannot be this robot again: its token goes, so the world
+                        # marks it dead at once instead of waiting out the report timeout.
+                        tok = self._tokens.pop(rid, None)
+                        if tok is not None:
+                            tok.undeclare()
+                        continue
+                    batch.add((rid, si.step))
+                    inputs.append((si, _digest(payload), payload))
+                    continue
+                if si.step == 0 and rid in self.restored and self.last_step[rid] >= 0:
+                    # A run of the same id from step 0: the journal was of another run.
+                    self.agents[rid] = Agent(rid, self._agent_cfg, self.maps)
+                    self.last_step[rid] = -1
+                    del self.restored[rid]
                 expected = self.last_step[rid] + 1
                 if si.step != expected or (rid, si.step) in batch:
                     self._reject(rid, f"input for step {si.step} on {key}, expected step "
@@ -165,10 +274,10 @@ class AgentPool:
                                  f"{'missing' if si.odometry is None else 'at step 0'}")
                     continue
                 batch.add((rid, si.step))
-                inputs.append((si, _digest(payload)))
+                inputs.append((si, _digest(payload), payload))
         inputs.sort(key=lambda s: (s[0].step, s[0].robot))
-        for si, dig in inputs:
-            self._step(si, dig)
+        for si, dig, payload in inputs:
+            self._step(si, dig, payload)
         return len(inputs)
 
     def _answer_again(self, rid: int, answered: tuple[bytes, bytes | None, bytes | None]) -> None:
@@ -227,7 +336,7 @@ class AgentPool:
         log.error("robots %s: %s", list(self.agents), self.refused)
         self.stopped = True
 
-    def _step(self, si: StepInput, dig: bytes) -> None:
+    def _step(self, si: StepInput, dig: bytes, payload: bytes) -> None:
         agent = self.agents[si.robot]
         t0 = time.perf_counter()
         waited = t0 - self._last_done
@@ -256,6 +365,8 @@ class AgentPool:
         out_bytes = encode(out)
         report_bytes = encode(report)
         self._answered[si.robot] = (dig, out_bytes, report_bytes)
+        # Before the answer: the journal holds every step the world may have taken.
+        self._journal(si, payload)
         self.bus.publish(keys.out_key(self.run_id, si.robot), out_bytes)
         self.bus.publish(keys.report_key(self.run_id, si.robot), report_bytes)
         done = time.perf_counter()
@@ -360,10 +471,14 @@ class AgentPool:
         return self.refused is None
 
     def close(self) -> None:
-        """Withdraw the liveliness tokens and close the subscriptions (idempotent)."""
-        for tok in self._tokens:
+        """Withdraw the liveliness tokens, close the subscriptions and journals
+        (idempotent)."""
+        for tok in self._tokens.values():
             tok.undeclare()
-        self._tokens = []
+        self._tokens = {}
+        for journal in self._journals.values():
+            journal.close()
+        self._journals = {}
         for sub in (*self._subs.values(), self._control):
             sub.close()
         if self._world is not None:

@@ -36,6 +36,7 @@ from common.messages import (
 )
 from common.rng import generator
 from world_server.comms import MessageQueue
+from world_server.missed_motion import missed_odometry
 from world_server.recorder import Recorder
 from world_server.world import World
 
@@ -128,6 +129,14 @@ class WorldServer:
         self._inputs: dict[int, tuple[int, bytes]] = {}
         self._digests: dict[tuple[str, int, int], bytes] = {}
         self.router_outages: list[dict] = []
+        # Re-admission of robots that died and came back (their token returned): the last
+        # step gated from each robot, the odometry of the steps a dead one missed, and
+        # each rejoin (for the summary).
+        self._gated: dict[int, int] = {}
+        self._missed: dict[int, list] = {}
+        self._odometry_sent: dict[int, object] = {}
+        self.rejoined: dict[int, list[dict]] = {}
+        self._returned: set[int] = set()  # dead robots whose token came back since
         self._pending_reports: dict[tuple[int, int], StepReport] = {}
         self._pending_outs: dict[tuple[int, int], Outgoing] = {}
         # Last cumulative Metrics.rejected of each robot: what its agent process dropped.
@@ -149,6 +158,8 @@ class WorldServer:
             if alive:
                 self._alive_ids.add(rid)
                 self._lost_token_at.pop(rid, None)
+                if rid in self.dead_since:
+                    self._returned.add(rid)  # a fresh session: it may be re-admitted
             else:
                 self._alive_ids.discard(rid)
                 self._lost_token_at.setdefault(rid, time.monotonic())
@@ -275,15 +286,44 @@ class WorldServer:
         if rid in self.live:
             self.live.discard(rid)
             self.dead_since[rid] = step
+            # The odometry of the step it did not complete is the first it missed.
+            self._missed[rid] = [self._odometry_sent[rid]] if rid in self._odometry_sent \
+                else []
             log.warning("robot %d dead from step %d: %s", rid, step, why)
 
     # --- the tick loop -------------------------------------------------------------
+
+    def _readmit(self, ws) -> dict[int, int]:
+        """Robots dead whose token is back (a restarted or resumed agent process): live
+        again from step ``ws.step``; returns each one's resume step (its last gated step,
+        from which its first input's odometry runs). One that never completed a step, or
+        died at the step before, is not re-admitted (yet)."""
+        if not self.opt.wait_for_tokens:
+            return {}
+        self._drain_alive()
+        for rid in self.dead_since:
+            self._missed.setdefault(rid, []).append(ws.odometry[rid])
+        back: dict[int, int] = {}
+        for rid in sorted(set(self.dead_since) & self._alive_ids & self._returned):
+            r = self._gated.get(rid)
+            if r is None or r != self.dead_since[rid] - 1 or r >= ws.step - 1:
+                continue
+            back[rid] = r
+            self._returned.discard(rid)
+            dead_from = self.dead_since.pop(rid)
+            self.live.add(rid)
+            self.rejoined.setdefault(rid, []).append(
+                {"dead_from": dead_from, "back_from": ws.step})
+            log.warning("robot %d rejoins at step %d (dead from step %d; it resumes after "
+                        "step %d)", rid, ws.step, dead_from, r)
+        return back
 
     def _send_inputs(self, ws) -> dict[int, tuple[int, int]]:
         """Publish step ``ws.step``'s StepInput to every live robot; returns, per robot,
         the (bytes, count) of the map messages delivered to it in that input."""
         cfg = self.cfg
         k = ws.step
+        back = self._readmit(ws)
         delivered = self.queue.deliver(k)
         inbound: dict[int, tuple[int, int]] = {}
         for rid in sorted(self.live):
@@ -295,6 +335,11 @@ class WorldServer:
                 known_association=cfg.association.mode == "known",
                 known_start=cfg.agent.known_start,
             )
+            self._odometry_sent[rid] = ws.odometry[rid]
+            if rid in back:
+                # The motion since its last completed step, composed, from that pose.
+                si = msgspec.structs.replace(si, resume_from=back[rid],
+                                             odometry=missed_odometry(self._missed.pop(rid)))
             if any(c not in self.live for c in si.contacts):
                 # A dead robot's body is no contact: nobody should send to it.
                 si = msgspec.structs.replace(
@@ -330,6 +375,7 @@ class WorldServer:
                 self._mark_dead(rid, k, "inconsistent report")
                 continue
             reports[rid] = rep
+            self._gated[rid] = k
             self.agent_rejected[rid] = rep.metrics.rejected
             # The robot's own condensed map, when it sent one (to score its consistency).
             for cm in out.maps:
@@ -420,6 +466,8 @@ class WorldServer:
         self.recorder.extra["agent_messages_rejected"] = sum(self.agent_rejected.values())
         if self.router_outages:
             self.recorder.extra["router_outages"] = self.router_outages
+        if self.rejoined:
+            self.recorder.extra["rejoined"] = {str(r): v for r, v in sorted(self.rejoined.items())}
         return self.recorder.finish(
             counters=self.counters,
             dead_since=self.dead_since,
@@ -503,6 +551,13 @@ def summary_table(summary: dict) -> str:
     if summary.get("relabels") or summary.get("bad_relabels"):
         rows.insert(-1, ("relabels applied (bad ones dropped)",
                          f"{summary['relabels']} ({summary.get('bad_relabels', 0)})"))
+    if summary.get("rejoined"):
+        rows.append(("rejoined (dead from, back from)", "; ".join(
+            f"robot {r} " + ", ".join(f"{e['dead_from']}-{e['back_from']}" for e in ev)
+            for r, ev in summary["rejoined"].items())))
+    if summary.get("router_outages"):
+        rows.append(("router outages (step, s)", ", ".join(
+            f"{o['step']} ({o['down_s']:.1f} s)" for o in summary["router_outages"])))
     if summary.get("processes"):
         procs = summary["processes"]
         failed = [p["role"] for p in procs if p.get("exit_code") not in (0, None)]
