@@ -25,6 +25,8 @@ from typing import Any
 import yaml
 
 from common.atomic import FileTooLarge, read_capped, write_atomic
+from common.faults import Fault, FaultError
+from common.faults import parse as parse_faults
 
 LAUNCH_DIR = Path(__file__).resolve().parents[1] / "launch_configs"
 DEFAULT_CONFIG = LAUNCH_DIR / "default.yaml"
@@ -554,6 +556,34 @@ class ReplayConfig:
 
 
 @dataclass(frozen=True)
+class FaultsConfig:
+    """Faults injected at given steps (common/faults.py), so resilience is swept like any
+    other parameter. Each key: entries separated by ``;``, ROBOTS in ``--robots`` syntax.
+
+    A fault at step k acts before step k's inputs: a robot killed or stopped at k completes
+    step k - 1 and nothing after; one restarted or continued at j steps j from the pose of
+    its last completed step. ``ddfsim run --mode processes`` applies robot faults to the
+    agent processes (SIGKILL and a restart with the agent's checkpoint journal; SIGSTOP,
+    SIGCONT); the memory and pool modes emulate them in the world (the same estimates).
+    Partitions are the link model's, in every mode. Agents never see this section.
+    """
+
+    kill: str | None = _k(None, "ROBOTS@STEP; ... or null; the robots' agents die at STEP")
+    restart: str | None = _k(
+        None, "ROBOTS@STEP; ... or null; killed robots' agents come back at STEP and resume "
+        "from their last completed step")
+    stop: str | None = _k(
+        None, "ROBOTS@STEP+N; ... or null; the robots' agents hang at STEP and continue N "
+        "steps later")
+    partition: str | None = _k(
+        None, "GROUP|GROUP|...@STEP+N; ... or null; for N steps from STEP links only within "
+        "each group of robots (a robot in no group is alone)")
+    router_restart: str | None = _k(
+        None, "STEP; ... or null; the router is killed and started again at STEP (process "
+        "modes; nothing in memory mode)")
+
+
+@dataclass(frozen=True)
 class Config:
     world: WorldConfig = field(default_factory=WorldConfig)
     robots: RobotsConfig = field(default_factory=RobotsConfig)
@@ -566,6 +596,7 @@ class Config:
     association: AssociationConfig = field(default_factory=AssociationConfig)
     run: RunConfig = field(default_factory=RunConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
 
     def replace(self, **sections: Any) -> Config:
         """A copy with whole sections replaced (``cfg.replace(run=RunConfig(steps=5))``)."""
@@ -598,10 +629,12 @@ AGENT_SEED = 0
 
 
 def agent_config(cfg: Config) -> Config:
-    """``cfg`` as an agent holds it: ``run.seed`` replaced by :data:`AGENT_SEED`."""
-    if cfg.run.seed == AGENT_SEED:
+    """``cfg`` as an agent holds it: ``run.seed`` replaced by :data:`AGENT_SEED`, no
+    ``faults`` (an agent is not told what will happen to it)."""
+    if cfg.run.seed == AGENT_SEED and cfg.faults == FaultsConfig():
         return cfg
-    return cfg.replace(run=dataclasses.replace(cfg.run, seed=AGENT_SEED))
+    return cfg.replace(run=dataclasses.replace(cfg.run, seed=AGENT_SEED),
+                       faults=FaultsConfig())
 
 
 def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
@@ -838,6 +871,8 @@ def from_dict(raw: dict[str, Any], source: str = "<config>") -> Config:
                 raise ConfigError(
                     f"{source}: unknown key '{name}.{key}'{_suggest(key, list(hints))}"
                 )
+            if name == "faults" and isinstance(value, int) and not isinstance(value, bool):
+                value = str(value)  # router_restart: 80 (YAML reads a lone step as a number)
             kwargs[key] = _coerce(value, hints[key], f"{source}: {name}.{key}")
         sections[name] = cls(**kwargs)
     cfg = Config(**sections)
@@ -1133,3 +1168,13 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         "replay.until",
         f"must be 'truth' or 'odometry', got {rp.until!r}",
     )
+    try:
+        fault_schedule(cfg)
+    except FaultError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def fault_schedule(cfg: Config) -> list[Fault]:
+    """The ``faults`` section as events sorted by step (common/faults.py); FaultError
+    naming the key and entry when impossible."""
+    return parse_faults(dataclasses.asdict(cfg.faults), cfg.robots.count, cfg.run.steps)

@@ -26,6 +26,7 @@ no summary); 6 the router went away mid-run and did not come back within ``--rou
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -49,6 +50,8 @@ EXIT_ALL_DEAD = 4
 EXIT_ROUTER_LOST = 6
 EXIT_SIGTERM = 143
 MODES = ("processes", "pool")
+# The line `ddfsim world --fault-actions` prints for each fault its launcher applies.
+FAULT_PREFIX = "FAULT "
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -68,6 +71,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a live agent that sends no report for S seconds is marked dead from "
                    "that step on; the run goes on (default 30)")
     add_router_wait_argument(p)
+    p.add_argument("--fault-actions", choices=("none", "router", "all"), default="none",
+                   help="who applies the config's faults: none = the world emulates the robot "
+                   "faults and skips router restarts; router / all = it prints one line "
+                   f"'{FAULT_PREFIX}<json>' per router (and robot) fault for `ddfsim run` to "
+                   "apply to the processes (default none)")
     p.add_argument("--join-timeout", type=float, default=60.0, metavar="S",
                    help="how long to wait for every robot's liveliness token before step 0 "
                    "(default 60)")
@@ -99,6 +107,10 @@ def _progress(total: int, quiet: bool):
                   flush=True)
 
     return on_step
+
+
+def _announce_fault(fault) -> None:
+    print(FAULT_PREFIX + json.dumps(fault.describe()), flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
                 report_timeout_s=args.report_timeout,
                 join_timeout_s=args.join_timeout,
                 router_wait_s=args.router_wait,
+                fault_actions=args.fault_actions,
+                on_fault=_announce_fault,
                 wait_for_tokens=True,
                 on_step=_progress(cfg.run.steps, args.quiet),
             ),

@@ -52,6 +52,7 @@ from common.atomic import write_atomic
 from common.config import DEFAULT_CONFIG, LAUNCH_DIR, Config
 from ddfsim import outdir
 from ddfsim.cmd_agent import format_robots
+from ddfsim.cmd_world import FAULT_PREFIX
 
 ROUTER_READY = "router listening on "
 ROUTER_START_TIMEOUT_S = 30.0
@@ -225,6 +226,12 @@ class Launcher:
         outdir.check_writable(self.out)
         outdir.check_previous(self.out, self.force)
         self.config_file = config_path(self.config)
+        self.fault_actions = {"processes": "all", "pool": "router"}[self.mode] \
+            if self.mode in ("processes", "pool") else "none"
+        if self.fault_actions == "all" and self.cfg.faults.restart and \
+                self.checkpoint_every <= 0:
+            # A restarted agent rebuilds its robot from the journal.
+            self.checkpoint_every = 10
         self._lock = threading.Lock()
         self._ready = threading.Event()
         self._stopping = False
@@ -283,6 +290,8 @@ class Launcher:
         if report is not None:
             cmd += ["--report-timeout", str(report)]
         cmd += self._router_wait()
+        if any(v for v in vars(self.cfg.faults).values()):
+            cmd += ["--fault-actions", self.fault_actions]
         if self.rerun_url:
             cmd += ["--rerun-url", self.rerun_url]
         if self.quiet:
@@ -341,7 +350,41 @@ class Launcher:
                 self.endpoint = line[len(ROUTER_READY):].strip()
                 self._ready.set()
             self._emit(prefix + line)
+            if child.role == "world" and line.startswith(FAULT_PREFIX):
+                self._apply_fault(line[len(FAULT_PREFIX):])
         child.popen.stdout.close()
+
+    def _apply_fault(self, text: str) -> None:
+        """Apply one fault the world announced (``ddfsim world --fault-actions``) to the
+        processes: SIGKILL / start again / SIGSTOP / SIGCONT an agent, SIGKILL the router
+        (which :meth:`wait` then starts again)."""
+        try:
+            fault = json.loads(text)
+            kind, robots = fault["fault"], [int(r) for r in fault.get("robots", [])]
+        except (ValueError, KeyError, TypeError):
+            self._emit(f"[run] unreadable fault line from the world: {text[:200]!r}")
+            return
+        sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+        with self._lock:
+            children = list(self.children)
+        def latest(role: str) -> Child | None:
+            return next((c for c in reversed(children) if c.role == role), None)
+
+        roles = ["router"] if kind == "router_restart" else [f"agent {r}" for r in robots]
+        targets = [c for c in map(latest, roles) if c is not None]
+        if kind == "restart":
+            for r in robots:
+                self._emit(f"[run] fault at step {fault.get('step')}: starting agent {r} again")
+                self._spawn(f"agent {r}", self.agent_command([r]), tolerated=True)
+            return
+        for c in targets:
+            self._emit(f"[run] fault at step {fault.get('step')}: {kind} {c.role} (pid {c.pid})")
+            if kind in ("kill", "router_restart"):
+                c.tolerated = kind == "kill"  # the router is restarted by wait()
+            try:
+                c.popen.send_signal(sig.get(kind, signal.SIGKILL))
+            except ProcessLookupError:
+                pass
 
     def _spawn(self, role: str, argv: list[str], tolerated: bool = False) -> Child:
         env = {**os.environ, **CHILD_ENV}

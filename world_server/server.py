@@ -25,6 +25,7 @@ import yaml
 from common import config as cfgmod
 from common import keys
 from common.config import Config
+from common.faults import Fault, partition_of, same_side
 from common.messages import (
     SCHEMA_VERSION,
     Control,
@@ -55,6 +56,12 @@ class ServerOptions:
     wait_for_tokens: bool = True  # False in memory mode, where no agent declares one
     pump: Callable[[], None] | None = None  # memory mode: step the in-process agents
     on_step: Callable[[int], None] | None = None  # progress callback
+    # Who applies the config's faults (common/faults.py): "none" = the world emulates the
+    # robot faults and skips router restarts (memory mode, a world run by hand); "router" =
+    # ``on_fault`` restarts the router, robot faults emulated (pool mode); "all" =
+    # ``on_fault`` also kills, restarts, stops and continues the agent processes.
+    fault_actions: str = "none"
+    on_fault: Callable[[Fault], None] | None = None  # announce a fault to its applier
 
 
 @dataclass
@@ -137,6 +144,11 @@ class WorldServer:
         self._odometry_sent: dict[int, object] = {}
         self.rejoined: dict[int, list[dict]] = {}
         self._returned: set[int] = set()  # dead robots whose token came back since
+        self.faults = cfgmod.fault_schedule(cfg)
+        self.faults_applied: list[dict] = []
+        self._fault_down: dict[int, str] = {}  # robot -> kill | stop, until it is back
+        self._side: dict[int, int] | None = None  # robot -> group under a partition
+        self._resend_next_barrier = False
         self._pending_reports: dict[tuple[int, int], StepReport] = {}
         self._pending_outs: dict[tuple[int, int], Outgoing] = {}
         # Last cumulative Metrics.rejected of each robot: what its agent process dropped.
@@ -224,6 +236,13 @@ class WorldServer:
         deadline = time.monotonic() + self.opt.report_timeout_s
         recovering_until = None  # after an outage: the robots' tokens may still return
         resend_at = None
+        if self._resend_next_barrier:
+            # Robots just brought back by a fault may reconnect (a continued process whose
+            # session the router dropped): handled like the end of a router outage.
+            self._resend_next_barrier = False
+            recovering_until = time.monotonic() + self.opt.router_wait_s
+            deadline = max(deadline, recovering_until + self.opt.report_timeout_s)
+            resend_at = time.monotonic() + RESEND_S
         while True:
             if self.opt.wait_for_tokens and self.bus.router_ids() != self._routers:
                 # The router went (and maybe came back under a new id): no robot is dead
@@ -293,18 +312,83 @@ class WorldServer:
 
     # --- the tick loop -------------------------------------------------------------
 
-    def _readmit(self, ws) -> dict[int, int]:
-        """Robots dead whose token is back (a restarted or resumed agent process): live
-        again from step ``ws.step``; returns each one's resume step (its last gated step,
-        from which its first input's odometry runs). One that never completed a step, or
-        died at the step before, is not re-admitted (yet)."""
-        if not self.opt.wait_for_tokens:
-            return {}
-        self._drain_alive()
+    def _apply_faults(self, ws) -> set[int]:
+        """The faults due at step ``ws.step``, before its inputs go out; returns the robots
+        a restart or the end of a stop brings back now."""
+        up: set[int] = set()
+        real = self.opt.fault_actions == "all"
+        for f in [f for f in self.faults if f.step == ws.step]:
+            applied = "emulated"
+            if f.kind in ("kill", "stop"):
+                for rid in f.robots:
+                    if rid in self.live:
+                        self._mark_dead(rid, ws.step, f"fault: {f.kind}")
+                        self._missed[rid] = []  # it completed the step before: none missed
+                    self._fault_down[rid] = f.kind
+                if real:
+                    self._announce(f)
+                    applied = "process"
+            elif f.kind in ("restart", "cont"):
+                if real:
+                    self._announce(f)
+                    self._wait_back(f)
+                    applied = "process"
+                    self._resend_next_barrier = True
+                for rid in f.robots:
+                    self._fault_down.pop(rid, None)
+                up |= set(f.robots)
+            elif f.kind == "partition":
+                self._side = partition_of(f.groups)
+            elif f.kind == "heal":
+                self._side = None
+            elif f.kind == "router_restart":
+                if self.opt.fault_actions in ("router", "all"):
+                    self._announce(f)
+                    applied = "process"
+                else:
+                    applied = "none"
+            log.warning("step %d: fault %s%s (%s)", ws.step, f.kind,
+                        f" robots {list(f.robots)}" if f.robots else "", applied)
+            self.faults_applied.append({**f.describe(), "applied": applied})
+        return up
+
+    def _announce(self, f: Fault) -> None:
+        if self.opt.on_fault is not None:
+            self.opt.on_fault(f)
+
+    def _wait_back(self, f: Fault) -> None:
+        """Wait (up to the join timeout) until the agents a restart or continue brings back
+        hold their tokens again: a restarted one's token must be new (it returned after the
+        kill), a continued one's merely present."""
+        deadline = time.monotonic() + self.opt.join_timeout_s
+        while True:
+            self._drain_alive()
+            pending = [r for r in f.robots if r not in self._alive_ids
+                       or (f.kind == "restart" and r not in self._returned)]
+            if not pending:
+                return
+            if time.monotonic() > deadline:
+                log.warning("step %d: robots %s did not come back within %.0f s (fault %s)",
+                            f.step, pending, self.opt.join_timeout_s, f.kind)
+                return
+            self._alive.wait(0.05)
+
+    def _readmit(self, ws, up: set[int] = frozenset()) -> dict[int, int]:
+        """Robots dead whose token is back (a restarted or resumed agent process), and
+        those a fault brings back (``up``): live again from step ``ws.step``; returns each
+        one's resume step (its last gated step, from which its first input's odometry
+        runs). One that never completed a step, died at the step before, or is down by a
+        fault not yet over, is not re-admitted (yet)."""
+        if self.opt.wait_for_tokens:
+            self._drain_alive()
         for rid in self.dead_since:
             self._missed.setdefault(rid, []).append(ws.odometry[rid])
         back: dict[int, int] = {}
-        for rid in sorted(set(self.dead_since) & self._alive_ids & self._returned):
+        candidates = set(up) & set(self.dead_since)
+        if self.opt.wait_for_tokens:
+            candidates |= (set(self.dead_since) & self._alive_ids & self._returned) \
+                - set(self._fault_down)
+        for rid in sorted(candidates):
             r = self._gated.get(rid)
             if r is None or r != self.dead_since[rid] - 1 or r >= ws.step - 1:
                 continue
@@ -323,7 +407,7 @@ class WorldServer:
         the (bytes, count) of the map messages delivered to it in that input."""
         cfg = self.cfg
         k = ws.step
-        back = self._readmit(ws)
+        back = self._readmit(ws, self._apply_faults(ws))
         delivered = self.queue.deliver(k)
         inbound: dict[int, tuple[int, int]] = {}
         for rid in sorted(self.live):
@@ -340,10 +424,12 @@ class WorldServer:
                 # The motion since its last completed step, composed, from that pose.
                 si = msgspec.structs.replace(si, resume_from=back[rid],
                                              odometry=missed_odometry(self._missed.pop(rid)))
-            if any(c not in self.live for c in si.contacts):
-                # A dead robot's body is no contact: nobody should send to it.
+            if any(c not in self.live or not self._may_talk(rid, c) for c in si.contacts):
+                # A dead robot's body is no contact: nobody should send to it; nor is one
+                # across a partition.
                 si = msgspec.structs.replace(
-                    si, contacts=[c for c in si.contacts if c in self.live]
+                    si, contacts=[c for c in si.contacts
+                                  if c in self.live and self._may_talk(rid, c)]
                 )
             inbound[rid] = (sum(n for _, n in msgs), len(msgs))
             payload = encode(si)
@@ -354,11 +440,15 @@ class WorldServer:
                 self.counters.messages_dropped += len(msgs)
         return inbound
 
+    def _may_talk(self, a: int, b: int) -> bool:
+        """Whether a partition (a fault) lets robots ``a`` and ``b`` link now."""
+        return self._side is None or same_side(self._side, a, b)
+
     def _gate(self, ws) -> dict[int, StepReport]:
         """Take step ``ws.step``'s reports and gate its outgoing messages (after the
         barrier); returns the reports of the robots still live."""
         k = ws.step
-        links = {(int(a), int(b)) for a, b in ws.links}
+        links = {(int(a), int(b)) for a, b in ws.links if self._may_talk(int(a), int(b))}
         reports: dict[int, StepReport] = {}
         for rid in sorted(self.live):
             rep = self._pending_reports.pop((rid, k))
@@ -466,6 +556,8 @@ class WorldServer:
         self.recorder.extra["agent_messages_rejected"] = sum(self.agent_rejected.values())
         if self.router_outages:
             self.recorder.extra["router_outages"] = self.router_outages
+        if self.faults_applied:
+            self.recorder.extra["faults"] = self.faults_applied
         if self.rejoined:
             self.recorder.extra["rejoined"] = {str(r): v for r, v in sorted(self.rejoined.items())}
         return self.recorder.finish(
