@@ -18,7 +18,10 @@ enter an estimate.
 Files (:func:`write`, each mode 0600 in a folder of mode 0700): ``router.json`` (the
 router's own user, its dictionary file and the ACL), ``dictionary.txt`` (``user:password``
 lines), ``world.json`` and one ``agent-*.json`` / ``pool-*.json`` per agent process
-(``{"user", "password", "robots"}``). Pure module (the standard library only).
+(``{"user", "password", "robots"}``). With ``tls_hosts``, also ``tls/`` (common/tls.py:
+the run's CA certificate, the router's certificate and key for those hosts, one client
+certificate and key per process) and a ``"tls"`` entry in each JSON file naming its files,
+relative to the JSON file's folder. Pure module (the standard library and common/tls.py).
 """
 
 from __future__ import annotations
@@ -43,12 +46,24 @@ class CredentialsError(ValueError):
 
 
 @dataclass(frozen=True)
+class TlsFiles:
+    """A process's mTLS files (absolute paths): the run's CA certificate, its own
+    certificate and private key (PEM)."""
+
+    ca: str
+    cert: str
+    key: str
+
+
+@dataclass(frozen=True)
 class Identity:
-    """One process's Zenoh user: ``robots`` None for the world, else the agent's robots."""
+    """One process's Zenoh user: ``robots`` None for the world, else the agent's robots;
+    ``tls`` its mTLS files, when the credentials were made with TLS."""
 
     user: str
     password: str
     robots: tuple[int, ...] | None = None
+    tls: TlsFiles | None = None
 
     @property
     def file_name(self) -> str:
@@ -130,26 +145,70 @@ def _write_private(path: Path, text: str) -> None:
         raise
 
 
-def write(folder: str | Path, run: str, groups: list[list[int]]) -> Path:
+def _tls_entry(name: str) -> dict[str, str]:
+    return {"ca": "tls/ca.pem", "cert": f"tls/{name}.pem", "key": f"tls/{name}.key"}
+
+
+def write(folder: str | Path, run: str, groups: list[list[int]],
+          tls_hosts: list[str] | None = None) -> Path:
     """Make fresh credentials for run ``run`` with agent processes ``groups`` and write
-    them to ``folder`` (created mode 0700); returns the folder."""
+    them to ``folder`` (created mode 0700); returns the folder. ``tls_hosts``: also the
+    run's mTLS certificates, the router's valid for these host names or addresses
+    (ValueError for a malformed one)."""
     folder = Path(folder)
     if folder.is_symlink():
         raise OSError(f"{folder}: a symlink; credentials go to a real folder")
+    router, world, agents = make(groups)
+    pems = None
+    if tls_hosts is not None:
+        from common import tls
+
+        pems = tls.make(run, tls_hosts, [i.user for i in (world, *agents)])
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
-    router, world, agents = make(groups)
+    if pems is not None:
+        (folder / "tls").mkdir(mode=0o700, exist_ok=True)
+        os.chmod(folder / "tls", 0o700)
+        for name, data in pems.items():
+            _write_private(folder / "tls" / name, data.decode())
     dictionary = folder / "dictionary.txt"
     _write_private(dictionary, "".join(f"{i.user}:{i.password}\n" for i in (world, *agents)))
-    _write_private(folder / "router.json", json.dumps({
+    router_doc = {
         "user": router.user, "password": router.password,
         "dictionary_file": str(dictionary.resolve()), "access_control": acl(run, world, agents),
-    }, indent=1))
+    }
+    if pems is not None:
+        router_doc["tls"] = _tls_entry("router")
+    _write_private(folder / "router.json", json.dumps(router_doc, indent=1))
     for ident in (world, *agents):
-        _write_private(folder / ident.file_name, json.dumps({
-            "user": ident.user, "password": ident.password,
-            "robots": None if ident.robots is None else list(ident.robots)}))
+        doc = {"user": ident.user, "password": ident.password,
+               "robots": None if ident.robots is None else list(ident.robots)}
+        if pems is not None:
+            doc["tls"] = _tls_entry(ident.user)
+        _write_private(folder / ident.file_name, json.dumps(doc))
     return folder
+
+
+def _tls_files(path: Path, doc: dict) -> TlsFiles | None:
+    """The ``tls`` entry of a credentials file: each a relative path inside its folder
+    (never absolute, never ``..``: a credentials file cannot point a process at another
+    file), resolved against it; CredentialsError naming what is wrong."""
+    entry = doc.get("tls")
+    if entry is None:
+        return None
+    if not isinstance(entry, dict) or set(entry) != {"ca", "cert", "key"}:
+        raise CredentialsError(f"{path}: tls: expected ca, cert and key")
+    out = {}
+    for k, rel in entry.items():
+        if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(
+                rel).parts:
+            raise CredentialsError(f"{path}: tls.{k}: {rel!r} is not a path inside "
+                                   f"{path.parent}")
+        full = path.parent / rel
+        if not full.is_file():
+            raise CredentialsError(f"{path}: tls.{k}: {full} does not exist")
+        out[k] = str(full.resolve())
+    return TlsFiles(**out)
 
 
 def _read(path: str | Path) -> dict:
@@ -177,20 +236,27 @@ def load_identity(path: str | Path) -> Identity:
     if robots is not None and not (isinstance(robots, list) and robots and all(
             isinstance(r, int) and not isinstance(r, bool) for r in robots)):
         raise CredentialsError(f"{path}: robots: expected null or a list of robot ids")
-    return Identity(doc["user"], doc["password"], None if robots is None else tuple(robots))
+    return Identity(doc["user"], doc["password"], None if robots is None else tuple(robots),
+                    _tls_files(Path(path), doc))
 
 
 def auth_for(path: str | Path, robots: list[int] | None) -> tuple[str, str]:
     """``(user, password)`` of the credentials file ``path`` for the world (``robots``
     None) or for an agent process running exactly ``robots``; CredentialsError naming the
     file when it is another process's."""
+    ident = identity_for(path, robots)
+    return ident.user, ident.password
+
+
+def identity_for(path: str | Path, robots: list[int] | None) -> Identity:
+    """:func:`auth_for`, the whole identity (with its TLS files, if any)."""
     ident = load_identity(path)
     if robots is None and ident.robots is not None:
         raise CredentialsError(f"{path}: an agent's, not the world's")
     if robots is not None and (ident.robots is None or sorted(ident.robots) != sorted(robots)):
         raise CredentialsError(f"{path}: they are for robots {ident.robots}, this process "
                                f"runs {sorted(robots)}")
-    return ident.user, ident.password
+    return ident
 
 
 def load_router(path: str | Path) -> dict:
@@ -200,4 +266,5 @@ def load_router(path: str | Path) -> dict:
     if not isinstance(doc.get("dictionary_file"), str) or not isinstance(
             doc.get("access_control"), dict):
         raise CredentialsError(f"{path}: needs dictionary_file and access_control")
+    doc["tls"] = _tls_files(Path(path), doc)
     return doc

@@ -778,6 +778,7 @@ def zenoh_client_config(
     connect_timeout_ms: int | None = None,
     base: str | Path = CLIENT_CONFIG,
     auth: tuple[str, str] | None = None,
+    tls=None,
 ) -> zenoh.Config:
     """Config of a client session connecting to the router at ``endpoint``.
 
@@ -788,7 +789,10 @@ def zenoh_client_config(
     one after about ``lease_ms``) and ``transport/shared_memory/enabled``.
     ``connect_timeout_ms``: how long opening retries while no router listens (the file
     says 10 s; 0 fails at once). ``auth``: ``(user, password)`` for a router with access
-    control (common/credentials.py). Raises ValueError on a malformed endpoint or value.
+    control (common/credentials.py). ``tls``: a :class:`common.credentials.TlsFiles` for a
+    ``tls/`` endpoint: the run's CA (the router's certificate must be signed by it) and this
+    process's certificate and key (mutual TLS). Raises ValueError on a malformed endpoint
+    or value, and for a ``tls/`` endpoint without ``tls``.
     """
     if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < MIN_LEASE_MS:
         raise ValueError(f"lease_ms: {lease_ms!r} must be an integer >= {MIN_LEASE_MS}")
@@ -803,6 +807,14 @@ def zenoh_client_config(
         _insert(cfg, "connect/timeout_ms", int(connect_timeout_ms))
     if auth is not None:
         _insert(cfg, "transport/auth/usrpwd", {"user": auth[0], "password": auth[1]})
+    if endpoint.startswith("tls/") and tls is None:
+        raise ValueError(f"endpoint: {endpoint} is TLS: it needs credentials made with "
+                         "`ddfsim credentials --tls HOST`")
+    if tls is not None:
+        _insert(cfg, "transport/link/tls/root_ca_certificate", tls.ca)
+        _insert(cfg, "transport/link/tls/connect_certificate", tls.cert)
+        _insert(cfg, "transport/link/tls/connect_private_key", tls.key)
+        _insert(cfg, "transport/link/tls/enable_mtls", True)
     return cfg
 
 
@@ -826,4 +838,14 @@ def zenoh_router_config(listen: str, *, base: str | Path = ROUTER_CONFIG,
             "user": auth["user"], "password": auth["password"],
             "dictionary_file": auth["dictionary_file"]})
         _insert(cfg, "access_control", auth["access_control"])
+    tls = None if auth is None else auth.get("tls")
+    if listen.startswith("tls/") and tls is None:
+        raise ValueError(f"listen: {listen} is TLS: it needs credentials made with "
+                         "`ddfsim credentials --tls HOST`")
+    if tls is not None:
+        # Mutual TLS: a client must show a certificate the run's CA signed.
+        _insert(cfg, "transport/link/tls/root_ca_certificate", tls.ca)
+        _insert(cfg, "transport/link/tls/listen_certificate", tls.cert)
+        _insert(cfg, "transport/link/tls/listen_private_key", tls.key)
+        _insert(cfg, "transport/link/tls/enable_mtls", True)
     return cfg

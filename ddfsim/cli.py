@@ -159,16 +159,27 @@ def config_source(args: argparse.Namespace, cfg) -> str:
     return f"{config_file(args)}{' ' + flags if flags else ''} (seed {cfg.run.seed})"
 
 
-def credentials_auth(path, robots: list[int] | None) -> tuple[str, str]:
-    """``--credentials FILE`` of the world (``robots`` None) or of an agent process: its
-    ``(user, password)``; a ConfigError (exit code 2, before anything starts) when the file
-    is unreadable or another process's (:func:`common.credentials.auth_for`)."""
-    from common.credentials import CredentialsError, auth_for
+def connect_security(endpoint: str, path, robots: list[int] | None) -> dict:
+    """``--credentials FILE`` of the world (``robots`` None) or of an agent process, for
+    ``--connect endpoint``: the ``auth`` and ``tls`` keywords of
+    :meth:`common.transport.ZenohBus.connect`; a ConfigError (exit code 2, before anything
+    starts) when the file is unreadable or another process's
+    (:func:`common.credentials.identity_for`), or a ``tls/`` endpoint has no TLS files."""
+    from common.credentials import CredentialsError, identity_for
 
-    try:
-        return auth_for(path, robots)
-    except CredentialsError as exc:
-        raise ConfigError(f"--credentials {exc}") from None
+    if path is None:
+        ident = None
+    else:
+        try:
+            ident = identity_for(path, robots)
+        except CredentialsError as exc:
+            raise ConfigError(f"--credentials {exc}") from None
+    if endpoint.startswith("tls/") and (ident is None or ident.tls is None):
+        raise ConfigError(f"--connect {endpoint}: a TLS endpoint needs --credentials made "
+                          "with `ddfsim credentials --tls HOST`")
+    if ident is None:
+        return {}
+    return {"auth": (ident.user, ident.password), "tls": ident.tls}
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:

@@ -51,7 +51,7 @@ from common.config import ConfigError
 from ddfsim.cli import (
     add_router_wait_argument,
     add_world_arguments,
-    credentials_auth,
+    connect_security,
     load_config,
 )
 
@@ -154,10 +154,10 @@ def run(args: argparse.Namespace) -> int:
                             datefmt="%H:%M:%S")
     else:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    auth = None if args.credentials is None else credentials_auth(args.credentials, robots)
+    security = connect_security(args.connect, args.credentials, robots)
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        bus = ZenohBus.connect(args.connect, auth=auth)
+        bus = ZenohBus.connect(args.connect, **security)
     except (zenoh.ZError, ValueError) as exc:
         print(f"ddfsim agent: cannot connect to {args.connect}: {exc}", file=sys.stderr)
         return 1

@@ -97,6 +97,10 @@ def run(args: argparse.Namespace) -> int:
         except CredentialsError as exc:
             print(f"ddfsim router: --credentials {exc}", file=sys.stderr)
             return 2
+    if args.listen.startswith("tls/") and (auth is None or auth["tls"] is None):
+        print(f"ddfsim router: --listen {args.listen}: a TLS endpoint needs --credentials made "
+              "with `ddfsim credentials --tls HOST`", file=sys.stderr)
+        return 2
     try:
         try:
             session = start_router(args.listen, auth)

@@ -73,6 +73,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(by default the run's credentials go to DIR/credentials, mode 0600, and "
                    "only the run's processes may join, each on its own keys: "
                    "docs/reliability.md)")
+    p.add_argument("--tls", action="store_true",
+                   help="pool / processes: mutual TLS on every link to the router (the run's "
+                   "own CA and certificates in DIR/credentials/tls), as across machines")
     p.add_argument("--detach-robot", type=int, default=None, metavar="ID",
                    help="pool / processes: do not start robot ID's agent; print the command "
                    "to run it yourself (e.g. under a debugger) in another terminal")
@@ -168,7 +171,7 @@ def _run_processes(args: argparse.Namespace, cfg, out: Path) -> dict | None:
         detach_robot=args.detach_robot, report_timeout_s=args.report_timeout,
         rerun=args.rerun, rerun_url=args.rerun_url, quiet=args.quiet, force=args.force,
         acl=args.acl, router_wait_s=args.router_wait, restart_router=args.restart_router,
-        checkpoint_every=args.checkpoint_every,
+        checkpoint_every=args.checkpoint_every, tls=args.tls,
     )
 
 

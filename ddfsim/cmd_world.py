@@ -39,7 +39,7 @@ from ddfsim.cli import (
     add_rerun_arguments,
     add_router_wait_argument,
     add_world_arguments,
-    credentials_auth,
+    connect_security,
     load_run_config,
 )
 
@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         keys.check_run(args.run_id)
     except ValueError as exc:
         raise UsageError(f"--run-id: {exc}") from None
-    auth = None if args.credentials is None else credentials_auth(args.credentials, None)
+    security = connect_security(args.connect, args.credentials, None)
     out = args.out or default_out(args, cfg)
     outdir.check(out, args.force)
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         world = World(cfg, source=args.config)
     outdir.prepare(out, "ddfsim world", force=args.force)
     try:
-        bus = ZenohBus.connect(args.connect, auth=auth)
+        bus = ZenohBus.connect(args.connect, **security)
     except (zenoh.ZError, ValueError) as exc:
         print(f"ddfsim world: cannot connect to {args.connect}: {exc}", file=sys.stderr)
         return EXIT_CONNECT

@@ -50,6 +50,7 @@ from typing import TextIO
 from common import credentials
 from common.atomic import write_atomic
 from common.config import DEFAULT_CONFIG, LAUNCH_DIR, Config
+from common.tls import DEFAULT_HOSTS as DEFAULT_TLS_HOSTS
 from ddfsim import outdir
 from ddfsim.cmd_agent import format_robots
 from ddfsim.cmd_world import FAULT_PREFIX
@@ -210,6 +211,8 @@ class Launcher:
     # Per-run credentials and the router's ACL (common/credentials.py) in out/credentials:
     # only the run's processes may join, each on its own keys.
     acl: bool = True
+    # Mutual TLS on the router's link (common/tls.py), certificates in out/credentials/tls.
+    tls: bool = False
     children: list[Child] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -221,6 +224,8 @@ class Launcher:
                              f"0-{n - 1}")
         if self.pools < 1:
             raise ValueError(f"--pools {self.pools}: must be >= 1")
+        if self.tls and not self.acl:
+            raise ValueError("--tls needs the run's credentials: not with --no-acl")
         self.out = Path(self.out).resolve()
         # A UsageError is a ValueError: the caller's one-line message and exit code 2.
         outdir.check_writable(self.out)
@@ -427,11 +432,13 @@ class Launcher:
             groups = self.agent_groups() + ([[self.detach_robot]]
                                             if self.detach_robot is not None else [])
             try:
-                credentials.write(self.credentials_dir, self.run_id, groups)
+                credentials.write(self.credentials_dir, self.run_id, groups,
+                                  tls_hosts=list(DEFAULT_TLS_HOSTS) if self.tls else None)
             except OSError as exc:
                 raise LaunchError(f"{self.credentials_dir}: cannot write the run's "
                                   f"credentials: {exc.strerror or exc}") from None
-        router = self._spawn("router", self._router_command("tcp/127.0.0.1:0"))
+        router = self._spawn("router", self._router_command(
+            f"{'tls' if self.tls else 'tcp'}/127.0.0.1:0"))
         deadline = time.monotonic() + ROUTER_START_TIMEOUT_S
         while not self._ready.wait(POLL_S):
             if router.poll() is not None:

@@ -1,10 +1,13 @@
 """docker-compose.yml and Dockerfile, checked statically (no Docker engine runs here).
 
-Holds: the services are there (router, world, one agent per robot of default.yaml); every
-command is a real ``ddfsim`` sub-command the CLI parser accepts; every config path exists
-in the repository (resolved through the service's volume mounts); every client connects
-to the one router endpoint, by service name, on the port the router listens on; multicast
-scouting is off; the router image is pinned to the installed eclipse-zenoh version.
+Holds: the services are there (credentials, router, world, one agent per robot of
+default.yaml); every command is a real ``ddfsim`` sub-command the CLI parser accepts; every
+config path exists in the repository (resolved through the service's volume mounts); the
+credentials service makes the run's users and mutual-TLS certificates for the router's
+service name into the volume every other service mounts, and runs to completion before
+them; every client connects to the one router endpoint over TLS, by service name, on the
+port the router listens on, with its own process's credentials; multicast scouting is off;
+the image installs the pinned eclipse-zenoh.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ def services(compose) -> dict:
 
 
 def _ddfsim_services(services):
-    return {name: s for name, s in services.items() if name != "router"}
+    """The world and the agents: the clients of the router."""
+    return {name: s for name, s in services.items() if name not in ("router", "credentials")}
 
 
 def _host_path(service: dict, path: str) -> Path:
@@ -57,20 +61,21 @@ def _opt(cmd: list[str], flag: str) -> str | None:
 
 def test_files_and_services_present(services):
     assert (ROOT / "Dockerfile").is_file()
-    assert {"router", "world"} <= set(services)
+    assert {"credentials", "router", "world"} <= set(services)
     assert any(name.startswith("agent") for name in services)
 
 
 def test_commands_are_real_ddfsim_subcommands(services):
     parser = build_parser()
-    for name, svc in _ddfsim_services(services).items():
+    for name, svc in services.items():
         cmd = [str(x) for x in svc["command"]]
         assert cmd[0] == "ddfsim", f"{name}: {cmd}"
         try:
             args = parser.parse_args(cmd[1:])
         except SystemExit as exc:  # argparse's way of refusing
             pytest.fail(f"{name}: ddfsim rejects {cmd[1:]} ({exc})")
-        assert args.command in ("world", "agent"), name
+        want = name if name in ("router", "credentials") else name.split("-")[0]
+        assert args.command == want, name
 
 
 def test_config_paths_exist(services):
@@ -79,9 +84,30 @@ def test_config_paths_exist(services):
         path = _host_path(svc, cmd[2])
         assert path.is_file(), f"{name}: {cmd[2]} -> {path} missing"
         cfgmod.load(path)  # and it is a valid config
-    router = services["router"]
-    cfg = _opt([str(x) for x in router["command"]], "--config")
-    assert cfg is not None and _host_path(router, cfg).is_file()
+
+
+def test_credentials_come_first_with_tls_for_the_router_and_reach_every_process(services):
+    """``ddfsim credentials`` for the world's config and run id, with ``--tls router`` (the
+    name clients reach the router by), into the volume every other service mounts at the
+    path its ``--credentials`` names; each client holds its own process's file."""
+    parser = build_parser()
+    made = parser.parse_args([str(x) for x in services["credentials"]["command"]][1:])
+    world = parser.parse_args([str(x) for x in services["world"]["command"]][1:])
+    assert made.tls == "router" and made.pools is None
+    assert (made.config, made.run_id) == (world.config, world.run_id)
+    creds = PurePosixPath(str(made.out))
+    volume = next(v for v in services["credentials"]["volumes"] if v.endswith(f":{creds}"))
+    name = volume.split(":")[0]
+    for svc_name, svc in services.items():
+        if svc_name == "credentials":
+            continue
+        assert f"{name}:{creds}:ro" in svc["volumes"], svc_name
+        dep = svc["depends_on"]["credentials"]
+        assert dep == {"condition": "service_completed_successfully"}, svc_name
+        args = parser.parse_args([str(x) for x in svc["command"]][1:])
+        want = {"router": "router.json", "world": "world.json"}.get(
+            svc_name, f"agent-{getattr(args, 'robot', None)}.json")
+        assert args.credentials == Path(creds / want), svc_name
 
 
 def test_topology_matches_processes_mode_of_default_config(services):
@@ -112,7 +138,9 @@ def test_one_router_endpoint_for_all_clients(services):
     listen = _opt(rcmd, "--listen")
     assert listen is not None
     proto, port = listen.split("/")[0], listen.rsplit(":", 1)[1]
-    assert "--no-multicast-scouting" in rcmd
+    assert proto == "tls", listen
+    router_json5 = (ROOT / "launch_configs" / "zenoh" / "router.json5").read_text()
+    assert re.search(r"multicast:\s*\{\s*enabled:\s*false", router_json5)
     endpoints = {_opt([str(x) for x in s["command"]], "--connect")
                  for s in _ddfsim_services(services).values()}
     assert endpoints == {f"{proto}/router:{port}"}
@@ -123,8 +151,7 @@ def test_one_router_endpoint_for_all_clients(services):
 
 def test_image_pins_equal_installed_zenoh(services):
     installed = importlib.metadata.version("eclipse-zenoh")
-    image = services["router"]["image"]
-    assert image == f"eclipse/zenoh:{installed}"
+    assert {s["image"] for s in services.values()} == {"ddfsim:latest"}
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert f'"eclipse-zenoh=={installed}"' in pyproject  # what the ddfsim image installs
 

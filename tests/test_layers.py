@@ -16,7 +16,7 @@ PURE = [
     "robot_agent/relocalize.py", "robot_agent/members.py", "robot_agent/reassociate.py",
     "robot_agent/cluster_pairs.py",
     "common/messages.py", "common/keys.py", "common/config.py", "common/rng.py",
-    "common/credentials.py", "common/atomic.py", "common/faults.py",
+    "common/credentials.py", "common/atomic.py", "common/faults.py", "common/tls.py",
     "world_server/missed_motion.py", "robot_agent/checkpoint.py",
     "robot_agent/match_kernels.py", "robot_agent/fusion_kernels.py",
     "robot_agent/kernels.py", "world_server/scoring_kernels.py", "robot_agent/decoded_maps.py",
