@@ -482,11 +482,10 @@ class ByHand:
 @pytest.mark.slow
 def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
     """The by-hand topology (router, world, two agent processes). The world is SIGKILLed
-    at about step 120 of 400: both agents exit 3 within 5 s naming the world (without the
-    world's token they would idle to their 600 s timeout), and metrics.csv, flushed as it is
-    written, holds every step from 0 on up to the checkpoint whose centralized reference was
-    still being solved (a row waits for its checkpoint's reference RMSE: at least steps 0-49
-    here)."""
+    once robot 4 reported step 120 of 400: both agents exit 3 within 5 s naming the world
+    (without the world's token they would idle to their 600 s timeout), and metrics.csv,
+    written and flushed as each step is scored, holds every finished step: at least 0-118
+    (step 120's input goes out after step 119 is gated, before it is recorded)."""
     with ByHand(tmp_path, "worldkill") as run:
         codes, took = run.kill_at(120, "world", ("a", "b"))
     assert codes == {"a": 3, "b": 3}, codes
@@ -496,7 +495,7 @@ def test_agents_exit_non_zero_within_seconds_when_the_world_dies(tmp_path):
         assert f"the world server of run {run.run_id} went away" in text, text
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]
     written = sorted({int(r.split(",")[0]) for r in rows})
-    assert written == list(range(len(written))) and len(written) >= 50, written[-3:]
+    assert written == list(range(len(written))) and len(written) >= 119, written[-3:]
     assert all(len([r for r in rows if r.startswith(f"{k},")]) == 5 for k in written)
 
 

@@ -109,9 +109,13 @@ class Recorder:
     solve always runs); 0 = only at the end; None (default) = ``cfg.run.centralized_every``.
     ``central_process``: keep the centralized reference in a child process
     (:class:`~world_server.central_process.ProcessCentral`), so its updates overlap the
-    agents' steps; a checkpoint step's rows (and the sinks' step) then wait for its RMSE,
-    and the steps after it wait behind it, so metrics.csv stays in step order. The
-    numbers are the same either way.
+    agents' steps; the sinks' step then waits for its RMSE, and the steps after it wait
+    behind it. The numbers are the same either way.
+
+    metrics.csv gets each step's rows as soon as they are scored, flushed (a killed world
+    keeps every finished step), the centralized RMSE of a checkpoint still being solved
+    left empty; :meth:`finish` (and :meth:`abort`) then write the whole table again, every
+    centralized RMSE known by then filled in (atomically: a temporary file, renamed).
     """
 
     def __init__(
@@ -153,6 +157,7 @@ class Recorder:
         self._csv_file = open(self.out / "metrics.csv", "w", newline="")  # noqa: SIM115
         self._csv = csv.writer(self._csv_file)
         self._csv.writerow(METRIC_COLUMNS)
+        self._all_rows: list[list] = []  # every row written, for the final rewrite
         self.last_reports: dict[int, StepReport] = {}
         self.neighborhood_times: list[float] = []
         self.steps = 0
@@ -217,13 +222,35 @@ class Recorder:
                 self.neighborhood_times.append(m.neighborhood_time_s)
             self.last_reports[rid] = rep
         self.steps = ws.step + 1
+        self._append_csv(rows)
         self._unwritten.append((ws.step, checkpoint, rows, (ws, reports, scores)))
         self._write(wait=False)
 
+    def _append_csv(self, rows: list[list]) -> None:
+        """Rows to metrics.csv now, on disk at once (a killed world keeps every step)."""
+        self._all_rows.extend(rows)
+        try:
+            self._csv.writerows(rows)
+            self._csv_file.flush()
+        except OSError as exc:
+            raise OutputError(f"{self.out / 'metrics.csv'}: cannot write: "
+                              f"{exc.strerror or exc}") from None
+
+    def _rewrite_csv(self) -> None:
+        """metrics.csv again, whole, with every centralized RMSE known now (atomic)."""
+        import io
+
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(METRIC_COLUMNS)
+        w.writerows(self._all_rows)
+        write_atomic(self.out / "metrics.csv", buf.getvalue())
+
     def _write(self, wait: bool, blank: bool = False) -> None:
-        """Write the scored steps whose centralized RMSE is known, in step order (with
-        ``wait``, all of them: at the end of the run; with ``blank``, all of them now, an
-        unanswered checkpoint's centralized RMSE left empty)."""
+        """Give the sinks the scored steps whose centralized RMSE is known, in step order
+        (with ``wait``, all of them: at the end of the run; with ``blank``, all of them now,
+        an unanswered checkpoint's centralized RMSE left empty); the RMSE goes into the
+        rows kept for metrics.csv's final rewrite."""
         while self._unwritten:
             step, checkpoint, rows, sink_args = self._unwritten[0]
             if checkpoint:
@@ -233,13 +260,6 @@ class Recorder:
                 for row in rows:
                     row[_CENTRAL_COLUMN] = _fmt(c_rmse)
             self._unwritten.popleft()
-            try:
-                self._csv.writerows(rows)
-                # On disk at once: a killed world keeps every step written so far.
-                self._csv_file.flush()
-            except OSError as exc:
-                raise OutputError(f"{self.out / 'metrics.csv'}: cannot write: "
-                                  f"{exc.strerror or exc}") from None
             for sink in self.sinks:
                 sink.record_step(*sink_args, rows)
 
@@ -251,11 +271,13 @@ class Recorder:
         finally:
             self._csv_file.close()
             self.central.close()
+        self._rewrite_csv()
 
     def finish(self, counters, dead_since: dict[int, int], wall_s: float, setup_s: float) -> dict:
         """Final centralized solve, summary.json and final_estimates.json."""
         self._write(wait=True)
         self._csv_file.close()
+        self._rewrite_csv()
         central = self.central.solve()
         self.central.close()
         c_rmse = landmark_rmse(central, self.truth, fit=self._fit)
