@@ -66,7 +66,10 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import socket
+import subprocess
+import sys
 import urllib.parse
 import uuid
 from collections import deque
@@ -78,6 +81,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from common.atomic import OutputError
 from common.messages import StepReport
 
 log = logging.getLogger("ddfsim.viz")
@@ -278,6 +282,28 @@ def viewer_reachable(url: str, timeout_s: float = 0.5) -> bool:
             return True
     except OSError:
         return False
+
+
+def verify_recording(path: Path, timeout_s: float = 120.0) -> str | None:
+    """Why the .rrd at ``path`` cannot be read back whole (None: it can): empty, or
+    ``rerun rrd verify`` fails on it (a truncated file, e.g. the disk filled up while the
+    SDK wrote it in the background, whose write errors never reach the caller)."""
+    try:
+        if path.stat().st_size == 0:
+            return "empty"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    exe = shutil.which("rerun")
+    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
+    try:
+        res = subprocess.run([*cmd, "rrd", "verify", str(path)], capture_output=True,
+                             text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"rerun rrd verify could not run: {exc}"
+    if res.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in (res.stderr + res.stdout).splitlines() if ln.strip()]
+    return lines[0] if lines else f"rerun rrd verify exit code {res.returncode}"
 
 
 def _flush_close(rec: rr.RecordingStream, live: bool) -> None:
@@ -781,12 +807,17 @@ class RerunSink:
         self.close()
 
     def close(self) -> None:
-        """Flush and close the recording (idempotent)."""
+        """Flush and close the recording (idempotent); OutputError naming recording.rrd
+        when the file cannot be read back whole (:func:`verify_recording`)."""
         if self.rec is None:
             return
         self._flush()
         _flush_close(self.rec, self.viewer != "none")
         self.rec = None
+        if self.path.exists():
+            why = verify_recording(self.path)
+            if why is not None:
+                raise OutputError(f"{self.path}: incomplete recording (disk full?): {why}")
 
 
 def summary_markdown(summary: Mapping[str, Any]) -> str:

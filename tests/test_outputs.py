@@ -94,3 +94,36 @@ def test_metrics_that_cannot_be_written_are_an_output_error_naming_the_file(tmp_
     cfg = cfgmod.load(None, {"run.steps": 3, "robots.count": 2, "world.landmarks": 10})
     with pytest.raises(OutputError, match=r"metrics\.csv: cannot write: No space left"):
         run_memory(cfg, tmp_path / "run")
+
+
+def _fsize_limit(limit: int):
+    def setup() -> None:
+        import resource
+        import signal
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past it fails (EFBIG)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return setup
+
+
+def test_a_recording_cut_short_by_a_full_disk_is_exit_code_5_naming_it(tmp_path):
+    """A file-size limit of 400 kB (every other output is smaller; recording.rrd is not):
+    the Rerun SDK's background writer fails silently, the file ends without its footer, and
+    the run checks it back (``rerun rrd verify``) and exits 5 naming recording.rrd; without
+    the limit the same run exits 0 with a recording that verifies."""
+    import subprocess
+    import sys
+
+    from common.viz import verify_recording
+
+    args = [sys.executable, "-m", "ddfsim", "run", "--mode", "memory", "--quiet", "--steps",
+            "40"]
+    res = subprocess.run([*args, "--out", str(tmp_path / "full")], capture_output=True,
+                         text=True, preexec_fn=_fsize_limit(400_000), timeout=300)
+    assert res.returncode == 5, res.stdout + res.stderr
+    assert "recording.rrd: incomplete recording (disk full?)" in res.stderr, res.stderr
+    assert verify_recording(tmp_path / "full" / "recording.rrd") is not None
+    ok = subprocess.run([*args, "--out", str(tmp_path / "ok")], capture_output=True,
+                        text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    assert verify_recording(tmp_path / "ok" / "recording.rrd") is None
