@@ -176,7 +176,17 @@ class SensingConfig:
         "frame reports each landmark in view, with its own noise, at most once")
     frame_detection: float = _k(
         1.0, "probability in (0, 1]; a frame reports a landmark in view with this probability "
-        "(misses as a real detector's)")
+        "(misses as a real detector's); with detection_probability < 1 or a "
+        "detection_range_50, given that the landmark is detectable in that step")
+    detection_probability: float = _k(
+        1.0, "probability in (0, 1]; per step, a landmark in view is detectable at short range "
+        "with this probability, and only then can a frame report it (a real camera's "
+        "detections come in runs: both frames of a step or neither)")
+    detection_range_50: float | None = _k(
+        None, "m or null; the step's detectable probability falls off with the true range "
+        "as a logistic, halving at this range (null = no falloff)")
+    detection_range_width: float = _k(
+        0.5, "m; the width of that logistic falloff (ddfsim calibrate mrclam fits all three)")
 
 
 @dataclass(frozen=True)
@@ -977,6 +987,12 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(1 <= cfg.sensing.frames <= 100, source, "sensing.frames", "must be in 1..100")
     _check(0 < cfg.sensing.frame_detection <= 1, source, "sensing.frame_detection",
            "must be in (0, 1]")
+    _check(0 < cfg.sensing.detection_probability <= 1, source, "sensing.detection_probability",
+           "must be in (0, 1]")
+    _check(cfg.sensing.detection_range_50 is None or cfg.sensing.detection_range_50 > 0,
+           source, "sensing.detection_range_50", "must be null or > 0 m")
+    _check(cfg.sensing.detection_range_width > 0, source, "sensing.detection_range_width",
+           "must be > 0 m")
     ag = cfg.agent
     _check(ag.relinearize_threshold > 0, source, "agent.relinearize_threshold", "must be > 0")
     _check(ag.relinearize_skip >= 1, source, "agent.relinearize_skip", "must be >= 1")

@@ -144,6 +144,39 @@ def _stats(name: str, x, unit: str, outlier: float) -> str:
     )
 
 
+def _detection_model(w, dt: float, frames: int = 2) -> None:
+    """The camera's detection model at step ``dt`` for ``frames`` frames per step: how
+    often both frames report a landmark reported at all (the replay's repeats) gives the
+    per-frame probability of a detectable landmark (``sensing.frame_detection``: 2 frames,
+    P(both | any) = f / (2 - f)); the per-step detection rate by true range, over the
+    (robot, landmark in the field of view, step) triples, fitted with a logistic, gives
+    ``sensing.detection_probability`` (its short-range rate over P(any | detectable)),
+    ``detection_range_50`` and ``detection_range_width``."""
+    import numpy as np
+
+    from world_server import mrclam_calibration as cal
+
+    det = [d.measurement[d.truth >= 0] for d in w.detections]
+    half_fov = float(np.abs(np.concatenate([z[:, 0] for z in det])).max())
+    unique = sum(int((d.truth >= 0).sum()) for d in w.detections)
+    q = w.dropped["repeat"] / max(unique, 1)
+    f = 2 * q / (1 + q)
+    edges = np.arange(0.0, 12.01, 0.5)
+    exposure, detected = cal.detection_by_range(w, half_fov, edges)
+    p0, r50, width = cal.fit_detection_falloff(edges, exposure, detected)
+    either = 1 - (1 - f) ** frames
+    print(f"detections by range (field of view +-{half_fov:.3f} rad, {frames} frames per "
+          f"{dt} s step): {q:.1%} of the landmarks reported in a step are reported twice ->"
+          f" sensing.frame_detection {f:.3f}; per-step rate {p0:.3f} / (1 + exp((r - "
+          f"{r50:.2f}) / {width:.2f})) -> sensing.detection_probability "
+          f"{min(1.0, p0 / either):.3f}, detection_range_50 {r50:.2f} m, "
+          f"detection_range_width {width:.2f} m")
+    for lo, hi, x, d in zip(edges[:-1], edges[1:], exposure, detected, strict=True):
+        if x >= 50:
+            print(f"    range {lo:4.1f}-{hi:4.1f} m: in view {int(x):6d}, detected "
+                  f"{int(d):5d} ({d / x:.3f} per step)")
+
+
 def _noise(args: argparse.Namespace, data) -> int:
     import numpy as np
 
@@ -171,6 +204,7 @@ def _noise(args: argparse.Namespace, data) -> int:
         w = world(comp, lag)
         if not comp:
             print(f"replay: {w.steps_available} steps of {dt} s, dropped {w.dropped}")
+            _detection_model(w, dt)
             b, r, rng = cal.detection_residuals(w, "raw")
             print("raw detections vs Vicon at the detection time:")
             print(_stats("bearing", b, "rad", 0.1))

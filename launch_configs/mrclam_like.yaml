@@ -30,7 +30,13 @@ sensing:
   fov: 1.15                   # rad; run 6's detections lie within +-0.57 rad of the heading
   line_of_sight: false        # point landmarks on poles: nothing in the room occludes
   frames: 2                   # camera frames per 0.4 s step
-  frame_detection: 0.5        # a frame reports a landmark in view half the time: about 1 per step, 25 % repeats (run 6: 22 %)
+  # Run 6's detection model (ddfsim calibrate mrclam PATH --dt 0.4): a landmark in view is
+  # detectable in a step with 0.486 / (1 + exp((r - 6.37 m) / 0.60 m)), and then each
+  # frame reports it with 0.447 (29 % of the landmarks reported in a step are reported twice).
+  frame_detection: 0.447
+  detection_probability: 0.486
+  detection_range_50: 6.37    # m
+  detection_range_width: 0.60 # m
 comms:
   range: 10.0                 # m; the room: nearly always linked
   line_of_sight: false

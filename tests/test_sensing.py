@@ -295,3 +295,58 @@ def test_frames_report_each_landmark_at_most_once_per_frame():
     assert fb is None
     for a, b in zip(za + ia, zb + ib, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_step_detection_falls_off_with_range_and_comes_in_runs():
+    """sensing.detection_probability / detection_range_50 / width: the fraction of (robot,
+    landmark in view, step) triples reported by some frame, per range bin over 400 steps
+    of 20 robots, equals detection_probability / (1 + exp((r - r50) / w)) times the chance
+    that a detectable landmark is reported by one of the 2 frames (within 4 binomial
+    standard errors in every bin with 300+ exposures); among those reported, both frames
+    report it with frame_detection / (2 - frame_detection) (runs: independent frames at the
+    same overall rate would give far fewer doubles); and the thinning only removes: with
+    the same seed, every (frame, landmark) reported is one frame_detection alone reports."""
+    over = {"robots.count": 20, "robots.start_distance_max": 20.0, "sensing.range": 9.0,
+            "sensing.frames": 2, "sensing.frame_detection": 0.45}
+    cfg = Config().with_overrides({**over, "sensing.detection_probability": 0.5,
+                                   "sensing.detection_range_50": 5.0,
+                                   "sensing.detection_range_width": 0.8})
+    sc = make_scenario(cfg)
+    sensor = Sensor(cfg, sc)
+    poses = _free_poses(sc, 20, seed=5)
+    r_idx, l_idx, br = sensor.visible(poses)
+    key = {(int(r), int(lm)): float(d) for r, lm, d in zip(r_idx, l_idx, br[:, 1], strict=True)}
+    edges = np.arange(0.0, 9.01, 1.0)
+    seen = np.zeros(len(edges) - 1)
+    doubles = singles_or_more = 0
+    steps = 400
+    for _ in range(steps):
+        _, ids, frames = sensor.measure_frames(poses)
+        for i, ii in enumerate(ids):
+            uniq, counts = np.unique(ii, return_counts=True)
+            seen += np.histogram([key[(i, int(u))] for u in uniq], edges)[0]
+            doubles += int((counts == 2).sum())
+            singles_or_more += uniq.size
+    exposure = np.histogram(list(key.values()), edges)[0] * steps
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    either = 1 - (1 - 0.45) ** 2
+    for b in np.nonzero(exposure >= 300)[0]:
+        # The bin's mean of the falloff over its exposures (not at the bin's centre).
+        rs = np.array([d for d in key.values() if edges[b] <= d < edges[b + 1]])
+        p = either * float(np.mean(sensor.detectable(rs)))
+        se = math.sqrt(p * (1 - p) / exposure[b])
+        assert abs(seen[b] / exposure[b] - p) < 4 * se + 1e-9, (mid[b], seen[b] / exposure[b], p)
+    assert abs(doubles / singles_or_more - 0.45 / (2 - 0.45)) < 0.02
+    # The thinning has its own random streams: it removes reports, it never moves one.
+    plain = Config().with_overrides(over)
+    thin_sensor, plain_sensor = Sensor(cfg, sc), Sensor(plain, sc)
+    removed = 0
+    for _ in range(20):
+        _, ti, tf = thin_sensor.measure_frames(poses)
+        _, pi, pf = plain_sensor.measure_frames(poses)
+        for a_ids, a_fr, b_ids, b_fr in zip(ti, tf, pi, pf, strict=True):
+            thin_set = set(zip(a_fr.tolist(), a_ids.tolist(), strict=True))
+            plain_set = set(zip(b_fr.tolist(), b_ids.tolist(), strict=True))
+            assert thin_set <= plain_set
+            removed += len(plain_set - thin_set)
+    assert removed > 0

@@ -345,3 +345,48 @@ def centralized_solve(cfg, run: Run, prior: str, huber: float | None,
         trajectory_rmse_m=float(np.sqrt(np.mean(np.concatenate(traj)))),
         initial_landmark_rmse_fit_m=float(landmark_rmse(dr, truth, fit=True)),
     )
+
+
+def detection_by_range(world: ReplayWorld, half_fov: float,
+                       edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How often the camera reports a landmark in view, by true range: per range bin of
+    ``edges`` (m), the (landmark, robot, step) triples in view (|bearing| <= ``half_fov``
+    rad from the Vicon pose at the step; the exposure) and the step detections of them
+    (after the replay's repeat rule: at most one per landmark and step). Their ratio is the
+    per-step detection probability at that range."""
+    lm = np.asarray(world.scenario.landmarks, float)
+    exposure = np.zeros(len(edges) - 1)
+    detected = np.zeros(len(edges) - 1)
+    steps = world.truth.shape[0]
+    for i in range(world.truth.shape[1]):
+        poses = world.truth[:, i]
+        e = expected(np.repeat(poses, len(lm), axis=0), np.tile(lm, (steps, 1))).reshape(
+            steps, len(lm), 2)
+        in_view = np.abs(e[:, :, 0]) <= half_fov
+        exposure += np.histogram(e[:, :, 1][in_view], edges)[0]
+        det = world.detections[i]
+        ok = det.truth >= 0
+        detected += np.histogram(e[det.step[ok], det.truth[ok], 1], edges)[0]
+    return exposure, detected
+
+
+def fit_detection_falloff(edges: np.ndarray, exposure: np.ndarray,
+                          detected: np.ndarray) -> tuple[float, float, float]:
+    """``(p0, r50 m, width m)`` of the logistic ``p(r) = p0 / (1 + exp((r - r50) / width))``
+    fitted to the per-step detection rates of :func:`detection_by_range` by weighted least
+    squares (binomial weights: bins with more exposure count more; bins with fewer than 50
+    exposures are left out)."""
+    from scipy.optimize import curve_fit
+
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    keep = exposure >= 50
+    rate = detected[keep] / exposure[keep]
+    sigma = np.sqrt(np.clip(rate * (1 - rate), 1e-4, None) / exposure[keep])
+
+    def logistic(r, p0, r50, width):
+        return p0 / (1.0 + np.exp((r - r50) / width))
+
+    (p0, r50, width), _ = curve_fit(logistic, mid[keep], rate, p0=(rate.max(), mid[keep].mean(),
+                                                                   1.0), sigma=sigma,
+                                    bounds=([0.0, 0.0, 0.05], [1.0, 50.0, 20.0]))
+    return float(p0), float(r50), float(width)

@@ -23,6 +23,11 @@ frames reports each landmark in view with probability ``frame_detection`` (Berno
 from ``rng.generator(seed, "sensing_frames", i)``), every report with its own noise, all at
 the step's pose; the StepInput carries each measurement's frame. One frame with detection
 1 is the single sweep above, drawing the same random numbers as without frames.
+``sensing.detection_probability`` < 1 or a ``detection_range_50`` thin this per step: a
+landmark in view is detectable in a step with :meth:`Sensor.detectable` of its true range
+(draws from ``rng.generator(seed, "sensing_detectable", i)``), and only a detectable one
+can be reported by a frame (a real camera's detections come in runs, MRCLAM's both frames of
+a step or neither more often than independent frames would).
 
 Order: the measurements of one robot and step are shuffled with the robot's own generator
 ``rng.generator(seed, "sensing_order", i)`` so agents cannot read identities from the order
@@ -71,6 +76,12 @@ class Sensor:
         self.frames = int(s.frames)
         self.frame_detection = float(s.frame_detection)
         self._frames = [rngmod.generator(seed, "sensing_frames", i) for i in range(n)]
+        self.detection_probability = float(s.detection_probability)
+        self.detection_range_50 = None if s.detection_range_50 is None \
+            else float(s.detection_range_50)
+        self.detection_range_width = float(s.detection_range_width)
+        # Its own streams: a config without the step-level thinning draws as before.
+        self._detectable = [rngmod.generator(seed, "sensing_detectable", i) for i in range(n)]
         self._landmarks = np.asarray(scenario.landmarks, dtype=float)
 
     def odometry(self, true_motion: np.ndarray) -> list[Odometry]:
@@ -140,13 +151,24 @@ class Sensor:
             [ids[bounds[i] : bounds[i + 1]].copy() for i in range(n)],
         )
 
+    def detectable(self, ranges: np.ndarray) -> np.ndarray:
+        """The probability a landmark in view at true ``ranges`` (m) is detectable in a
+        step: ``detection_probability / (1 + exp((r - detection_range_50) / width))``
+        (without a detection_range_50, ``detection_probability``)."""
+        p = np.full(np.shape(ranges), self.detection_probability)
+        if self.detection_range_50 is not None:
+            p = p / (1.0 + np.exp((np.asarray(ranges) - self.detection_range_50)
+                                  / self.detection_range_width))
+        return p
+
     def measure_frames(
         self, poses: np.ndarray
     ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
         """:meth:`measure` with ``sensing.frames`` (module doc): per robot the measurements,
         truth ids and (m,) int64 frame of each, shuffled together; frames None (and exactly
         :meth:`measure`) with one frame that always detects."""
-        if self.frames == 1 and self.frame_detection >= 1.0:
+        thin = self.detection_probability < 1.0 or self.detection_range_50 is not None
+        if self.frames == 1 and self.frame_detection >= 1.0 and not thin:
             z, ids = self.measure(poses)
             return z, ids, None
         r_idx, l_idx, br = self.visible(poses)
@@ -157,6 +179,10 @@ class Sensor:
         for i in range(n):
             lo, hi = bounds[i], bounds[i + 1]
             hit = self._frames[i].random((self.frames, hi - lo)) < self.frame_detection
+            if thin:
+                # Detectable this step (all frames or none), by range.
+                hit &= (self._detectable[i].random(hi - lo)
+                        < self.detectable(br[lo:hi, 1]))[None, :]
             f_idx, v_idx = np.nonzero(hit)  # frame-major
             z = br[lo + v_idx] + self._noise[i].normal(size=(v_idx.size, 2)) * sig
             z[:, 0] = wrap_angle(z[:, 0])
