@@ -34,16 +34,27 @@ from world_server.scoring import association_pair_counts  # noqa: E402
 from world_server.world import World  # noqa: E402
 
 
-def oracle_labels(ws, robot: int, landmarks: np.ndarray, sb: float, sr: float,
+def sensor_range_sigma(cfg):
+    """The simulated sensor's range std: a number, or a function of the true range."""
+    s = cfg.sensing
+    if s.sigma_range_per_m is None:
+        return s.sigma_range
+    return lambda r: np.hypot(s.sigma_range, s.sigma_range_per_m * r)
+
+
+def oracle_labels(ws, robot: int, landmarks: np.ndarray, sb: float, sr,
                   margin: float) -> np.ndarray:
     """(m, 3) ``[truth, ML landmark, ML landmark or -1 when within margin]`` of one robot's
-    detections of one step."""
+    detections of one step. ``sr``: the range std (m), or a function of the true range
+    giving it (the sensor's, with ``sensing.sigma_range_per_m``)."""
     z, tid = ws.measurements[robot], ws.truth_ids[robot]
     x, y, th = ws.poses[robot]
     d = landmarks - [x, y]
     bearing = np.arctan2(d[:, 1], d[:, 0]) - th
     nb = (z[:, None, 0] - bearing[None] + np.pi) % (2 * np.pi) - np.pi
-    nr = z[:, None, 1] - np.hypot(d[:, 0], d[:, 1])[None]
+    true_range = np.hypot(d[:, 0], d[:, 1])
+    nr = z[:, None, 1] - true_range[None]
+    sr = sr(true_range)[None] if callable(sr) else sr
     c2 = (nb / sb) ** 2 + (nr / sr) ** 2
     frames = ws.frames[robot] if ws.frames is not None else np.zeros(len(z), np.int64)
     lab = np.empty(len(z), np.int64)
@@ -86,7 +97,7 @@ def main() -> int:
             for r in range(cfg.robots.count):
                 if len(ws.measurements[r]):
                     rows[r].append(oracle_labels(ws, r, lms, cfg.sensing.sigma_bearing,
-                                                 cfg.sensing.sigma_range, margin))
+                                                 sensor_range_sigma(cfg), margin))
         for rr in rows.values():
             if rr:
                 a = np.concatenate(rr)

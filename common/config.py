@@ -168,7 +168,11 @@ class SensingConfig:
         None, "rad or null; full field of view centred on the heading, at most 2 pi "
         "(null = all around)"
     )
-    sigma_range: float = _k(0.05, "m; std of range noise")
+    sigma_range: float = _k(0.05, "m; std of range noise (with sigma_range_per_m: at range 0)")
+    sigma_range_per_m: float | None = _k(
+        None, "m per m or null; the range noise std grows with the true range r as "
+        "sqrt(sigma_range^2 + (this r)^2), as a camera's does (null = sigma_range at every "
+        "range; ddfsim calibrate mrclam fits both)")
     sigma_bearing: float = _k(0.02, "rad; std of bearing noise")
     line_of_sight: bool = _k(True, "bool; obstacles block detection")
     frames: int = _k(
@@ -1009,6 +1013,8 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         s.fov is None or 0 < s.fov <= 2 * math.pi, source, "sensing.fov", "must be in (0, 2 pi]"
     )
     _check(s.sigma_range > 0, source, "sensing.sigma_range", "must be > 0 m")
+    _check(s.sigma_range_per_m is None or 0 < s.sigma_range_per_m <= 1, source,
+           "sensing.sigma_range_per_m", "must be null or in (0, 1] m per m")
     _check(s.sigma_bearing > 0, source, "sensing.sigma_bearing", "must be > 0 rad")
     _check(c.range > 0, source, "comms.range", f"must be > 0 m, got {c.range}")
     _check(0 <= c.drop_probability < 1, source, "comms.drop_probability", "must be in [0, 1)")

@@ -216,6 +216,10 @@ def _noise(args: argparse.Namespace, data) -> int:
                     f" m median={np.median(r[s]):+.4f} m, bearing robust="
                     f"{robust_std(b[s]):.4f} rad"
                 )
+            s0, k = cal.fit_range_noise(r, rng)
+            print(f"  range noise by range (robust std per 0.5 m band, least squares on its "
+                  f"relative error): sensing.sigma_range {s0:.4f} m, sensing.sigma_range_per_m "
+                  f"{k:.4f} (std sqrt(s0^2 + (k r)^2))")
             for i, det in enumerate(w.detections):
                 bi, ri, _ = cal.raw_residuals_of_robot(w, i)
                 print(

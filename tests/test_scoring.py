@@ -363,7 +363,8 @@ def _centralized_from_raw(cfg) -> dict[int, np.ndarray]:
     start held by the agents' prior and every other start by a loose one (100 m, pi rad)
     unless ``agent.known_start``; each odometry a between factor with its own sigmas; each
     detection a bearing-range factor to its true landmark with ``sensing.sigma_bearing`` and
-    ``sigma_range`` (Huber at ``agent.robust_kernel`` if set); solved by QR
+    ``sigma_range`` (with ``sigma_range_per_m`` k: sqrt(sigma_range^2 + (k z_range)^2) of
+    its measured range; Huber at ``agent.robust_kernel`` if set); solved by QR
     Levenberg-Marquardt to 1e-10 from dead reckoning. Truth id -> xy (world frame)."""
     import gtsam
 
@@ -376,11 +377,15 @@ def _centralized_from_raw(cfg) -> dict[int, np.ndarray]:
     tight = gtsam.noiseModel.Diagonal.Sigmas(
         np.array([a.prior_sigma_xy, a.prior_sigma_xy, a.prior_sigma_theta]))
     loose = gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, np.pi]))
-    meas = gtsam.noiseModel.Diagonal.Sigmas(
-        np.array([cfg.sensing.sigma_bearing, cfg.sensing.sigma_range]))
-    if a.robust_kernel is not None:
-        meas = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(a.robust_kernel), meas)
+    def meas(z_range: float):
+        sr = cfg.sensing.sigma_range
+        if cfg.sensing.sigma_range_per_m is not None:
+            sr = float(np.hypot(sr, cfg.sensing.sigma_range_per_m * z_range))
+        m = gtsam.noiseModel.Diagonal.Sigmas(np.array([cfg.sensing.sigma_bearing, sr]))
+        if a.robust_kernel is not None:
+            m = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(a.robust_kernel), m)
+        return m
     x = lambda r, k: gtsam.symbol("p", r * 100_000 + k)  # noqa: E731
     lm = lambda t: gtsam.symbol("m", t)  # noqa: E731
     pose: dict[int, gtsam.Pose2] = {}
@@ -406,7 +411,7 @@ def _centralized_from_raw(cfg) -> dict[int, np.ndarray]:
                     init.insert(lm(int(t)), pose[r].transformFrom(
                         np.array([rng * np.cos(b), rng * np.sin(b)])))
                 graph.add(gtsam.BearingRangeFactor2D(x(r, k), lm(int(t)), gtsam.Rot2(b),
-                                                     rng, meas))
+                                                     rng, meas(rng)))
     params = gtsam.LevenbergMarquardtParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
     params.setMaxIterations(200)
@@ -417,22 +422,24 @@ def _centralized_from_raw(cfg) -> dict[int, np.ndarray]:
             for key in est.keys() if gtsam.Symbol(key).chr() == ord("m")}
 
 
-@pytest.mark.parametrize("seed, known_start", [(0, False), (1, False), (2, True)])
+@pytest.mark.parametrize("seed, known_start, per_m", [(0, False, None), (1, False, None),
+                                                      (2, True, None), (3, False, 0.04)])
 def test_centralized_rmse_is_that_of_a_graph_built_from_the_raw_measurements(
-        tmp_path, seed, known_start):
+        tmp_path, seed, known_start, per_m):
     """A whole run's centralized RMSE (summary.json) equals the RMSE of the optimum of a
     graph this test builds from the world's raw data (:func:`_centralized_from_raw`), not
     from the reference's own graph: the reference's noise models, gauge and associations
     are held, not only its solver. Measured within 5e-8 m (the reference stops at gtsam's
     default tolerance); with the bearing and range sigmas swapped in the reference its RMSE
-    is 0.04 m off."""
+    is 0.04 m off. Also with a range noise that grows with range (``per_m``)."""
     from common import config as cfgmod
     from ddfsim.runner import run_memory
     from world_server.scoring import landmark_rmse
     from world_server.world import World
 
     cfg = cfgmod.load(None, {"run.steps": 30, "run.seed": seed,
-                             "agent.known_start": known_start})
+                             "agent.known_start": known_start,
+                             "sensing.sigma_range_per_m": per_m})
     summary = run_memory(cfg, tmp_path / "run")
     truth = np.asarray(World(cfg).scenario.landmarks, float)
     oracle = landmark_rmse(_centralized_from_raw(cfg), truth, fit=not known_start)

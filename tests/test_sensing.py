@@ -350,3 +350,36 @@ def test_step_detection_falls_off_with_range_and_comes_in_runs():
             assert thin_set <= plain_set
             removed += len(plain_set - thin_set)
     assert removed > 0
+
+
+@pytest.mark.parametrize("frames", [1, 2])
+def test_range_noise_grows_with_range_as_configured(frames):
+    """sensing.sigma_range_per_m: the range errors of measurements at true range r, per 1 m
+    band, have the std sqrt(sigma_range^2 + (k r)^2) at the band's mean range (within 6 %),
+    and the bearing noise is unchanged; with one frame and with two."""
+    cfg = Config().with_overrides({
+        "robots.count": 20, "robots.start_distance_max": 20.0, "sensing.range": 8.0,
+        "sensing.sigma_range": 0.03, "sensing.sigma_range_per_m": 0.04,
+        "sensing.frames": frames, "sensing.frame_detection": 1.0 if frames == 1 else 0.7,
+    })
+    sc = make_scenario(cfg)
+    sensor = Sensor(cfg, sc)
+    poses = _free_poses(sc, 20, seed=7)
+    lm = np.asarray(sc.landmarks)
+    dr, true_r, db = [], [], []
+    for _ in range(150):
+        z, ids, _ = sensor.measure_frames(poses)
+        for i, (zi, ii) in enumerate(zip(z, ids, strict=True)):
+            d = lm[ii] - poses[i, :2]
+            r = np.hypot(d[:, 0], d[:, 1])
+            dr.append(zi[:, 1] - r)
+            true_r.append(r)
+            db.append(wrap_angle(zi[:, 0] - (np.arctan2(d[:, 1], d[:, 0]) - poses[i, 2])))
+    dr, true_r, db = map(np.concatenate, (dr, true_r, db))
+    for lo in range(0, 8):
+        s = (true_r >= lo) & (true_r < lo + 1)
+        if s.sum() < 500:
+            continue
+        want = math.sqrt(np.mean(0.03 ** 2 + (0.04 * true_r[s]) ** 2))
+        assert abs(dr[s].std() / want - 1) < 0.06, (lo, dr[s].std(), want)
+    assert abs(db.std() / cfg.sensing.sigma_bearing - 1) < 0.05

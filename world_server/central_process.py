@@ -54,12 +54,13 @@ class InlineCentral:
     ``starts`` (robots, 3) true start poses (world frame), prior sigmas (m, rad),
     ``robust_kernel``, ``known_start``: as :class:`CentralizedReference`. ``truth`` (n, 2)
     m: true landmarks, to score against (``fit``: after a rigid fit). ``sigmas``:
-    (bearing rad, range m) of every measurement.
+    (bearing rad, range m) of every measurement, and optionally the range std's growth per
+    m of range (``sensing.sigma_range_per_m``).
     """
 
     def __init__(self, starts, prior_sigma_xy: float, prior_sigma_theta: float,
                  robust_kernel: float | None, known_start: bool, truth: np.ndarray, fit: bool,
-                 sigmas: tuple[float, float]) -> None:
+                 sigmas: tuple) -> None:
         self.ref = CentralizedReference(starts, prior_sigma_xy, prior_sigma_theta,
                                         robust_kernel=robust_kernel, known_start=known_start)
         self.truth = np.asarray(truth, float)

@@ -390,3 +390,29 @@ def fit_detection_falloff(edges: np.ndarray, exposure: np.ndarray,
                                                                    1.0), sigma=sigma,
                                     bounds=([0.0, 0.0, 0.05], [1.0, 50.0, 20.0]))
     return float(p0), float(r50), float(width)
+
+
+def fit_range_noise(residuals: np.ndarray, ranges: np.ndarray,
+                    width: float = 0.5, min_count: int = 50) -> tuple[float, float]:
+    """``(s0 m, k m per m)`` of the range noise model ``std(r) = sqrt(s0^2 + (k r)^2)``:
+    the robust std (1.4826 x MAD) of the range residuals in each ``width`` m band of true
+    range with at least ``min_count`` detections, fitted by least squares on the relative
+    error of the std (each band weighted by its count; gross outliers do not move a robust
+    std)."""
+    from scipy.optimize import least_squares
+
+    edges = np.arange(0.0, float(np.max(ranges)) + width, width)
+    mid, std, n = [], [], []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        s = (ranges >= lo) & (ranges < hi)
+        if s.sum() >= min_count:
+            mid.append(0.5 * (lo + hi))
+            std.append(robust_std(residuals[s]))
+            n.append(float(s.sum()))
+    mid, std, wt = np.asarray(mid), np.asarray(std), np.sqrt(np.asarray(n))
+
+    def rel(p):
+        return wt * (np.hypot(p[0], p[1] * mid) / std - 1.0)
+
+    fit = least_squares(rel, x0=[float(std.min()), 0.03], bounds=([1e-4, 0.0], [10.0, 1.0]))
+    return float(fit.x[0]), float(fit.x[1])

@@ -143,7 +143,8 @@ class Recorder:
         self.central = (ProcessCentral if central_process else InlineCentral)(
             np.asarray(scen.starts, float), cfg.agent.prior_sigma_xy,
             cfg.agent.prior_sigma_theta, cfg.agent.robust_kernel, cfg.agent.known_start,
-            self.truth, self._fit, (cfg.sensing.sigma_bearing, cfg.sensing.sigma_range),
+            self.truth, self._fit,
+            (cfg.sensing.sigma_bearing, cfg.sensing.sigma_range, cfg.sensing.sigma_range_per_m),
         )
         self._own_maps: dict[int, Any] = {}  # robot -> its newest own CondensedMap
         # Steps scored but not yet written: (step, checkpoint?, rows, sink arguments).

@@ -528,8 +528,11 @@ class CentralizedReference:
         truth_ids: np.ndarray,
         sigma_bearing: float,
         sigma_range: float,
+        sigma_range_per_m: float | None = None,
     ) -> None:
-        """Add one robot's step: its odometry (None at its first step) and measurements."""
+        """Add one robot's step: its odometry (None at its first step) and measurements.
+        ``sigma_range_per_m``: the sensor's range std grows with range
+        (``sensing.sigma_range_per_m``), each factor's from its measured range."""
         key = self.pose_key(robot, step)
         if robot not in self._last_pose:
             start = gtsam.Pose2(*self.starts[robot])
@@ -546,15 +549,22 @@ class CentralizedReference:
         self._insert(key, pose)
         self._last_pose[robot] = pose
         self._last_step[robot] = int(step)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
-        if self.robust_kernel is not None:
-            # The agents' own measurement model (agent.robust_kernel), for a fair reference.
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(self.robust_kernel), noise
-            )
+        def model(sr: float):
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sr]))
+            if self.robust_kernel is not None:
+                # The agents' own measurement model (agent.robust_kernel), for a fair
+                # reference.
+                noise = gtsam.noiseModel.Robust.Create(
+                    gtsam.noiseModel.mEstimator.Huber.Create(self.robust_kernel), noise
+                )
+            return noise
+
+        noise = model(sigma_range)
         for (bearing, rng), t in zip(np.asarray(measurements), np.asarray(truth_ids), strict=True):
             if t < 0:
                 continue  # a detection of no known landmark (a misread barcode)
+            if sigma_range_per_m is not None:
+                noise = model(float(np.hypot(sigma_range, sigma_range_per_m * rng)))
             lk = self.landmark_key(int(t))
             if int(t) not in self._seen:
                 self._seen.add(int(t))

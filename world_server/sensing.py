@@ -62,6 +62,8 @@ class Sensor:
         self.half_fov = None if s.fov is None else 0.5 * float(s.fov)
         self.line_of_sight = bool(s.line_of_sight)
         self.sigma_range = float(s.sigma_range)
+        self.sigma_range_per_m = None if s.sigma_range_per_m is None \
+            else float(s.sigma_range_per_m)
         self.sigma_bearing = float(s.sigma_bearing)
         self.sigma_xy = float(m.odometry_sigma_xy)
         self.sigma_y = None if m.odometry_sigma_y is None else float(m.odometry_sigma_y)
@@ -143,6 +145,8 @@ class Sensor:
             e[lo:hi] = self._noise[i].normal(size=(hi - lo, 2))
         z = br[perm]
         if noise:
+            if self.sigma_range_per_m is not None:
+                e[:, 1] *= self.range_sigma(z[:, 1]) / self.sigma_range
             z += e * sig
             z[:, 0] = wrap_angle(z[:, 0])
         ids = l_idx[perm].astype(np.int64)
@@ -150,6 +154,14 @@ class Sensor:
             [z[bounds[i] : bounds[i + 1]].copy() for i in range(n)],
             [ids[bounds[i] : bounds[i + 1]].copy() for i in range(n)],
         )
+
+    def range_sigma(self, ranges: np.ndarray) -> np.ndarray:
+        """The range noise std (m) at true ``ranges`` (m): ``sigma_range``, or with
+        ``sigma_range_per_m`` k, ``sqrt(sigma_range^2 + (k r)^2)``."""
+        r = np.asarray(ranges, dtype=float)
+        if self.sigma_range_per_m is None:
+            return np.full(r.shape, self.sigma_range)
+        return np.hypot(self.sigma_range, self.sigma_range_per_m * r)
 
     def detectable(self, ranges: np.ndarray) -> np.ndarray:
         """The probability a landmark in view at true ``ranges`` (m) is detectable in a
@@ -184,7 +196,10 @@ class Sensor:
                 hit &= (self._detectable[i].random(hi - lo)
                         < self.detectable(br[lo:hi, 1]))[None, :]
             f_idx, v_idx = np.nonzero(hit)  # frame-major
-            z = br[lo + v_idx] + self._noise[i].normal(size=(v_idx.size, 2)) * sig
+            e = self._noise[i].normal(size=(v_idx.size, 2))
+            if self.sigma_range_per_m is not None:
+                e[:, 1] *= self.range_sigma(br[lo + v_idx, 1]) / self.sigma_range
+            z = br[lo + v_idx] + e * sig
             z[:, 0] = wrap_angle(z[:, 0])
             perm = self._order[i].permutation(v_idx.size)
             zs.append(z[perm])
