@@ -19,6 +19,7 @@ no transport, no processes; world_server/server.py applies them.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 KINDS = ("kill", "restart", "stop", "partition", "router_restart")
@@ -48,24 +49,30 @@ class Fault:
         return d
 
 
-def parse_robot_ids(spec: str, where: str) -> list[int]:
-    """Robot ids of ``0-24`` / ``0-2,4`` / ``7``: sorted, unique; FaultError if malformed."""
+_DIGITS = re.compile(r"[0-9]{1,12}")  # ASCII digits only (str.isdigit takes '²')
+
+
+def parse_robot_ids(spec: str, where: str, robots: int) -> list[int]:
+    """Robot ids of ``0-24`` / ``0-2,4`` / ``7`` in a team of ``robots``: sorted, unique;
+    FaultError if malformed or outside the team (checked before a range is expanded)."""
     ids: set[int] = set()
     for part in spec.split(","):
         part = part.strip()
         lo, sep, hi = part.partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()) or len(part) > 12:
+        if not _DIGITS.fullmatch(lo) or (sep and not _DIGITS.fullmatch(hi)):
             raise FaultError(f"{where}: {part!r} is not a robot N or a range N-M")
         a, b = int(lo), int(hi) if sep else int(lo)
         if b < a:
             raise FaultError(f"{where}: robot range {part!r} is empty")
+        if b >= robots:
+            raise FaultError(f"{where}: robots {part} are not in the team (0-{robots - 1})")
         ids.update(range(a, b + 1))
     return sorted(ids)
 
 
 def _int(text: str, where: str, what: str) -> int:
     text = text.strip()
-    if not text.isdigit() or len(text) > 12:
+    if not _DIGITS.fullmatch(text):
         raise FaultError(f"{where}: {what} {text!r} is not a whole number")
     return int(text)
 
@@ -101,15 +108,14 @@ def parse(section: dict[str, str | None], robots: int, steps: int | None) -> lis
             elif plus:
                 raise FaultError(f"{where}: {key} takes no +STEPS")
             if key == "partition":
-                groups = tuple(tuple(parse_robot_ids(g, where)) for g in who.split("|"))
+                groups = tuple(tuple(parse_robot_ids(g, where, robots))
+                               for g in who.split("|"))
                 flat = [r for g in groups for r in g]
                 if len(flat) != len(set(flat)):
                     raise FaultError(f"{where}: a robot is in two groups")
-                _in_team(flat, robots, where)
                 events += [Fault(step, "partition", groups=groups), Fault(step + n, "heal")]
                 continue
-            ids = tuple(parse_robot_ids(who, where))
-            _in_team(ids, robots, where)
+            ids = tuple(parse_robot_ids(who, where, robots))
             if key == "stop":
                 events += [Fault(step, "stop", ids), Fault(step + n, "cont", ids)]
             else:
@@ -119,12 +125,6 @@ def parse(section: dict[str, str | None], robots: int, steps: int | None) -> lis
     events.sort(key=lambda f: (f.step, order[f.kind], f.robots))
     _check_timeline(events, steps)
     return events
-
-
-def _in_team(ids, robots: int, where: str) -> None:
-    bad = [r for r in ids if r >= robots]
-    if bad:
-        raise FaultError(f"{where}: robots {bad} are not in the team (0-{robots - 1})")
 
 
 def _check_timeline(events: list[Fault], steps: int | None) -> None:

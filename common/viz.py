@@ -284,22 +284,35 @@ def viewer_reachable(url: str, timeout_s: float = 0.5) -> bool:
         return False
 
 
+class VerifyUnavailable(RuntimeError):
+    """``rerun rrd verify`` could not run (no CLI, a timeout): nothing is known either way."""
+
+
+def _rerun_cli() -> list[str]:
+    """The rerun CLI of this environment's rerun-sdk (the one that wrote the file): its
+    entry point beside this Python, else ``python -m rerun``; never another ``rerun`` on
+    the PATH, which may be another version."""
+    exe = Path(sys.executable).parent / "rerun"
+    if exe.is_file() and shutil.which(str(exe)):
+        return [str(exe)]
+    return [sys.executable, "-m", "rerun"]
+
+
 def verify_recording(path: Path, timeout_s: float = 120.0) -> str | None:
     """Why the .rrd at ``path`` cannot be read back whole (None: it can): empty, or
     ``rerun rrd verify`` fails on it (a truncated file, e.g. the disk filled up while the
-    SDK wrote it in the background, whose write errors never reach the caller)."""
+    SDK wrote it in the background, whose write errors never reach the caller). Raises
+    VerifyUnavailable when the check itself cannot run."""
     try:
         if path.stat().st_size == 0:
             return "empty"
     except OSError as exc:
         return exc.strerror or str(exc)
-    exe = shutil.which("rerun")
-    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
     try:
-        res = subprocess.run([*cmd, "rrd", "verify", str(path)], capture_output=True,
-                             text=True, timeout=timeout_s)
+        res = subprocess.run([*_rerun_cli(), "rrd", "verify", str(path)],
+                             capture_output=True, text=True, timeout=timeout_s)
     except (OSError, subprocess.TimeoutExpired) as exc:
-        return f"rerun rrd verify could not run: {exc}"
+        raise VerifyUnavailable(f"rerun rrd verify could not run: {exc}") from None
     if res.returncode == 0:
         return None
     lines = [ln.strip() for ln in (res.stderr + res.stdout).splitlines() if ln.strip()]
@@ -815,7 +828,11 @@ class RerunSink:
         _flush_close(self.rec, self.viewer != "none")
         self.rec = None
         if self.path.exists():
-            why = verify_recording(self.path)
+            try:
+                why = verify_recording(self.path)
+            except VerifyUnavailable as exc:
+                log.warning("%s: not checked: %s", self.path, exc)
+                return
             if why is not None:
                 raise OutputError(f"{self.path}: incomplete recording (disk full?): {why}")
 

@@ -157,13 +157,20 @@ def _detection_model(w, dt: float, frames: int = 2) -> None:
     from world_server import mrclam_calibration as cal
 
     det = [d.measurement[d.truth >= 0] for d in w.detections]
+    if not sum(len(z) for z in det):
+        print("detections by range: none to fit")
+        return
     half_fov = float(np.abs(np.concatenate([z[:, 0] for z in det])).max())
     unique = sum(int((d.truth >= 0).sum()) for d in w.detections)
     q = w.dropped["repeat"] / max(unique, 1)
     f = 2 * q / (1 + q)
     edges = np.arange(0.0, 12.01, 0.5)
     exposure, detected = cal.detection_by_range(w, half_fov, edges)
-    p0, r50, width = cal.fit_detection_falloff(edges, exposure, detected)
+    try:
+        p0, r50, width = cal.fit_detection_falloff(edges, exposure, detected)
+    except ValueError as exc:
+        print(f"detections by range: {exc}")
+        return
     either = 1 - (1 - f) ** frames
     print(f"detections by range (field of view +-{half_fov:.3f} rad, {frames} frames per "
           f"{dt} s step): {q:.1%} of the landmarks reported in a step are reported twice ->"
@@ -216,10 +223,13 @@ def _noise(args: argparse.Namespace, data) -> int:
                     f" m median={np.median(r[s]):+.4f} m, bearing robust="
                     f"{robust_std(b[s]):.4f} rad"
                 )
-            s0, k = cal.fit_range_noise(r, rng)
-            print(f"  range noise by range (robust std per 0.5 m band, least squares on its "
-                  f"relative error): sensing.sigma_range {s0:.4f} m, sensing.sigma_range_per_m "
-                  f"{k:.4f} (std sqrt(s0^2 + (k r)^2))")
+            try:
+                s0, k = cal.fit_range_noise(r, rng)
+                print(f"  range noise by range (robust std per 0.5 m band, least squares on "
+                      f"its relative error): sensing.sigma_range {s0:.4f} m, "
+                      f"sensing.sigma_range_per_m {k:.4f} (std sqrt(s0^2 + (k r)^2))")
+            except ValueError as exc:
+                print(f"  range noise by range: {exc}")
             for i, det in enumerate(w.detections):
                 bi, ri, _ = cal.raw_residuals_of_robot(w, i)
                 print(

@@ -24,8 +24,10 @@ files are removed first and one output line says so. An ``--out`` that cannot be
 any process starts.
 
 Exit codes: 0 done; 1 a process of the run failed (named on stderr; in the process modes
-also when every robot died: the world exits 4); 2 bad config, arguments or ``--out``; 4
-(memory mode) every robot died, the run stopped there; 130 interrupted.
+also when every robot died: the world exits 4, and when the router exited more often than
+it is started again: the world and agents exit 6); 2 bad config, arguments or ``--out``; 4
+(memory mode) every robot died, the run stopped there; 5 an output could not be written
+whole (named); 130 interrupted.
 """
 
 from __future__ import annotations

@@ -117,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from common import keys
+    from common.atomic import OutputError
     from common.transport import ZenohBus
     from common.viz import RerunSink
     from ddfsim.cmd_run import default_out
@@ -208,10 +209,17 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return EXIT_ALL_DEAD
     finally:
-        if recorder is not None and not completed:
-            recorder.abort()  # keep the steps scored so far (their rows may wait)
-        if sink is not None:
-            sink.close()
+        # After a failure the run's own error is the one to report: an output that cannot
+        # be written then is said, not raised over it (nor over telling the agents).
+        late_error = None
+        for close in ([recorder.abort] if recorder is not None and not completed else []) \
+                + ([sink.close] if sink is not None else []):
+            try:
+                close()  # abort: keep the steps scored so far
+            except OutputError as exc:
+                late_error = late_error or exc
+                if not completed:
+                    print(f"ddfsim world: also: {exc}", file=sys.stderr)
         if server is not None:
             # Always tell the agents, also after a failure: they exit instead of idling.
             # Waiting for them to leave only after a full run; an interrupt should be quick.
@@ -222,6 +230,8 @@ def run(args: argparse.Namespace) -> int:
             except Exception as exc:  # the stop is best effort; the outcome is decided
                 print(f"world: could not publish stop: {exc}", file=sys.stderr)
         bus.close()
+        if completed and late_error is not None:
+            raise late_error  # a run that finished but whose recording is cut: exit 5
     if replay is not None:
         from ddfsim.cmd_replay import finish_summary
 

@@ -2,9 +2,10 @@
 
 A :class:`Launcher` starts, as OS processes of this machine:
 
-1. the router, ``python -m ddfsim router --listen tcp/127.0.0.1:0`` (the OS picks a free
-   port; the router prints ``router listening on <endpoint>`` and the launcher reads it:
-   no probe-then-bind race);
+1. the router, ``python -m ddfsim router --listen tcp/127.0.0.1:0`` (``tls/`` with
+   ``tls``; the OS picks a free port; the router prints ``router listening on <endpoint>``
+   and the launcher reads it: no probe-then-bind race), with the run's credentials and
+   access control list (``acl``);
 2. the world, ``python -m ddfsim world CONFIG --connect <endpoint> --run-id ID --out DIR``;
 3. the agents: ``processes`` mode one ``ddfsim agent --robot i`` per robot, ``pool`` mode P
    ``ddfsim agent --robots a-b`` pools over contiguous ranges of robots.
@@ -13,8 +14,12 @@ Every message of the run then crosses Zenoh. Each child's output (stdout and std
 merged) is copied line by line, prefixed with its role (``[world]``, ``[agent 3]``,
 ``[pool 0-2]``), by one reader thread per child. The launcher watches them: when the world
 exits 0 the run is done (the agents leave on the world's stop; stragglers and the router
-are then terminated); when any process fails (exits non-zero) or on Ctrl-C / SIGTERM
-everything is stopped and the failure is named. Children run in their own session (a
+are then terminated); a router that exits mid-run is started again on its endpoint (world
+and agents wait ``--router-wait`` for it; at most ``MAX_ROUTER_RESTARTS`` unplanned times,
+``restart_router`` False: never); the faults a world announces (``FAULT`` lines) are
+applied to the processes (:meth:`Launcher._apply_fault`); when any other process fails
+(exits non-zero, unless ``tolerate_agent_exit`` or a fault killed it) or on Ctrl-C /
+SIGTERM everything is stopped and the failure is named. Children run in their own session (a
 Ctrl-C reaches the launcher alone, which then stops them in order: agents, world, router)
 and, on Linux, get SIGTERM should the launcher itself die (``PR_SET_PDEATHSIG``), so no
 router outlives its run.
@@ -64,6 +69,9 @@ POLL_S = 0.05
 # A router that exits mid-run is started again on its endpoint (world and agents wait
 # --router-wait seconds for it and resume the step); more exits than this end the run.
 MAX_ROUTER_RESTARTS = 3
+# The signal each fault a world announces sends (restart starts a process instead).
+FAULT_SIGNALS = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT,
+                 "router_restart": signal.SIGKILL, "restart": None}
 CHILD_ENV = {
     "OPENBLAS_NUM_THREADS": "1",
     "OMP_NUM_THREADS": "1",
@@ -238,6 +246,7 @@ class Launcher:
             # A restarted agent rebuilds its robot from the journal.
             self.checkpoint_every = 10
         self._lock = threading.Lock()
+        self._planned_router_kills = 0  # routers killed by a faults.router_restart
         self._ready = threading.Event()
         self._stopping = False
 
@@ -362,32 +371,46 @@ class Launcher:
     def _apply_fault(self, text: str) -> None:
         """Apply one fault the world announced (``ddfsim world --fault-actions``) to the
         processes: SIGKILL / start again / SIGSTOP / SIGCONT an agent, SIGKILL the router
-        (which :meth:`wait` then starts again)."""
+        (which :meth:`wait` then starts again). The line is the world's, but read as any
+        input: anything but a known fault naming robots of the run is logged and ignored."""
         try:
             fault = json.loads(text)
-            kind, robots = fault["fault"], [int(r) for r in fault.get("robots", [])]
-        except (ValueError, KeyError, TypeError):
-            self._emit(f"[run] unreadable fault line from the world: {text[:200]!r}")
+            kind = fault["fault"]
+            robots = fault.get("robots", [])
+            ok = (isinstance(kind, str) and kind in FAULT_SIGNALS and isinstance(robots, list)
+                  and all(type(r) is int and 0 <= r < self.cfg.robots.count for r in robots)
+                  and (kind == "router_restart" or robots))
+        except Exception:  # noqa: BLE001 - one bad line must not end the reader thread
+            ok = False
+        if not ok:
+            self._emit(f"[run] ignored a fault line from the world: {text[:200]!r}")
             return
-        sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
+        step = fault.get("step")
         with self._lock:
             children = list(self.children)
+
         def latest(role: str) -> Child | None:
             return next((c for c in reversed(children) if c.role == role), None)
 
-        roles = ["router"] if kind == "router_restart" else [f"agent {r}" for r in robots]
-        targets = [c for c in map(latest, roles) if c is not None]
         if kind == "restart":
             for r in robots:
-                self._emit(f"[run] fault at step {fault.get('step')}: starting agent {r} again")
+                old = latest(f"agent {r}")
+                if old is None or old.poll() is None:
+                    self._emit(f"[run] fault at step {step}: agent {r} is not down; not "
+                               "starting it again")
+                    continue
+                self._emit(f"[run] fault at step {step}: starting agent {r} again")
                 self._spawn(f"agent {r}", self.agent_command([r]), tolerated=True)
             return
-        for c in targets:
-            self._emit(f"[run] fault at step {fault.get('step')}: {kind} {c.role} (pid {c.pid})")
-            if kind in ("kill", "router_restart"):
-                c.tolerated = kind == "kill"  # the router is restarted by wait()
+        if kind == "router_restart":
+            self._planned_router_kills += 1
+        roles = ["router"] if kind == "router_restart" else [f"agent {r}" for r in robots]
+        for c in (c for c in map(latest, roles) if c is not None):
+            self._emit(f"[run] fault at step {step}: {kind} {c.role} (pid {c.pid})")
+            if kind == "kill":
+                c.tolerated = True  # its exit is the fault's
             try:
-                c.popen.send_signal(sig.get(kind, signal.SIGKILL))
+                c.popen.send_signal(FAULT_SIGNALS[kind])
             except ProcessLookupError:
                 pass
 
@@ -413,7 +436,9 @@ class Launcher:
     def _restart_router(self, old: Child) -> None:
         """Start the router again on the endpoint world and agents use (they wait
         --router-wait seconds for it); raises LaunchError past MAX_ROUTER_RESTARTS."""
-        restarts = sum(1 for c in self.children if c.role == "router") - 1
+        # Restarts a faults.router_restart asked for do not count against the cap.
+        restarts = sum(1 for c in self.children if c.role == "router") - 1 \
+            - self._planned_router_kills
         if not self.restart_router or restarts >= MAX_ROUTER_RESTARTS:
             self.stop()
             raise LaunchError(f"router (pid {old.pid}) {describe_exit(old.returncode)}"

@@ -127,6 +127,7 @@ class AgentPool:
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_every = checkpoint_every
         self._journals: dict[int, checkpoint.Journal] = {}
+        self._journal_off: set[int] = set()  # robots whose journal could not be written
         self._digest = checkpoint.config_digest(yaml.safe_dump(
             cfgmod.to_dict(self.cfg), sort_keys=False))
         self.restored: dict[int, int] = {}  # robot -> the step its journal brought it to
@@ -176,9 +177,12 @@ class AgentPool:
         if keep is None or (upto is not None and prev != upto):
             return f"{path} reaches step {prev}, not {upto}"
         old = self._journals.pop(rid, None)
-        if old is not None:
-            old.close()
-        self._journals[rid] = checkpoint.Journal.reopen(path, keep, self.checkpoint_every)
+        try:
+            if old is not None:
+                old.close()
+            self._journals[rid] = checkpoint.Journal.reopen(path, keep, self.checkpoint_every)
+        except OSError as exc:
+            return f"{path}: cannot be reopened: {exc.strerror or exc}"
         self.agents[rid] = agent
         self.last_step[rid] = prev
         self._answered.pop(rid, None)
@@ -189,16 +193,33 @@ class AgentPool:
     def _journal(self, si: StepInput, payload: bytes) -> None:
         """Append ``payload`` (the input just stepped) to the robot's journal; step 0 starts
         a new one."""
-        if self.checkpoint_dir is None:
-            return
         rid = si.robot
-        if si.step == 0 or rid not in self._journals:
-            old = self._journals.pop(rid, None)
-            if old is not None:
-                old.close()
-            self._journals[rid] = checkpoint.Journal.create(
-                self.checkpoint_dir, rid, self.run_id, self._digest, self.checkpoint_every)
-        self._journals[rid].append(payload)
+        if self.checkpoint_dir is None or rid in self._journal_off:
+            return
+        try:
+            if si.step == 0 or rid not in self._journals:
+                old = self._journals.pop(rid, None)
+                if old is not None:
+                    old.close()
+                self._journals[rid] = checkpoint.Journal.create(
+                    self.checkpoint_dir, rid, self.run_id, self._digest, self.checkpoint_every)
+            self._journals[rid].append(payload)
+        except OSError as exc:
+            # A full or read-only disk costs the checkpoint, not the robot: it maps on, and
+            # could not be rebuilt after a crash (its journal is removed, never half-used).
+            self._journal_off.add(rid)
+            journal = self._journals.pop(rid, None)
+            if journal is not None:
+                try:
+                    journal.close()
+                except OSError:
+                    pass
+            try:
+                checkpoint.journal_path(self.checkpoint_dir, rid).unlink(missing_ok=True)
+            except OSError:
+                pass  # a stale journal ends before this step: a rebuild refuses to resume
+            log.warning("robot %d: journal off from step %d: %s", rid, si.step,
+                        exc.strerror or exc)
 
     def _resumable(self, si: StepInput) -> str | None:
         """Make robot ``si.robot`` hold step ``si.resume_from`` for a resume input (rebuilt
@@ -477,7 +498,10 @@ class AgentPool:
             tok.undeclare()
         self._tokens = {}
         for journal in self._journals.values():
-            journal.close()
+            try:
+                journal.close()
+            except OSError as exc:
+                log.warning("journal %s: %s", journal.path, exc.strerror or exc)
         self._journals = {}
         for sub in (*self._subs.values(), self._control):
             sub.close()

@@ -140,3 +140,30 @@ def test_centralized_check_solves_what_the_replay_delivers(capsys):
     out = capsys.readouterr().out
     assert f"prior one: {res.landmarks} landmarks, {delivered} detections" in out
     assert f"landmark RMSE rigid fit {res.landmark_rmse_fit_m:.4f} m" in out
+
+
+def test_the_sensor_model_fits_refuse_too_little_data_with_one_line():
+    """ddfsim calibrate on a sparse dataset prints one line, not a traceback: the fits
+    raise ValueError naming what is missing."""
+    import numpy as np
+    import pytest
+
+    from world_server.mrclam_calibration import fit_detection_falloff, fit_range_noise
+
+    with pytest.raises(ValueError, match="no detections"):
+        fit_range_noise(np.zeros(0), np.zeros(0))
+    with pytest.raises(ValueError, match="fewer than 2 range bands"):
+        fit_range_noise(np.zeros(10), np.full(10, 2.0))
+    edges = np.arange(0.0, 5.01, 0.5)
+    with pytest.raises(ValueError, match="fewer than 3 range bins"):
+        fit_detection_falloff(edges, np.full(10, 10.0), np.full(10, 3.0))
+    # Enough of a known logistic: its parameters come back.
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    exposure = np.full(10, 1e6)
+    p0, r50, width = fit_detection_falloff(edges, exposure,
+                                           exposure * 0.4 / (1 + np.exp((mid - 3.0) / 0.5)))
+    assert (p0, r50, width) == pytest.approx((0.4, 3.0, 0.5), rel=1e-3)
+    r = np.repeat(np.arange(0.25, 8.0, 0.5), 4000)
+    rng = np.random.default_rng(0)
+    s0, k = fit_range_noise(rng.normal(size=r.size) * np.hypot(0.03, 0.04 * r), r)
+    assert (s0, k) == pytest.approx((0.03, 0.04), rel=0.15)

@@ -27,7 +27,11 @@ from world_server.world import World
 @pytest.mark.parametrize("faults, message", [
     ({"faults.restart": "3@60"}, "faults.restart: robot 3 at step 60 is not killed then"),
     ({"faults.kill": "3@30; 3@40"}, "faults.kill: robot 3 at step 40 is already down"),
-    ({"faults.kill": "9@3"}, "faults.kill: '9@3': robots [9] are not in the team (0-4)"),
+    ({"faults.kill": "9@3"}, "faults.kill: '9@3': robots 9 are not in the team (0-4)"),
+    # Refused before the range is expanded (ten billion robots would not fit in memory).
+    ({"faults.kill": "0-9999999999@5"}, "robots 0-9999999999 are not in the team (0-4)"),
+    ({"faults.kill": "3@\u00b2"}, "step '\u00b2' is not a whole number"),
+    ({"faults.kill": "\u00b2@3"}, "'\u00b2' is not a robot N or a range N-M"),
     ({"faults.kill": "3@x"}, "faults.kill: '3@x': step 'x' is not a whole number"),
     ({"faults.kill": "3"}, "faults.kill: '3': expected ROBOTS@STEP"),
     ({"faults.stop": "3@4"}, "faults.stop: '3@4': expected @STEP+STEPS"),

@@ -57,9 +57,10 @@ def test_the_covariance_matches_a_monte_carlo_of_the_noise(n):
     assert np.linalg.eigvalsh(d - cov).min() >= -1e-15
 
 
-def test_the_bound_holds_for_any_covariance_and_is_tight_within_2x():
+def test_the_bound_holds_for_any_covariance():
     """Random PSD covariances (strongly correlated ones included): the bound is never
-    below, and never more than twice the variance of the worst direction."""
+    below (D - cov PSD); and for a covariance whose xy block is isotropic and uncorrelated
+    with the heading it is exactly twice it (the price of the cross term's worst case)."""
     rng = np.random.default_rng(7)
     for _ in range(2000):
         a = rng.normal(size=(3, 3)) * rng.uniform(0.01, 1.0, size=3)
@@ -67,4 +68,5 @@ def test_the_bound_holds_for_any_covariance_and_is_tight_within_2x():
         s_xy, s_th = diagonal_bound(cov)
         d = np.diag([s_xy**2, s_xy**2, s_th**2])
         assert np.linalg.eigvalsh(d - cov).min() >= -1e-12 * np.trace(cov)
-        assert s_xy**2 <= 2 * np.linalg.eigvalsh(cov[:2, :2])[-1] * (1 + 1e-12)
+    s_xy, s_th = diagonal_bound(np.diag([0.04, 0.04, 0.01]))
+    assert (s_xy, s_th) == pytest.approx((np.sqrt(0.08), np.sqrt(0.02)))

@@ -185,3 +185,44 @@ def test_a_hung_agent_continued_rejoins(tmp_path):
     (back,) = summary["rejoined"]["2"]
     assert 31 <= back["dead_from"] <= 40 and back["back_from"] > back["dead_from"], back
     assert "agent 2: stopped by the world after 400 steps" in la.stream.text()
+
+
+def test_only_a_token_that_went_and_came_back_outside_a_router_outage_rejoins(tmp_path):
+    """The world's rule for a dead robot's token (world_server/server.py ``_drain_alive``):
+    gone and back with the router unchanged is a fresh session (re-admission possible);
+    gone and back around a router outage is the router's doing (every token goes and comes
+    back with it, also a dead robot's whose process still runs), and is not; a token that
+    never went (a robot dead by report timeout) is not either."""
+    cfg = load_cfg(LIGHT, steps=10)
+    bus = MemoryBus()
+    world = World(cfg)
+    server = WorldServer(cfg, bus, "r1", world, Recorder(cfg, tmp_path, world, mode="memory"),
+                         ServerOptions(wait_for_tokens=True))
+    tokens = {r: bus.declare_token(keys.alive_key("r1", r)) for r in range(3)}
+    server._drain_alive()
+    for r in range(3):
+        server._mark_dead(r, 5, "test")
+    tokens[0].undeclare()  # robot 0: its process died ...
+    tokens[1].undeclare()  # robot 1: the same, but a router outage is seen meanwhile
+    server._drain_alive()
+    time.sleep(2 * 0.25)
+    server._last_outage_at = time.monotonic()
+    tokens[0] = bus.declare_token(keys.alive_key("r1", 0))  # ... and came back (restarted)
+    tokens[1] = bus.declare_token(keys.alive_key("r1", 1))
+    server._drain_alive()
+    assert server._returned == set()  # an outage after both losses: neither is trusted
+    server._last_outage_at = None
+    for r in (0, 1):
+        tokens[r].undeclare()
+    server._drain_alive()
+    server._last_outage_at = time.monotonic()  # an outage seen after the losses
+    time.sleep(2 * 0.25)
+    tokens[0] = bus.declare_token(keys.alive_key("r1", 0))
+    server._drain_alive()
+    # Robot 0's token went before the outage was seen: the outage may have taken it.
+    assert 0 not in server._returned
+    tokens[0].undeclare()
+    server._drain_alive()  # gone again, now well after the outage
+    tokens[0] = bus.declare_token(keys.alive_key("r1", 0))
+    server._drain_alive()
+    assert server._returned == {0} and 2 not in server._returned  # 2's token never went

@@ -330,6 +330,7 @@ def test_step_detection_falls_off_with_range_and_comes_in_runs():
     exposure = np.histogram(list(key.values()), edges)[0] * steps
     mid = 0.5 * (edges[:-1] + edges[1:])
     either = 1 - (1 - 0.45) ** 2
+    assert (exposure >= 300).sum() >= 5  # the falloff is checked across its range
     for b in np.nonzero(exposure >= 300)[0]:
         # The bin's mean of the falloff over its exposures (not at the bin's centre).
         rs = np.array([d for d in key.values() if edges[b] <= d < edges[b + 1]])
@@ -376,10 +377,13 @@ def test_range_noise_grows_with_range_as_configured(frames):
             true_r.append(r)
             db.append(wrap_angle(zi[:, 0] - (np.arctan2(d[:, 1], d[:, 0]) - poses[i, 2])))
     dr, true_r, db = map(np.concatenate, (dr, true_r, db))
+    checked = 0
     for lo in range(0, 8):
         s = (true_r >= lo) & (true_r < lo + 1)
         if s.sum() < 500:
             continue
+        checked += 1
         want = math.sqrt(np.mean(0.03 ** 2 + (0.04 * true_r[s]) ** 2))
         assert abs(dr[s].std() / want - 1) < 0.06, (lo, dr[s].std(), want)
+    assert checked >= 5  # from near to far, where the model's two terms each dominate
     assert abs(db.std() / cfg.sensing.sigma_bearing - 1) < 0.05

@@ -90,9 +90,9 @@ def test_a_tls_endpoint_without_tls_credentials_is_exit_code_2(tmp_path):
 def test_a_run_over_mutual_tls_keeps_its_estimates_and_outsiders_out(tmp_path):
     """``ddfsim run --tls`` (pool mode, 100 steps): the router listens on tls/, every
     client shows its certificate, and final_estimates.json is byte for byte the memory
-    run's. While it runs: the run's CA without a client certificate, another run's
-    complete credentials, and plain TCP to the same port are all refused a session, while
-    the run's own world credentials open one."""
+    run's. While it runs: the run's CA without a client certificate, a client certificate
+    of another run's CA, another run's complete credentials, and plain TCP to the same port
+    are all refused a session, while the run's own world credentials open one."""
     la = launcher(tmp_path, "pool", LIGHT, steps=100, tls=True)
     other = credentials.write(tmp_path / "other", la.run_id, [[0]], tls_hosts=["localhost"])
     try:
@@ -104,12 +104,22 @@ def test_a_run_over_mutual_tls_keeps_its_estimates_and_outsiders_out(tmp_path):
         assert ok.router_connected()
         ok.close()
         stranger = credentials.load_identity(other / "world.json")
-        no_cert = credentials.TlsFiles(ca=own.tls.ca, cert=stranger.tls.cert,
-                                       key=stranger.tls.key)
-        for kw in ({"tls": no_cert, "auth": (own.user, own.password)},
-                   {"tls": stranger.tls, "auth": (stranger.user, stranger.password)}):
+        # The run's CA and a real user, but no client certificate at all.
+        ca_only = zenoh_client_config(la.endpoint.replace("tls/", "tcp/"),
+                                      connect_timeout_ms=1500, auth=(own.user, own.password))
+        ca_only.insert_json5("connect/endpoints", json.dumps([la.endpoint]))
+        ca_only.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(own.tls.ca))
+        # A client certificate of another run's CA, with this run's CA to check the router.
+        foreign_cert = credentials.TlsFiles(ca=own.tls.ca, cert=stranger.tls.cert,
+                                            key=stranger.tls.key)
+        for cfg in (ca_only,
+                    zenoh_client_config(la.endpoint, connect_timeout_ms=1500,
+                                        tls=foreign_cert, auth=(own.user, own.password)),
+                    zenoh_client_config(la.endpoint, connect_timeout_ms=1500,
+                                        tls=stranger.tls,
+                                        auth=(stranger.user, stranger.password))):
             with pytest.raises(zenoh.ZError):
-                ZenohBus(zenoh_client_config(la.endpoint, connect_timeout_ms=1500, **kw))
+                ZenohBus(cfg)
         with pytest.raises(zenoh.ZError):
             ZenohBus(zenoh_client_config(la.endpoint.replace("tls/", "tcp/"),
                                          connect_timeout_ms=1500,

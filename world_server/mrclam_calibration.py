@@ -380,6 +380,9 @@ def fit_detection_falloff(edges: np.ndarray, exposure: np.ndarray,
 
     mid = 0.5 * (edges[:-1] + edges[1:])
     keep = exposure >= 50
+    if keep.sum() < 3:
+        raise ValueError("too few landmarks in view to fit a detection falloff (fewer than "
+                         "3 range bins with 50 exposures)")
     rate = detected[keep] / exposure[keep]
     sigma = np.sqrt(np.clip(rate * (1 - rate), 1e-4, None) / exposure[keep])
 
@@ -401,6 +404,8 @@ def fit_range_noise(residuals: np.ndarray, ranges: np.ndarray,
     std)."""
     from scipy.optimize import least_squares
 
+    if len(ranges) == 0:
+        raise ValueError("no detections to fit a range noise model")
     edges = np.arange(0.0, float(np.max(ranges)) + width, width)
     mid, std, n = [], [], []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
@@ -409,6 +414,9 @@ def fit_range_noise(residuals: np.ndarray, ranges: np.ndarray,
             mid.append(0.5 * (lo + hi))
             std.append(robust_std(residuals[s]))
             n.append(float(s.sum()))
+    if len(mid) < 2:
+        raise ValueError("too few detections to fit a range noise model (fewer than 2 "
+                         f"range bands with {min_count})")
     mid, std, wt = np.asarray(mid), np.asarray(std), np.sqrt(np.asarray(n))
 
     def rel(p):

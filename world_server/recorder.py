@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
@@ -113,9 +114,10 @@ class Recorder:
     behind it. The numbers are the same either way.
 
     metrics.csv gets each step's rows as soon as they are scored, flushed (a killed world
-    keeps every finished step), the centralized RMSE of a checkpoint still being solved
-    left empty; :meth:`finish` (and :meth:`abort`) then write the whole table again, every
-    centralized RMSE known by then filled in (atomically: a temporary file, renamed).
+    keeps every finished step), their centralized RMSE column empty; :meth:`finish` (and
+    :meth:`abort`) then write the table again with every centralized RMSE known by then
+    filled in, streaming it through a temporary file that is renamed over it (memory: one
+    number per checkpoint, not the table).
     """
 
     def __init__(
@@ -158,7 +160,7 @@ class Recorder:
         self._csv_file = open(self.out / "metrics.csv", "w", newline="")  # noqa: SIM115
         self._csv = csv.writer(self._csv_file)
         self._csv.writerow(METRIC_COLUMNS)
-        self._all_rows: list[list] = []  # every row written, for the final rewrite
+        self._central_rmse: dict[int, str] = {}  # checkpoint step -> its centralized RMSE
         self.last_reports: dict[int, StepReport] = {}
         self.neighborhood_times: list[float] = []
         self.steps = 0
@@ -229,7 +231,6 @@ class Recorder:
 
     def _append_csv(self, rows: list[list]) -> None:
         """Rows to metrics.csv now, on disk at once (a killed world keeps every step)."""
-        self._all_rows.extend(rows)
         try:
             self._csv.writerows(rows)
             self._csv_file.flush()
@@ -238,14 +239,27 @@ class Recorder:
                               f"{exc.strerror or exc}") from None
 
     def _rewrite_csv(self) -> None:
-        """metrics.csv again, whole, with every centralized RMSE known now (atomic)."""
-        import io
-
-        buf = io.StringIO()
-        w = csv.writer(buf)
-        w.writerow(METRIC_COLUMNS)
-        w.writerows(self._all_rows)
-        write_atomic(self.out / "metrics.csv", buf.getvalue())
+        """metrics.csv again with every centralized RMSE known now: read back row by row,
+        written to a temporary file in the same folder, fsynced and renamed over it."""
+        if not self._central_rmse:
+            return
+        path = self.out / "metrics.csv"
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            with open(path, newline="") as src, open(tmp, "w", newline="") as dst:
+                reader, writer = csv.reader(src), csv.writer(dst)
+                writer.writerow(next(reader))
+                for row in reader:
+                    rmse = self._central_rmse.get(int(row[0]))
+                    if rmse is not None:
+                        row[_CENTRAL_COLUMN] = rmse
+                    writer.writerow(row)
+                dst.flush()
+                os.fsync(dst.fileno())
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise OutputError(f"{path}: cannot write: {exc.strerror or exc}") from None
 
     def _write(self, wait: bool, blank: bool = False) -> None:
         """Give the sinks the scored steps whose centralized RMSE is known, in step order
@@ -260,6 +274,8 @@ class Recorder:
                     return
                 for row in rows:
                     row[_CENTRAL_COLUMN] = _fmt(c_rmse)
+                if c_rmse is not None:
+                    self._central_rmse[step] = _fmt(c_rmse)
             self._unwritten.popleft()
             for sink in self.sinks:
                 sink.record_step(*sink_args, rows)

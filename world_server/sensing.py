@@ -82,7 +82,8 @@ class Sensor:
         self.detection_range_50 = None if s.detection_range_50 is None \
             else float(s.detection_range_50)
         self.detection_range_width = float(s.detection_range_width)
-        # Its own streams: a config without the step-level thinning draws as before.
+        # Its own streams: with or without the step-level thinning, every other draw is the
+        # same.
         self._detectable = [rngmod.generator(seed, "sensing_detectable", i) for i in range(n)]
         self._landmarks = np.asarray(scenario.landmarks, dtype=float)
 

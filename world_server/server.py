@@ -144,6 +144,7 @@ class WorldServer:
         self._odometry_sent: dict[int, object] = {}
         self.rejoined: dict[int, list[dict]] = {}
         self._returned: set[int] = set()  # dead robots whose token came back since
+        self._last_outage_at: float | None = None  # monotonic s a router outage was seen
         self.faults = cfgmod.fault_schedule(cfg)
         self.faults_applied: list[dict] = []
         self._fault_down: dict[int, str] = {}  # robot -> kill | stop, until it is back
@@ -169,9 +170,15 @@ class WorldServer:
                 continue
             if alive:
                 self._alive_ids.add(rid)
-                self._lost_token_at.pop(rid, None)
-                if rid in self.dead_since:
-                    self._returned.add(rid)  # a fresh session: it may be re-admitted
+                lost = self._lost_token_at.pop(rid, None)
+                # A dead robot's token that went and came back is a fresh session (a
+                # restarted or continued process): it may be re-admitted. Not when a router
+                # outage took it (every token goes and returns with the router, a dead
+                # robot's whose process still runs too).
+                if rid in self.dead_since and lost is not None and (
+                        self._last_outage_at is None
+                        or self._last_outage_at < lost - TOKEN_GRACE_S):
+                    self._returned.add(rid)
             else:
                 self._alive_ids.discard(rid)
                 self._lost_token_at.setdefault(rid, time.monotonic())
@@ -288,7 +295,7 @@ class WorldServer:
         """Block until the session has a router again (a new one, or the same one after a
         short break); raise RouterLostError past ``router_wait_s``. Logs the outage and
         keeps it for the summary."""
-        lost = time.monotonic()
+        lost = self._last_outage_at = time.monotonic()
         log.warning("step %d: lost the router; waiting up to %.0f s for it to come back",
                     step, self.opt.router_wait_s)
         while not self.bus.router_connected():
@@ -382,7 +389,8 @@ class WorldServer:
         if self.opt.wait_for_tokens:
             self._drain_alive()
         for rid in self.dead_since:
-            self._missed.setdefault(rid, []).append(ws.odometry[rid])
+            if rid in self._gated:  # one that never completed a step cannot resume
+                self._missed.setdefault(rid, []).append(ws.odometry[rid])
         back: dict[int, int] = {}
         candidates = set(up) & set(self.dead_since)
         if self.opt.wait_for_tokens:
