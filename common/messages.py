@@ -19,6 +19,7 @@ Pure module.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -424,6 +425,12 @@ def _check_map_message(mm: MapMessage, path: str, sender: int | None) -> None:
         raise MessageError(f"{path}.sender: {mm.sender} does not match key robot {sender}")
     for i, cm in enumerate(mm.maps):
         _check_condensed(cm, f"{path}.maps[{i}]")
+
+
+def payload_digest(payload: bytes) -> bytes:
+    """16 bytes that tell an identical copy of a message (an input or answer sent again
+    after a router outage) from any other message."""
+    return hashlib.blake2b(payload, digest_size=16).digest()
 
 
 def decode(

@@ -770,6 +770,20 @@ def _load(base: str | Path) -> zenoh.Config:
         raise ValueError(f"zenoh config {base}: {exc}") from None
 
 
+def _insert_tls(cfg: zenoh.Config, what: str, endpoint: str, tls, side: str) -> None:
+    """Mutual TLS on ``cfg``'s links: the run's CA (the peer's certificate must be signed by
+    it) and this side's own certificate and key; ``side`` ``connect`` (a client) or
+    ``listen`` (the router). ValueError naming ``what`` for a ``tls/`` endpoint without."""
+    if endpoint.startswith("tls/") and tls is None:
+        raise ValueError(f"{what}: {endpoint} is TLS: it needs credentials made with "
+                         "`ddfsim credentials --tls HOST`")
+    if tls is not None:
+        _insert(cfg, "transport/link/tls/root_ca_certificate", tls.ca)
+        _insert(cfg, f"transport/link/tls/{side}_certificate", tls.cert)
+        _insert(cfg, f"transport/link/tls/{side}_private_key", tls.key)
+        _insert(cfg, "transport/link/tls/enable_mtls", True)
+
+
 def zenoh_client_config(
     endpoint: str,
     lease_ms: int = 2000,
@@ -807,14 +821,7 @@ def zenoh_client_config(
         _insert(cfg, "connect/timeout_ms", int(connect_timeout_ms))
     if auth is not None:
         _insert(cfg, "transport/auth/usrpwd", {"user": auth[0], "password": auth[1]})
-    if endpoint.startswith("tls/") and tls is None:
-        raise ValueError(f"endpoint: {endpoint} is TLS: it needs credentials made with "
-                         "`ddfsim credentials --tls HOST`")
-    if tls is not None:
-        _insert(cfg, "transport/link/tls/root_ca_certificate", tls.ca)
-        _insert(cfg, "transport/link/tls/connect_certificate", tls.cert)
-        _insert(cfg, "transport/link/tls/connect_private_key", tls.key)
-        _insert(cfg, "transport/link/tls/enable_mtls", True)
+    _insert_tls(cfg, "endpoint", endpoint, tls, "connect")
     return cfg
 
 
@@ -838,14 +845,5 @@ def zenoh_router_config(listen: str, *, base: str | Path = ROUTER_CONFIG,
             "user": auth["user"], "password": auth["password"],
             "dictionary_file": auth["dictionary_file"]})
         _insert(cfg, "access_control", auth["access_control"])
-    tls = None if auth is None else auth.get("tls")
-    if listen.startswith("tls/") and tls is None:
-        raise ValueError(f"listen: {listen} is TLS: it needs credentials made with "
-                         "`ddfsim credentials --tls HOST`")
-    if tls is not None:
-        # Mutual TLS: a client must show a certificate the run's CA signed.
-        _insert(cfg, "transport/link/tls/root_ca_certificate", tls.ca)
-        _insert(cfg, "transport/link/tls/listen_certificate", tls.cert)
-        _insert(cfg, "transport/link/tls/listen_private_key", tls.key)
-        _insert(cfg, "transport/link/tls/enable_mtls", True)
+    _insert_tls(cfg, "listen", listen, None if auth is None else auth.get("tls"), "listen")
     return cfg

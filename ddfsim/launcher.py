@@ -386,15 +386,9 @@ class Launcher:
             self._emit(f"[run] ignored a fault line from the world: {text[:200]!r}")
             return
         step = fault.get("step")
-        with self._lock:
-            children = list(self.children)
-
-        def latest(role: str) -> Child | None:
-            return next((c for c in reversed(children) if c.role == role), None)
-
         if kind == "restart":
             for r in robots:
-                old = latest(f"agent {r}")
+                old = self._latest(f"agent {r}")
                 if old is None or old.poll() is None:
                     self._emit(f"[run] fault at step {step}: agent {r} is not down; not "
                                "starting it again")
@@ -405,7 +399,7 @@ class Launcher:
         if kind == "router_restart":
             self._planned_router_kills += 1
         roles = ["router"] if kind == "router_restart" else [f"agent {r}" for r in robots]
-        for c in (c for c in map(latest, roles) if c is not None):
+        for c in (c for c in map(self._latest, roles) if c is not None):
             self._emit(f"[run] fault at step {step}: {kind} {c.role} (pid {c.pid})")
             if kind == "kill":
                 c.tolerated = True  # its exit is the fault's
@@ -498,13 +492,18 @@ class Launcher:
                 f"    {self.detached_command()}\n"
             )
 
+    def _latest(self, role: str) -> Child | None:
+        with self._lock:
+            children = list(self.children)
+        return next((c for c in reversed(children) if c.role == role), None)
+
     def child(self, role: str) -> Child:
         """The child of ``role`` (``world``, ``agent 3``, ``pool 0-2``, ``router``); the
-        latest one of a router started again."""
-        for c in reversed(self.children):
-            if c.role == role:
-                return c
-        raise KeyError(role)
+        latest one of a process started again."""
+        c = self._latest(role)
+        if c is None:
+            raise KeyError(role)
+        return c
 
     def wait(self) -> dict:
         """Watch the children until the world is done; returns the amended summary.

@@ -13,7 +13,6 @@ liveliness tokens, so once the world sees a robot's token its input key is routa
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
 
@@ -29,6 +28,7 @@ from common.messages import (
     StepInput,
     decode,
     encode,
+    payload_digest,
 )
 from robot_agent import checkpoint, kernels
 from robot_agent.agent import Agent
@@ -47,10 +47,6 @@ WORLD_GRACE_S = 1.0
 # s; how long a lost router may take to come back, and the world's token after it, before
 # the pool gives up (exit code 6: lost the router); the world waits as long.
 ROUTER_WAIT_S = 15.0
-
-
-def _digest(payload: bytes) -> bytes:
-    return hashlib.blake2b(payload, digest_size=16).digest()
 
 
 class AgentPool:
@@ -251,8 +247,9 @@ class AgentPool:
             return 0
         for rid, sub in self._subs.items():
             for key, payload in sub.drain():
+                dig = payload_digest(payload)
                 answered = self._answered.get(rid)
-                if answered is not None and answered[0] == _digest(payload):
+                if answered is not None and answered[0] == dig:
                     self._answer_again(rid, answered)
                     continue
                 try:
@@ -278,7 +275,7 @@ class AgentPool:
                             tok.undeclare()
                         continue
                     batch.add((rid, si.step))
-                    inputs.append((si, _digest(payload), payload))
+                    inputs.append((si, dig, payload))
                     continue
                 if si.step == 0 and rid in self.restored and self.last_step[rid] >= 0:
                     # A run of the same id from step 0: the journal was of another run.
@@ -295,7 +292,7 @@ class AgentPool:
                                  f"{'missing' if si.odometry is None else 'at step 0'}")
                     continue
                 batch.add((rid, si.step))
-                inputs.append((si, _digest(payload), payload))
+                inputs.append((si, dig, payload))
         inputs.sort(key=lambda s: (s[0].step, s[0].robot))
         for si, dig, payload in inputs:
             self._step(si, dig, payload)

@@ -12,7 +12,6 @@ An adapter over the pure world: it takes a Bus, never opens one itself.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from common.messages import (
     StepReport,
     decode,
     encode,
+    payload_digest,
 )
 from common.rng import generator
 from world_server.comms import MessageQueue
@@ -80,11 +80,6 @@ TOKEN_GRACE_S = 0.25
 # s; after a router outage, how often a step's input is sent again to a robot that has
 # not answered it (the first copy, or the answer, may have been lost with the router).
 RESEND_S = 0.5
-
-
-def digest(payload: bytes) -> bytes:
-    """What tells an identical retransmission from another message of the same step."""
-    return hashlib.blake2b(payload, digest_size=16).digest()
 
 
 class RouterLostError(RuntimeError):
@@ -202,7 +197,8 @@ class WorldServer:
                     self._reject(key, str(exc))
                     continue
                 tag = (kind.__name__, rid, msg.step)
-                if self._digests.get(tag) == digest(payload):
+                dig = payload_digest(payload)
+                if self._digests.get(tag) == dig:
                     # The agent answered an input sent again after a router outage: the
                     # same bytes as kept (or gated, a step ago), nothing new.
                     continue
@@ -213,7 +209,7 @@ class WorldServer:
                     self._reject(key, f"duplicate {kind.__name__} for step {msg.step}")
                     continue
                 store[(rid, msg.step)] = msg
-                self._digests[tag] = digest(payload)
+                self._digests[tag] = dig
 
     def wait_for_agents(self) -> None:
         """Block until every robot's liveliness token is seen (process modes)."""
