@@ -577,8 +577,10 @@ class FaultsConfig:
     A fault at step k acts before step k's inputs: a robot killed or stopped at k completes
     step k - 1 and nothing after; one restarted or continued at j steps j from the pose of
     its last completed step. ``ddfsim run --mode processes`` applies robot faults to the
-    agent processes (SIGKILL and a restart with the agent's checkpoint journal; SIGSTOP,
-    SIGCONT); the memory and pool modes emulate them in the world (the same estimates).
+    agent processes (SIGKILL and a restart with the agent's checkpoint journal, or
+    without one with ``restart_from: neighbours``; SIGSTOP, SIGCONT); the memory and pool
+    modes emulate them in the world (the same estimates; a kill with ``restart_from:
+    neighbours`` has the agents forget the robot's state, ``Control`` ``forget``).
     Partitions are the link model's, in every mode. Agents never see this section.
     """
 
@@ -586,6 +588,10 @@ class FaultsConfig:
     restart: str | None = _k(
         None, "ROBOTS@STEP; ... or null; killed robots' agents come back at STEP and resume "
         "from their last completed step")
+    restart_from: str = _k(
+        "checkpoint", "checkpoint | neighbours; what a restarted agent comes back with: its "
+        "checkpoint journal (its state as it died), or nothing: it starts over and takes its "
+        "map back from its neighbours' caches")
     stop: str | None = _k(
         None, "ROBOTS@STEP+N; ... or null; the robots' agents hang at STEP and continue N "
         "steps later")
@@ -1190,6 +1196,9 @@ def validate(cfg: Config, source: str = "<config>") -> None:
         "replay.until",
         f"must be 'truth' or 'odometry', got {rp.until!r}",
     )
+    _check(cfg.faults.restart_from in ("checkpoint", "neighbours"), source,
+           "faults.restart_from",
+           f"must be 'checkpoint' or 'neighbours', got {cfg.faults.restart_from!r}")
     try:
         fault_schedule(cfg)
     except FaultError as exc:

@@ -30,10 +30,14 @@ import numpy as np
 # The wire schema's version, in every message's ``v``: decode refuses any other, so two
 # processes built from different schemas fail loudly instead of misreading each other.
 # Raised whenever a message's fields or their meaning change.
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 MAX_FRAME = 65535
 """The largest sensor frame index a StepInput may carry (``StepInput.frames``)."""
+
+MAX_LANDMARK_ID = 2**32 - 1
+"""The largest local landmark id a map or report may name (gtsam keys hold 56 bits; the
+world's scorer keeps a label per id)."""
 
 MAX_SIGMA = 1e6
 """m or rad; the largest noise std a message may state (every std must be > 0)."""
@@ -133,12 +137,18 @@ class CondensedMap(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class MapMessage(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Robot-to-robot payload: condensed maps (own and relayed) for one contact."""
+    """Robot-to-robot payload: condensed maps (own and relayed) for one contact.
+
+    ``started_over``: the step at which the sender started over with nothing (it rejoined
+    without a checkpoint; None: never). Its contacts then send it their whole caches again,
+    its own last map before that step among them (robot_agent/cache.py).
+    """
 
     sender: int
     to: int
     step: int
     maps: list[CondensedMap]
+    started_over: int | None = None
 
 
 class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="step_input"):
@@ -147,7 +157,8 @@ class StepInput(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="st
     ``measurements``: (m, 2) float64 ``[bearing rad, range m]`` in the robot's body frame
     at step k. ``landmark_ids``: (m,) int64 truth ids, present only in the
     ``association: known`` oracle mode. ``odometry`` is None at step 0. ``start`` is the
-    true start pose ``[x, y, theta]`` only when ``agent.known_start`` is on. ``frames``:
+    true start pose ``[x, y, theta]`` only when ``agent.known_start`` is on (on a resume
+    input: the true pose at this step, where an agent that starts over begins). ``frames``:
     (m,) int64 sensor frame of each measurement within the step, in time order (0, 1, ...;
     None = one frame): a frame reports each landmark at most once, two frames of one step
     may report the same landmark (a camera faster than the step, as in MRCLAM).
@@ -185,8 +196,8 @@ class Outgoing(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="out
     Each distinct condensed map travels once, in ``maps``; ``messages`` name theirs by
     index. A robot's new map goes to every contact, so at paper scale a step's messages
     held each map about 1.8 times. The world delivers them as the :class:`MapMessage` s of
-    :meth:`map_messages` (sender ``robot``, step ``step``), and counts each one's bytes as
-    sent alone: the radio sends one message per contact.
+    :meth:`map_messages` (sender ``robot``, step ``step``, ``started_over``), and counts
+    each one's bytes as sent alone: the radio sends one message per contact.
     """
 
     v: int
@@ -194,10 +205,11 @@ class Outgoing(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="out
     step: int
     maps: list[CondensedMap]
     messages: list[MapRef]
+    started_over: int | None = None
 
     @classmethod
-    def of(cls, robot: int, step: int, per_contact: list[tuple[int, list[CondensedMap]]]
-           ) -> Outgoing:
+    def of(cls, robot: int, step: int, per_contact: list[tuple[int, list[CondensedMap]]],
+           started_over: int | None = None) -> Outgoing:
         """The Outgoing of ``(contact, its maps)`` pairs, each map (by robot and version)
         once."""
         index: dict[tuple[int, int], int] = {}
@@ -213,12 +225,13 @@ class Outgoing(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="out
                 idx.append(index[k])
             refs.append(MapRef(to=int(to), maps=idx))
         return cls(v=SCHEMA_VERSION, robot=int(robot), step=int(step), maps=maps,
-                   messages=refs)
+                   messages=refs, started_over=started_over)
 
     def map_messages(self) -> list[MapMessage]:
         """The messages as their contacts receive them (indices checked by decode)."""
         return [MapMessage(sender=self.robot, to=ref.to, step=self.step,
-                           maps=[self.maps[i] for i in ref.maps]) for ref in self.messages]
+                           maps=[self.maps[i] for i in ref.maps],
+                           started_over=self.started_over) for ref in self.messages]
 
 
 class Metrics(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -326,7 +339,10 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     pose of j's frame in this robot's frame. ``relabels``: (r, 3) int64 rows ``[step,
     measurement index, new local id]``, measurements of this or earlier steps whose local
     id changed at this step (``agent.reassociate_every``; -1: now discarded; a discarded
-    measurement is never given an id again), or None.
+    measurement is never given an id again), or None. ``frame_step``: the step whose pose
+    is the origin of the robot's own frame (0; a robot that started over without a
+    checkpoint: the step it started over at, until it took its old map back and mapped on
+    in that map's frame).
     """
 
     v: int
@@ -340,15 +356,19 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     transforms: list[tuple[int, float, float, float]] = []
     pose: tuple[float, float, float] | None = None
     relabels: Array | None = None
+    frame_step: int = 0
 
 
 class Control(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="control"):
-    """World -> all: ``start`` (with the config as YAML text) or ``stop``."""
+    """World -> all: ``start`` (with the config as YAML text), ``stop``, or ``forget``:
+    the agents of ``robots`` lose their state (the emulated kill of a run whose restarts
+    come back without a checkpoint, ``faults.restart_from: neighbours``)."""
 
     v: int
     command: str
     run: str
     config_yaml: str = ""
+    robots: list[int] = []
 
 
 Message = StepInput | Outgoing | StepReport | Control
@@ -423,6 +443,8 @@ def _check_condensed(cm: CondensedMap, path: str) -> None:
 def _check_map_message(mm: MapMessage, path: str, sender: int | None) -> None:
     if sender is not None and mm.sender != sender:
         raise MessageError(f"{path}.sender: {mm.sender} does not match key robot {sender}")
+    if mm.started_over is not None and not 0 <= mm.started_over <= mm.step:
+        raise MessageError(f"{path}.started_over: {mm.started_over} not in 0..step {mm.step}")
     for i, cm in enumerate(mm.maps):
         _check_condensed(cm, f"{path}.maps[{i}]")
 
@@ -478,6 +500,9 @@ def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
     if isinstance(msg, Outgoing):
         for i, cm in enumerate(msg.maps):
             _check_condensed(cm, f"Outgoing.maps[{i}]")
+        if msg.started_over is not None and not 0 <= msg.started_over <= msg.step:
+            raise MessageError(f"Outgoing.started_over: {msg.started_over} not in 0..step "
+                               f"{msg.step}")
         n = len(msg.maps)
         if len({ref.to for ref in msg.messages}) != len(msg.messages):
             raise MessageError("Outgoing.messages: one message per contact (a 'to' repeats)")
@@ -529,11 +554,18 @@ def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
         ids = msg.local_ids.numpy(check=False)
         if ids.ndim != 1 or ids.dtype.kind != "i":
             raise MessageError("StepReport.local_ids: expected (n,) integers")
+        if ids.size and (int(ids.min()) < 0 or int(ids.max()) > MAX_LANDMARK_ID):
+            raise MessageError(f"StepReport.local_ids: ids must be in 0..{MAX_LANDMARK_ID}")
+        if not 0 <= msg.frame_step <= msg.step:
+            raise MessageError(f"StepReport.frame_step: {msg.frame_step} not in 0..step "
+                               f"{msg.step}")
         if msg.local_xy.numpy(check=False).shape != (ids.shape[0], 2):
             raise MessageError(f"StepReport.local_xy: expected shape ({ids.shape[0]}, 2)")
         assoc = msg.associations.numpy(check=False)
         if assoc.ndim != 1 or assoc.dtype.kind != "i":
             raise MessageError("StepReport.associations: expected (m,) integers")
+        if assoc.size and (int(assoc.min()) < -1 or int(assoc.max()) > MAX_LANDMARK_ID):
+            raise MessageError(f"StepReport.associations: ids must be in -1..{MAX_LANDMARK_ID}")
         # (check=False: _check_arrays above scanned every array for non-finite values.)
         nb = msg.neighborhood
         nxy = nb.xy.numpy(check=False)
@@ -554,7 +586,8 @@ def _decode(data: bytes, kind: type[T], robot: int | None) -> T:
             if rl.ndim != 2 or rl.shape[1] != 3 or rl.dtype.kind != "i":
                 raise MessageError("StepReport.relabels: expected (r, 3) integers")
             if rl.size and (int(rl[:, 0].max()) > msg.step or int(rl[:, 0].min()) < 0
-                            or int(rl[:, 1].min()) < 0 or int(rl[:, 2].min()) < -1):
+                            or int(rl[:, 1].min()) < 0 or int(rl[:, 2].min()) < -1
+                            or int(rl[:, 2].max()) > MAX_LANDMARK_ID):
                 raise MessageError("StepReport.relabels: a row [step, index, id] out of range "
                                    f"(steps 0..{msg.step}, index >= 0, id >= -1)")
     return msg

@@ -242,7 +242,7 @@ class Launcher:
         self.fault_actions = {"processes": "all", "pool": "router"}[self.mode] \
             if self.mode in ("processes", "pool") else "none"
         if self.fault_actions == "all" and self.cfg.faults.restart and \
-                self.checkpoint_every <= 0:
+                self.cfg.faults.restart_from == "checkpoint" and self.checkpoint_every <= 0:
             # A restarted agent rebuilds its robot from the journal.
             self.checkpoint_every = 10
         self._lock = threading.Lock()
@@ -315,7 +315,7 @@ class Launcher:
         return cmd
 
     def agent_command(self, robots: list[int], *, python: str | None = None,
-                      debug: bool = False) -> list[str]:
+                      debug: bool = False, checkpoint: bool = True) -> list[str]:
         who = ["--robot", str(robots[0])] if len(robots) == 1 else [
             "--robots", format_robots(robots)]
         prog = ["ddfsim"] if python == "" else [python or self.python, "-m", "ddfsim"]
@@ -327,7 +327,7 @@ class Launcher:
             cmd.append("--debug")
         else:
             cmd += ["--idle-timeout", "0"]
-        if self.checkpoint_every > 0:
+        if self.checkpoint_every > 0 and checkpoint:
             cmd += ["--checkpoint-dir", str(self.out / "checkpoints"),
                     "--checkpoint-every", str(self.checkpoint_every)]
         return cmd + self._router_wait()
@@ -393,8 +393,11 @@ class Launcher:
                     self._emit(f"[run] fault at step {step}: agent {r} is not down; not "
                                "starting it again")
                     continue
-                self._emit(f"[run] fault at step {step}: starting agent {r} again")
-                self._spawn(f"agent {r}", self.agent_command([r]), tolerated=True)
+                fresh = self.cfg.faults.restart_from == "neighbours"
+                self._emit(f"[run] fault at step {step}: starting agent {r} again"
+                           + (" without its checkpoint" if fresh else ""))
+                self._spawn(f"agent {r}", self.agent_command([r], checkpoint=not fresh),
+                            tolerated=True)
             return
         if kind == "router_restart":
             self._planned_router_kills += 1

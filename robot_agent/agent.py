@@ -16,6 +16,17 @@ A step (DESIGN.md, "One step", point 3):
 5. send each contact the cache entries it has not yet been sent (multi-hop gossip) and
    report metrics, associations, the local map and the neighborhood map.
 
+A robot that comes back without its state (it rejoined without a checkpoint: its first
+input is a resume input, ``StepInput.resume_from``) starts over: a new local map from its
+pose then (the frame's origin, ``StepReport.frame_step``), new landmark ids numbered from
+:func:`started_over_first_id` (apart from those of its old map), and every message it sends
+says so (``Outgoing.started_over``). Its contacts send their caches again, its own last
+map from before among them (robot_agent/cache.py); once that map matches its new one
+(a map match, as with any neighbour's), it takes it back (:meth:`Agent._take_back`):
+the new graph moves into the old map's frame with the old map as a prior on its
+landmarks (:meth:`~robot_agent.local_sam.LocalSAM.adopt`), the matched landmarks take
+the old ids (``StepReport.relabels``), and it maps on as if it had never gone.
+
 Everything is a function of the inputs and the seed: ``run.seed`` and the robot id seed
 the one generator (hypothesis subsampling of map matching). The agent never sees truth
 except truth ids in the oracle mode and its true start with ``agent.known_start``.
@@ -36,6 +47,7 @@ import numpy as np
 from common.config import Config, agent_config
 from common.messages import (
     EMPTY_NEIGHBORHOOD,
+    MAX_LANDMARK_ID,
     SCHEMA_VERSION,
     Array,
     CondensedMap,
@@ -87,7 +99,7 @@ def _implausible(
     if cm.version > step:
         return f"version {cm.version} is after step {step}", None
     ids = cm.landmark_ids.numpy(check=False)
-    if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= 2**32):
+    if ids.size and (int(ids.min()) < 0 or int(ids.max()) > MAX_LANDMARK_ID):
         return "landmark id out of range", None
     decoded = decode(cm)
     if decoded.size and decoded.cholesky is None:
@@ -123,11 +135,26 @@ class _MatchEntry:
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
+def _pose_step(key: int) -> int | None:
+    """The step of a local-graph pose key (``local_sam.pose_key``), None for other keys."""
+    sym = gtsam.Symbol(key)
+    return int(sym.index()) if chr(sym.chr()) == "x" else None
+
+
 def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
     """How many landmark ids are in only one of ``before`` and ``now`` (gained or lost)."""
     if before.shape == now.shape and np.array_equal(before, now):
         return 0
     return int(np.setxor1d(before, now).size)
+
+
+def started_over_first_id(step: int) -> int:
+    """The first landmark id of a robot that started over at ``step``: 2**31 + 4096 step
+    (steps modulo 2**19), above every id of a map begun at step 0 (ids count up from 0
+    and stay below 2**31) and apart from the ids of an incarnation begun at another step
+    while each step adds fewer than 4096 landmarks. An id the map taken back also uses
+    for another landmark is renamed then (:meth:`Agent._take_back`)."""
+    return 2**31 + 4096 * (int(step) % 2**19)
 
 
 class Agent:
@@ -173,6 +200,14 @@ class Agent:
         self.rejected = 0  # delivered maps dropped as implausible (see _screen)
         self.neighborhood_failures = 0  # refreshes gtsam could not solve
         self.last_step = -1
+        # Starting over (module docstring): the step it started at (None: it began at step
+        # 0), the step whose pose is its frame's origin, and, until it took its old map
+        # back, every step's associations (step, ids), for the relabel rows.
+        self.started_over: int | None = None
+        self.frame_step = 0
+        self._since: list[tuple[int, np.ndarray]] | None = None
+        self._take_backs: dict[tuple[int, int], _MatchEntry] = {}
+        self.took_back: tuple[int, int] | None = None  # (version of the map, step)
 
     # --- map matching --------------------------------------------------------------
 
@@ -215,18 +250,23 @@ class Agent:
             asc = self.cfg.association
             backoff = 2 ** min(failures - 1, 4)
             wait = asc.retry_every * backoff
+            growth = asc.retry_growth * backoff
             near = (
                 int(b.robot) in self._contacts
                 if int(a.robot) == self.robot
                 else bool({int(a.robot), int(b.robot)} & self._contacts)
             )
+            if int(a.robot) == int(b.robot):
+                # Its own old map (taking it back): one pair, searched again at every
+                # landmark gained (the overlap grows as it drives back over the old map).
+                near, growth, wait = True, 1, asc.retry_every
             # The maps' change counts the landmarks gained or lost since the attempt, not
             # the change in size: a re-associated map (agent.reassociate_every) has fresh
             # ids or merged ones and is often smaller, and is a new map to match all the
             # same. Without re-association ids only grow, and the two counts are equal.
             if (
                 not (near and _changed_landmarks(entry.ids[0], a.ids)
-                     + _changed_landmarks(entry.ids[1], b.ids) >= asc.retry_growth * backoff)
+                     + _changed_landmarks(entry.ids[1], b.ids) >= growth)
                 and self.last_step - entry.step < wait
             ):
                 return None
@@ -509,6 +549,14 @@ class Agent:
 
         t0 = time.perf_counter()
         if self.sam is None:
+            first_id = 0
+            if si.resume_from is not None:
+                # Back without its state: it starts over here (module docstring).
+                self.started_over = self.frame_step = si.step
+                self.cache.started_over = si.step
+                self._since = []
+                if not self.known_association:  # (known ids are truth ids)
+                    first_id = started_over_first_id(si.step)
             self.sam = LocalSAM(
                 cfg.agent.prior_sigma_xy,
                 cfg.agent.prior_sigma_theta,
@@ -516,6 +564,7 @@ class Agent:
                 params=default_isam2_params(cfg.agent.relinearize_threshold,
                                             cfg.agent.relinearize_skip),
                 robust_kernel=cfg.agent.robust_kernel,
+                first_id=first_id,
             )
         sam = self.sam
         relabels = None
@@ -530,8 +579,17 @@ class Agent:
                 sam, si.step, si.odometry, z, si.sigma_bearing, si.sigma_range, frames
             ).ids
             relabels = self._reassociate(si, z, ids, frames)
+        back = None
+        if self._since is not None:
+            self._since.append((si.step, np.asarray(ids, np.int64).copy()))
+            back = self._take_back(si.step)
+            if back is not None:
+                relabels = back if relabels is None else np.vstack((relabels, back))
         if self.condenser is not None:
-            self.condenser.observe(sam.graph, si.step)
+            if back is None:
+                self.condenser.observe(sam.graph, si.step)
+            else:  # the graph was rebuilt as a whole
+                self.condenser.reseed(sam.graph, _pose_step)
         local_time = time.perf_counter() - t0
 
         condense_time = 0.0
@@ -579,7 +637,7 @@ class Agent:
             maps = self.cache.outgoing_for(contact, limit=cfg.agent.gossip_max_maps)
             if maps:
                 per_contact.append((int(contact), maps))
-        out = Outgoing.of(self.robot, si.step, per_contact)
+        out = Outgoing.of(self.robot, si.step, per_contact, started_over=self.started_over)
 
         nb = self.neighborhood
         if nb is not None:
@@ -615,8 +673,66 @@ class Agent:
             transforms=transforms,
             pose=(float(pose.x()), float(pose.y()), float(pose.theta())),
             relabels=None if relabels is None else Array.of(relabels, "<i8"),
+            frame_step=self.frame_step,
         )
         return out, report
+
+    def _take_back(self, step: int) -> np.ndarray | None:
+        """Take back the map of its own a contact returned (robot_agent/cache.py) once it
+        matches the map made since starting over; returns the relabel rows ``[step,
+        index, id]`` of every measurement since then whose landmark took an old id (or a
+        new one), or None while there is nothing to take back or no match yet.
+
+        The returned map is screened like any received map; the match is a full search
+        like a neighbour's (cached by the two versions, backed off when it fails), within
+        no budget; ``association: known`` matches by id, ``agent.known_start`` in the
+        world frame both maps share. A match takes the map back: the local graph moves
+        into its frame with it as a prior (:meth:`LocalSAM.adopt`); the matched landmarks
+        take its ids, and any other of the new map's ids that it also uses is renamed
+        above both. Matches and the neighborhood solution of the new frame are dropped."""
+        cm = self.cache.returned
+        sam = self.sam
+        now = self.own  # the last condensed map since starting over (this step's is next)
+        if cm is None or sam is None or now is None or now.size == 0:
+            return None
+        why, old = _implausible(cm, step, self.cfg.robots.count, self._decode)
+        if why is not None or old is None or old.size == 0:
+            self.cache.returned = None
+            self.rejected += why is not None
+            return None
+        self._searches_left = None
+        m = self._match(old, now, None, table=self._take_backs)
+        if m is None:
+            return None
+        # (A re-association this step may have dropped an id of the last map.)
+        rename = {int(now.ids[j]): int(old.ids[i]) for i, j in m.pairs.tolist()
+                  if sam.has_landmark(int(now.ids[j]))}
+        taken = set(old.ids.tolist())
+        fresh = max(max(taken), int(sam.next_landmark_id()) - 1) + 1
+        for lid in sam.landmark_ids.tolist():
+            if lid not in rename and lid in taken:
+                rename[lid], fresh = fresh, fresh + 1
+        sam.adopt(old, m.transform, rename)
+        rows = [(st, j, rename[a]) for st, ids in self._since
+                for j, a in enumerate(ids.tolist()) if a in rename and rename[a] != a]
+        if self.detections is not None:
+            for _, _, ids, _ in self.detections.rows:
+                for j, a in enumerate(ids.tolist()):
+                    if a in rename:
+                        ids[j] = rename[a]
+        if self.condenser is not None:
+            self.condenser = LaggedCondenser(self.condenser.lag)  # reseeded by the step
+        self.took_back = (int(cm.version), int(step))
+        self.frame_step = 0
+        self._since = None
+        self.cache.returned = None
+        self._matches.clear()
+        self._direct.clear()
+        self._chosen = set()
+        self.neighborhood = None
+        self._nb_signature = None
+        self.own = None  # condensed again this step, in the old frame
+        return np.asarray(rows, np.int64).reshape(-1, 3)
 
     def _reassociate(self, si: StepInput, z: np.ndarray, ids: np.ndarray,
                      frames: np.ndarray | None) -> np.ndarray | None:

@@ -12,6 +12,13 @@ that, in origin order, and marks them as sent: so maps travel multi-hop, one hop
 of contact, and nothing is sent twice. A sent message that the link later drops is not
 resent until a newer version exists (every condense makes one).
 
+A robot that starts over (it rejoined without a checkpoint, ``MapMessage.started_over``)
+has nothing: a contact that hears so forgets what it sent it, and owes it the last map of
+its own it cached from before (the paper's resilience argument: a robot's map outlives
+it in its neighbours' caches). That map goes back first, before any other, and the
+started-over robot keeps it apart (:attr:`MapCache.returned`) to take back into its own
+local map (robot_agent/agent.py).
+
 Deterministic: iteration and outgoing lists are sorted by origin robot id; a batch of
 delivered messages is applied in (sender, step) order, maps within in (robot, version)
 order (:meth:`MapCache.receive_all`).
@@ -45,6 +52,14 @@ class MapCache:
         self._decoded: dict[int, Condensed] = {}
         # contact -> origin -> newest version that contact has (sent or received from it)
         self._known: dict[int, dict[int, int]] = {}
+        # contact -> the step it last said it started over at (MapMessage.started_over)
+        self._started_over: dict[int, int] = {}
+        # contact -> its own map from before it started over, not yet sent back to it
+        self._owed: dict[int, CondensedMap] = {}
+        # This robot started over at ``started_over`` (None: never); ``returned`` is the
+        # newest map of its own from before that its contacts sent back.
+        self.started_over: int | None = None
+        self.returned: CondensedMap | None = None
         self.accepted = 0
         self.ignored = 0
 
@@ -138,14 +153,28 @@ class MapCache:
     def receive(self, mm: MapMessage) -> int:
         """Apply one delivered MapMessage; returns how many of its maps were accepted.
 
-        A map of the owner relayed back is ignored (the own map is always the newest).
+        A map of the owner relayed back is ignored (the own map is always the newest),
+        except one from before the owner started over: the newest such is kept as
+        :attr:`returned`. A sender that says it started over (later than it said before)
+        is sent everything again, and first the map of its own this cache holds from
+        before then.
         """
+        sender = int(mm.sender)
+        if mm.started_over is not None and mm.started_over > self._started_over.get(sender, -1):
+            self._started_over[sender] = int(mm.started_over)
+            self._known.pop(sender, None)
+            old = self._maps.get(sender)
+            if old is not None and old.version < mm.started_over:
+                self._owed[sender] = old
         n = 0
         for cm in sorted(mm.maps, key=lambda c: (c.robot, c.version)):
             if int(cm.robot) == self.owner:
-                self._mark(int(mm.sender), self.owner, int(cm.version))
+                self._mark(sender, self.owner, int(cm.version))
+                if self.started_over is not None and cm.version < self.started_over and (
+                        self.returned is None or cm.version > self.returned.version):
+                    self.returned = cm
                 continue
-            n += self.offer(cm, from_contact=int(mm.sender))
+            n += self.offer(cm, from_contact=sender)
         return n
 
     def receive_all(self, messages: Iterable[MapMessage]) -> int:
@@ -155,7 +184,8 @@ class MapCache:
     def outgoing_for(self, contact: int, limit: int | None = None) -> list[CondensedMap]:
         """Entries (own included) newer than what ``contact`` has, by origin; marks them sent.
 
-        The contact's own map is never sent back to it. ``limit``: at most this many maps
+        The contact's own map is never sent back to it, except the one owed to a contact
+        that started over (first of all). ``limit``: at most this many maps
         (``agent.gossip_max_maps``), the owner's first, then the newest versions (ties by
         origin): the freshest information travels first and the rest on a later call. With
         a limit the work of receiving is bounded by the number of contacts, not the team
@@ -164,6 +194,11 @@ class MapCache:
         c = int(contact)
         known = self._known.setdefault(c, {})
         out: list[CondensedMap] = []
+        owed = self._owed.pop(c, None)
+        if owed is not None:
+            out.append(owed)
+            if limit is not None and len(out) >= limit:
+                return out
         order = sorted(self._maps)
         if limit is not None:
             order.sort(key=lambda r: (r != self.owner, -self._maps[r].version, r))

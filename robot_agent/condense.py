@@ -363,6 +363,28 @@ class LaggedCondenser:
         self._taken = end
         self._steps.append((int(step), g))
 
+    def reseed(self, graph: gtsam.NonlinearFactorGraph, pose_step) -> None:
+        """Start again on a local graph rebuilt as a whole (a map taken back,
+        :meth:`robot_agent.local_sam.LocalSAM.adopt`): its factors are the window, each
+        with the newest step ``pose_step(key)`` among its pose keys (None: not a pose);
+        a factor on no pose (the prior on the landmarks) goes with the first step."""
+        steps: dict[int, gtsam.NonlinearFactorGraph] = {}
+        loose = []
+        for i in range(int(graph.size())):
+            f = graph.at(i)
+            at = [s for s in (pose_step(k) for k in f.keys()) if s is not None]
+            if at:
+                steps.setdefault(max(at), gtsam.NonlinearFactorGraph()).add(f)
+            else:
+                loose.append(f)
+        order = sorted(steps)
+        for f in loose:
+            steps[order[0]].add(f)
+        self._taken = int(graph.size())
+        self._steps = deque((s, steps[s]) for s in order)
+        self._marginal = gtsam.NonlinearFactorGraph()
+        self._boundary = None
+
     def _window(self, upto: int | None = None) -> gtsam.NonlinearFactorGraph:
         """The marginal and the factors of the window's first ``upto`` steps (default all),
         in order."""

@@ -82,7 +82,9 @@ class LocalSAM:
     :func:`default_isam2_params`). ``robust_kernel``: Huber threshold (whitened units,
     ``cfg.agent.robust_kernel``) on the bearing-range factors, or None for plain Gaussian
     (real data has gross outliers; the condensed map is then the marginal of the
-    reweighted linearization, still exactly what ``gtsam.Marginals`` gives).
+    reweighted linearization, still exactly what ``gtsam.Marginals`` gives). ``first_id``:
+    new landmarks are numbered from it (a robot that started over keeps its new ids apart
+    from those of the map it may take back, :meth:`adopt`).
 
     Typical step (see also ``association.associate_local``)::
 
@@ -96,6 +98,7 @@ class LocalSAM:
         start: Sequence[float] | None = None,
         params: gtsam.ISAM2Params | None = None,
         robust_kernel: float | None = None,
+        first_id: int = 0,
     ) -> None:
         self._params = params if params is not None else default_isam2_params()
         self._isam = gtsam.ISAM2(self._params)
@@ -112,7 +115,8 @@ class LocalSAM:
         self._lm_ids: list[int] = []  # sorted ascending (== key order of the Values)
         self._lm_set: set[int] = set()
         self._lm_xy: np.ndarray | None = np.zeros((0, 2))
-        self._id_floor = 0  # ids below it were used once (a rebuild may drop some)
+        # Ids below it were used once (a rebuild may drop some) or are not this map's.
+        self._id_floor = int(first_id)
         self._noise_cache: dict[tuple[float, ...], gtsam.noiseModel.Base] = {}
         self._robust_kernel = None if robust_kernel is None else float(robust_kernel)
         # Bumped by every change of the estimate; a pose joint is used only at its revision.
@@ -402,6 +406,72 @@ class LocalSAM:
         self.graph = graph
         self._lm_set = used
         self._lm_ids = sorted(used)
+        self._refresh()
+
+    def adopt(
+        self,
+        prior: Condensed,
+        frame: gtsam.Pose2,
+        rename: dict[int, int],
+        iterations: int = 20,
+    ) -> None:
+        """Take a condensed map of this robot's own back and go on in its frame.
+
+        ``prior``: the map (its landmarks only, in its own frame: the information of the
+        measurements it was condensed from); ``frame``: the pose of this graph's frame in
+        the prior's frame (a map match); ``rename``: this graph's landmark id -> the
+        prior's id of the same landmark. The graph's first-pose prior (the frame's origin,
+        no information) is dropped, the prior enters as one linear factor on its
+        landmarks' keys, every bearing-range factor names the renamed ids, and the poses
+        and landmarks move into the prior's frame; the whole is solved by
+        Levenberg-Marquardt (at most ``iterations``) and handed to a fresh ISAM2. Each
+        measurement counts once: the prior holds only measurements from before this
+        graph's first pose. The map becomes the prior's landmarks and the graph's not
+        renamed."""
+        from .neighborhood import condensed_factor
+
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(condensed_factor(prior, [landmark_key(i) for i in prior.ids.tolist()]))
+        dropped_prior = False
+        for i in range(self.graph.size()):
+            f = self.graph.at(i)
+            if isinstance(f, gtsam.PriorFactorPose2) and not dropped_prior:
+                dropped_prior = True  # the origin of this graph's frame: no measurement
+                continue
+            if isinstance(f, gtsam.BearingRangeFactor2D):
+                xk, lk = f.keys()
+                lid = int(gtsam.Symbol(lk).index())
+                if lid in rename:
+                    z = f.measured()
+                    f = gtsam.BearingRangeFactor2D(xk, landmark_key(rename[lid]), z.bearing(),
+                                                   z.range(), f.noiseModel())
+            graph.add(f)
+        est = self.estimate
+        values = gtsam.Values()
+        for k in self._steps:
+            values.insert(pose_key(k), frame.compose(est.atPose2(pose_key(k))))
+        prior_xy = prior.mean.reshape(-1, 2)
+        ids = set(prior.ids.tolist())
+        for lid, xy in zip(prior.ids.tolist(), prior_xy, strict=True):
+            values.insert(landmark_key(lid), gtsam.Point2(float(xy[0]), float(xy[1])))
+        for lid in self._lm_ids:
+            target = rename.get(lid, lid)
+            if target in ids:
+                if lid not in rename:
+                    raise ValueError(f"landmark id {lid} is in both maps and not renamed")
+                continue  # one of the prior's landmarks
+            p = frame.transformFrom(est.atPoint2(landmark_key(lid)))
+            values.insert(landmark_key(target), gtsam.Point2(float(p[0]), float(p[1])))
+            ids.add(target)
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(int(iterations))
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+        self._id_floor = max(self.next_landmark_id(), max(ids, default=-1) + 1)
+        self._isam = gtsam.ISAM2(self._params)
+        self._isam.update(graph, result)
+        self.graph = graph
+        self._lm_set = ids
+        self._lm_ids = sorted(ids)
         self._refresh()
 
     def iterate(self, iterations: int) -> None:

@@ -274,6 +274,21 @@ def _jacobian_factor(
     return gtsam.JacobianFactor(cond)
 
 
+def condensed_factor(cm: Condensed, keys: Sequence[int]) -> gtsam.LinearContainerFactor:
+    """The condensed map as a linear factor on one Point2 variable per landmark (``keys``,
+    in the map's row order, in the map's frame): ``||R d - b||^2`` about its lin point,
+    the Gaussian of the measurements it was condensed from."""
+    r, b = cm.sqrt_information
+    values = gtsam.Values()
+    terms = []
+    for k, key in enumerate(keys):
+        x, y = (float(v) for v in cm.lin_point[k])
+        values.insert(int(key), gtsam.Point2(x, y))
+        terms.append((int(key), np.ascontiguousarray(r[:, 2 * k: 2 * k + 2])))
+    hessian = gtsam.HessianFactor(_jacobian_factor(terms, np.asarray(b, float)))
+    return gtsam.LinearContainerFactor(hessian, values)
+
+
 def _linear_factor(
     cm: Condensed, layout: _Layout, frame: gtsam.Pose2 | None
 ) -> gtsam.LinearContainerFactor:

@@ -37,7 +37,7 @@ from robot_agent.decoded_maps import DecodedMaps
 log = logging.getLogger("ddfsim.agent")
 
 # Control commands an agent understands; anything else on the control key is rejected.
-CONTROL_COMMANDS = ("start", "stop")
+CONTROL_COMMANDS = ("start", "stop", "forget")
 # Config keys an agent's estimates do not depend on (the world alone decides when the run
 # ends), so an agent started without the world's --steps still runs.
 CONFIG_KEYS_NOT_CHECKED = frozenset({("run", "steps")})
@@ -159,8 +159,10 @@ class AgentPool:
                             max_bytes=self.cfg.comms.max_message_bytes)
                 if upto is not None and si.step > upto:
                     break
+                # (A journal may begin with a resume input: its robot started over there,
+                # and replaying it starts over the same way.)
                 chained = (si.step == prev + 1 and si.resume_from is None) or (
-                    si.resume_from is not None and si.resume_from == prev)
+                    si.resume_from is not None and prev in (si.resume_from, -1))
                 if not chained:
                     return f"{path}: step {si.step} does not follow step {prev}"
                 agent.step(si)
@@ -217,17 +219,36 @@ class AgentPool:
             log.warning("robot %d: journal off from step %d: %s", rid, si.step,
                         exc.strerror or exc)
 
-    def _resumable(self, si: StepInput) -> str | None:
-        """Make robot ``si.robot`` hold step ``si.resume_from`` for a resume input (rebuilt
-        from its journal if it holds another step); returns why it cannot (None: it can)."""
+    def _prepare_resume(self, si: StepInput) -> None:
+        """Make robot ``si.robot`` ready for a resume input: it holds step
+        ``si.resume_from``, or is rebuilt to it from its journal, or else starts over (a
+        fresh agent: robot_agent/agent.py takes its map back from its neighbours)."""
         rid, r = si.robot, si.resume_from
         if self.last_step[rid] == r:
-            return None
+            return
         why = self._restore(rid, upto=r)
         if why is None:
-            return None
-        return (f"the world resumes it after step {r}, but it holds step "
-                f"{self.last_step[rid]} and {why}")
+            return
+        log.warning("robot %d: starts over at step %d (the world resumes it after step %d, "
+                    "but it holds step %d and %s); it takes its map back from its "
+                    "neighbours' caches", rid, si.step, r, self.last_step[rid], why)
+        self.forget(rid)
+        self.last_step[rid] = r
+
+    def forget(self, rid: int) -> None:
+        """Robot ``rid`` loses its state (its process died without a checkpoint; the
+        memory mode's emulation of ``faults.restart_from: neighbours``): a fresh agent,
+        which starts over at its next (resume) input."""
+        self.agents[rid] = Agent(rid, self._agent_cfg, self.maps)
+        self.last_step[rid] = -1
+        self._answered.pop(rid, None)
+        self.restored.pop(rid, None)
+        journal = self._journals.pop(rid, None)
+        if journal is not None:
+            try:
+                journal.close()
+            except OSError:
+                pass
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1
@@ -265,15 +286,7 @@ class AgentPool:
                 if si.resume_from is not None and (rid, si.step) not in batch \
                         and si.step > self.last_step[rid]:
                     # Re-admitted after it died: the odometry runs from resume_from.
-                    why = self._resumable(si)
-                    if why is not None:
-                        self._reject(rid, f"input for step {si.step} on {key}: {why}")
-                        # It cannot be this robot again: its token goes, so the world
-                        # marks it dead at once instead of waiting out the report timeout.
-                        tok = self._tokens.pop(rid, None)
-                        if tok is not None:
-                            tok.undeclare()
-                        continue
+                    self._prepare_resume(si)
                     batch.add((rid, si.step))
                     inputs.append((si, dig, payload))
                     continue
@@ -324,6 +337,10 @@ class AgentPool:
                 continue
             if ctl.command == "stop":
                 self.stopped = True
+            elif ctl.command == "forget":
+                for rid in sorted(set(ctl.robots) & set(self.agents)):
+                    log.warning("robot %d: forgets its state (an emulated kill)", rid)
+                    self.forget(rid)
             elif ctl.command == "start" and ctl.config_yaml:
                 self._check_config(ctl.config_yaml)
 

@@ -86,8 +86,10 @@ def test_the_summary_says_what_was_injected_and_who_came_back():
         (20, "router_restart", None, "none"), (30, "kill", [3], "emulated"),
         (40, "stop", [1], "emulated"), (50, "cont", [1], "emulated"),
         (60, "restart", [3], "emulated")]
-    assert summary["rejoined"] == {"1": [{"dead_from": 40, "back_from": 50}],
-                                   "3": [{"dead_from": 30, "back_from": 60}]}
+    # Both came back with their state (the emulated checkpoint): neither started over.
+    kept = {"started_over": False, "map_back_at": None}
+    assert summary["rejoined"] == {"1": [{"dead_from": 40, "back_from": 50, **kept}],
+                                   "3": [{"dead_from": 30, "back_from": 60, **kept}]}
     assert summary["dead_robots"] == [] and summary["messages_rejected"] == 0
 
 
@@ -115,6 +117,6 @@ def test_faults_on_real_processes_give_the_memory_modes_estimates(tmp_path):
     assert [f["applied"] for f in summary["faults"]] == ["emulated" if f["fault"] in (
         "partition", "heal") else "process" for f in summary["faults"]]
     assert summary["dead_robots"] == [] and summary["rejoined"]["3"] == [
-        {"dead_from": 30, "back_from": 60}]
+        {"dead_from": 30, "back_from": 60, "started_over": False, "map_back_at": None}]
     assert (la.out / "final_estimates.json").read_bytes() == (
         memory_run(tuple(overrides), steps=200) / "final_estimates.json").read_bytes()

@@ -197,6 +197,10 @@ class Recorder:
             self.scorer.observe(rid, ws.truth_ids[rid], rep)
         for rid in sorted(reports):
             rep = reports[rid]
+            if rep.frame_step == ws.step and rep.frame_step:
+                # Its frame begins here (it started over): the true pose is that frame's.
+                self.scorer.frame_poses[(rid, ws.step)] = tuple(
+                    float(v) for v in ws.poses[rid])
             sc = self.scorer.score(rid, rep)
             scores[rid] = sc
             m = rep.metrics

@@ -206,11 +206,17 @@ class Scorer:
     )
     # robot -> local id -> truth label; written only through set_label
     _labels: dict[int, dict[int, int]] = field(default_factory=dict)
-    # robot -> the same labels as an array over local ids (-1: none), for vectorized lookup
-    _label_arr: dict[int, np.ndarray] = field(default_factory=dict)
+    # robot -> the same labels as (sorted local ids, their truths), for vectorized lookup;
+    # built on first lookup after a change (ids are sparse: a robot that started over
+    # numbers from 2**31, robot_agent/agent.py)
+    _label_arr: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     # robot -> (truth id, local id or -1) of every measurement, for association scores
     _pairs_log: dict[int, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
     _log_row: dict[int, dict[int, int]] = field(default_factory=dict)  # robot -> step -> row
+    # (robot, step) -> true pose [x, y, theta] at that step, for a robot whose frame begins
+    # there (StepReport.frame_step: it started over); set by the recorder at that step.
+    frame_poses: dict[tuple[int, int], tuple[float, float, float]] = field(default_factory=dict)
+    _frame_step: dict[int, int] = field(default_factory=dict)  # robot -> of its last report
     last: dict[int, RobotScore] = field(default_factory=dict)
     last_corr: dict[int, tuple[int, int, int]] = field(default_factory=dict)
     relabels: int = 0  # measurements whose id a report's relabels changed
@@ -247,16 +253,11 @@ class Scorer:
         """Set (None: clear) the truth label of ``robot``'s local landmark ``local_id``
         (>= 0), in the dict and in the array the vectorized lookups read."""
         labels = self._labels.setdefault(robot, {})
-        arr = self._label_arr.get(robot, np.zeros(0, np.int64))
-        if local_id >= arr.shape[0]:
-            grown = np.full(max(local_id + 1, 2 * arr.shape[0]), -1, np.int64)
-            grown[: arr.shape[0]] = arr
-            arr = self._label_arr[robot] = grown
+        self._label_arr.pop(robot, None)
         if truth is None:
             labels.pop(local_id, None)
-            arr[local_id] = -1
         else:
-            labels[local_id] = arr[local_id] = int(truth)
+            labels[local_id] = int(truth)
 
     def _relabel(self, robot: int, rows: np.ndarray) -> set[int]:
         """Apply ``[step, measurement index, new local id]`` rows to the logged
@@ -297,15 +298,25 @@ class Scorer:
 
     def _truths(self, robot: int, local_ids: np.ndarray) -> np.ndarray:
         """The truth label of each of ``robot``'s ``local_ids`` (-1: none), vectorized."""
-        arr = self._label_arr.get(robot)
         out = np.full(local_ids.shape[0], -1, np.int64)
-        if arr is not None:
-            ok = (local_ids >= 0) & (local_ids < arr.shape[0])
-            out[ok] = arr[local_ids[ok]]
+        labels = self._labels.get(robot)
+        if not labels or not out.size:
+            return out
+        arr = self._label_arr.get(robot)
+        if arr is None:
+            ids = np.fromiter(labels.keys(), np.int64, len(labels))
+            order = np.argsort(ids)
+            truth = np.fromiter(labels.values(), np.int64, len(labels))
+            arr = self._label_arr[robot] = (ids[order], truth[order])
+        ids, truth = arr
+        at = np.minimum(np.searchsorted(ids, local_ids), ids.shape[0] - 1)
+        hit = ids[at] == local_ids
+        out[hit] = truth[at[hit]]
         return out
 
     def score(self, robot: int, report: StepReport) -> RobotScore:
         """RMSEs and NEES of this report's maps (after :meth:`observe` of the same step)."""
+        self._frame_step[robot] = int(report.frame_step)
         ids = report.local_ids.numpy()
         xy = report.local_xy.numpy()
         members = self._members(report)
@@ -400,12 +411,20 @@ class Scorer:
 
     def _own_frame(self, robot: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Rotation and translation of robot ``robot``'s own frame in the world (its true
-        start pose; the identity with ``known_start``), or None without starts."""
+        start pose, or its true pose at the step its last report's frame begins at; the
+        identity with ``known_start``), or None without them."""
         if self.known_start:
             return np.eye(2), np.zeros(2)
-        if self.starts is None or not 0 <= robot < len(self.starts):
+        frame_step = self._frame_step.get(robot, 0)
+        if frame_step:
+            pose = self.frame_poses.get((robot, frame_step))
+            if pose is None:
+                return None
+            x, y, th = pose
+        elif self.starts is None or not 0 <= robot < len(self.starts):
             return None
-        x, y, th = (float(v) for v in self.starts[robot])
+        else:
+            x, y, th = (float(v) for v in self.starts[robot])
         c, s_ = math.cos(th), math.sin(th)
         return np.array([[c, -s_], [s_, c]]), np.array([x, y])
 

@@ -331,6 +331,11 @@ class WorldServer:
                 if real:
                     self._announce(f)
                     applied = "process"
+                elif f.kind == "kill" and self.cfg.faults.restart_from == "neighbours":
+                    # Emulated: the agents of the killed robots lose their state.
+                    self.bus.publish(keys.control_key(self.run_id), encode(Control(
+                        v=SCHEMA_VERSION, command="forget", run=self.run_id,
+                        robots=list(f.robots))))
             elif f.kind in ("restart", "cont"):
                 if real:
                     self._announce(f)
@@ -406,6 +411,22 @@ class WorldServer:
                         "step %d)", rid, ws.step, dead_from, r)
         return back
 
+    def _note_frame(self, rid: int, k: int, frame_step: int) -> None:
+        """In the robot's last ``rejoined`` entry: whether it started over (its report of
+        the step it came back at begins a new frame there) and the step it took its old
+        map back (its frame begins at 0 again)."""
+        events = self.rejoined.get(rid)
+        if not events:
+            return
+        ev = events[-1]
+        if k == ev["back_from"]:
+            ev["started_over"] = frame_step == k
+            ev["map_back_at"] = None
+        elif ev.get("started_over") and ev["map_back_at"] is None and frame_step == 0:
+            ev["map_back_at"] = k
+            log.warning("robot %d took its map back from its neighbours' caches at step %d",
+                        rid, k)
+
     def _send_inputs(self, ws) -> dict[int, tuple[int, int]]:
         """Publish step ``ws.step``'s StepInput to every live robot; returns, per robot,
         the (bytes, count) of the map messages delivered to it in that input."""
@@ -425,9 +446,12 @@ class WorldServer:
             )
             self._odometry_sent[rid] = ws.odometry[rid]
             if rid in back:
-                # The motion since its last completed step, composed, from that pose.
-                si = msgspec.structs.replace(si, resume_from=back[rid],
-                                             odometry=missed_odometry(self._missed.pop(rid)))
+                # The motion since its last completed step, composed, from that pose; with
+                # agent.known_start the true pose now (the start of an agent that starts
+                # over: robot_agent/agent.py).
+                si = msgspec.structs.replace(
+                    si, resume_from=back[rid], odometry=missed_odometry(self._missed.pop(rid)),
+                    start=None if si.start is None else [float(v) for v in ws.poses[rid]])
             if any(c not in self.live or not self._may_talk(rid, c) for c in si.contacts):
                 # A dead robot's body is no contact: nobody should send to it; nor is one
                 # across a partition.
@@ -471,6 +495,7 @@ class WorldServer:
             reports[rid] = rep
             self._gated[rid] = k
             self.agent_rejected[rid] = rep.metrics.rejected
+            self._note_frame(rid, k, rep.frame_step)
             # The robot's own condensed map, when it sent one (to score its consistency).
             for cm in out.maps:
                 if cm.robot == rid:
@@ -648,8 +673,15 @@ def summary_table(summary: dict) -> str:
         rows.insert(-1, ("relabels applied (bad ones dropped)",
                          f"{summary['relabels']} ({summary.get('bad_relabels', 0)})"))
     if summary.get("rejoined"):
+        def _back(e: dict) -> str:
+            if not e.get("started_over"):
+                return f"{e['dead_from']}-{e['back_from']}"
+            got = e.get("map_back_at")
+            return (f"{e['dead_from']}-{e['back_from']} (started over, "
+                    + (f"map back at {got})" if got is not None else "no map back)"))
+
         rows.append(("rejoined (dead from, back from)", "; ".join(
-            f"robot {r} " + ", ".join(f"{e['dead_from']}-{e['back_from']}" for e in ev)
+            f"robot {r} " + ", ".join(_back(e) for e in ev)
             for r, ev in summary["rejoined"].items())))
     if summary.get("router_outages"):
         rows.append(("router outages (step, s)", ", ".join(
