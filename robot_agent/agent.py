@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import msgspec
@@ -217,6 +217,7 @@ class Agent:
         b: Condensed,
         prior: gtsam.Pose2 | None,
         table: dict[tuple[int, int], _MatchEntry] | None = None,
+        params: MatchParams | None = None,
     ) -> Match | None:
         """Match map b into map a (a's frame), cached by the two maps' versions.
 
@@ -225,8 +226,10 @@ class Agent:
         scale a search where the composed frame failed found chance alignments, e.g.
         paper_50.yaml robot 2 at step 198: 6 inliers, all wrong). ``table``: the cache
         of attempts (default the agent's matches; the cycle check keeps its direct
-        searches between neighbours apart from their composed verifications)."""
+        searches between neighbours apart from their composed verifications).
+        ``params``: the acceptance thresholds (default the agent's)."""
         table = self._matches if table is None else table
+        p = self.params if params is None else params
         key = (int(a.robot), int(b.robot))
         entry = table.get(key)
         versions = (int(a.version), int(b.version))
@@ -281,11 +284,11 @@ class Agent:
         if self.known_association:
             m = match_known(
                 a.ids, a.mean, a.covariance_blocks, b.ids, b.mean, b.covariance_blocks,
-                min_landmarks=self.params.min_landmarks,
+                min_landmarks=p.min_landmarks,
             )
         elif self.known_frames:
             m = match_maps(
-                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, self.params,
+                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, p,
                 self.rng, known_transform=gtsam.Pose2(),
             )
         else:
@@ -293,10 +296,10 @@ class Agent:
             if prior is None and entry is not None and entry.match is not None:
                 prior = entry.match.transform
             m = match_maps(
-                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, self.params,
+                a.mean, a.covariance_blocks, b.mean, b.covariance_blocks, p,
                 self.rng, prior=prior, search=not composed,
             )
-        if m is not None and m.inliers < self.params.min_landmarks:
+        if m is not None and m.inliers < p.min_landmarks:
             m = None
         verified = None
         if m is not None and self.cfg.association.track_shift is not None:
@@ -701,7 +704,14 @@ class Agent:
             self.rejected += why is not None
             return None
         self._searches_left = None
-        m = self._match(old, now, None, table=self._take_backs)
+        # A small old map (a robot that died early) cannot reach the quality that guards
+        # against chance alignments among many maps: for its own map the quality (inliers
+        # minus conflicts) of all its landmarks but one will do, never below
+        # match_min_landmarks (margin and conflict ratio as ever).
+        p = self.params
+        need = max(p.min_landmarks, min(p.min_quality, old.size - 1))
+        m = self._match(old, now, None, table=self._take_backs,
+                        params=replace(p, min_quality=need))
         if m is None:
             return None
         # (A re-association this step may have dropped an id of the last map.)

@@ -235,16 +235,20 @@ def test_a_robot_that_started_over_takes_its_map_back_and_maps_as_well():
 
 
 def test_without_its_old_map_a_robot_that_started_over_maps_on_in_its_new_frame():
-    """No contact ever held robot 3's map (it dies at step 1, before any gossip): it
-    starts over at 20, nothing comes back, and it maps on in its own new frame to the
-    end (summary: started over, no map back; its local RMSE, frame-free, stays small)."""
-    run = memory_run((*LIGHT, "faults.kill=3@1", "faults.restart=3@20",
+    """No links at all (comms.range 1 mm): nobody holds robot 3's map when it comes back
+    at step 20 with nothing, so it maps on in its new frame to the end (summary: started
+    over, no map back). The scorer reads its covariances in that frame (its true pose at
+    step 20, ``frame_step``): its NEES stays near the consistent 2 (in its start's frame,
+    20 steps away, the error would be metres against centimetre sigmas)."""
+    run = memory_run((*LIGHT, "comms.range=0.001", "faults.kill=3@1", "faults.restart=3@20",
                       "faults.restart_from=neighbours"), steps=150)
     summary = json.loads((run / "summary.json").read_text())
     (ev,) = summary["rejoined"]["3"]
     assert ev["started_over"] is True and ev["map_back_at"] is None, ev
     rows = _robot_rows(run, 3)
     assert float(rows[149]["rmse_local_m"]) < 0.2
+    for k in (20, 60, 149):
+        assert 0.5 < float(rows[k]["nees_neighborhood"]) < 6.0, rows[k]
 
 
 @pytest.mark.slow
