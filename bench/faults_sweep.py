@@ -2,10 +2,13 @@
 
     python bench/faults_sweep.py --out sweeps/faults [--seeds 3] [--jobs 2] [--reuse]
 
-Runs four ``ddfsim sweep`` grids of ``launch_configs/faults.yaml`` over
+Runs six ``ddfsim sweep`` grids of ``launch_configs/faults.yaml`` over
 ``comms.drop_probability`` = 0, 0.1, ..., 0.5: its faults (robot 2's agent killed at step
-60 and back at 120, a partition for steps 140-159) or none (``faults.*=null``), each with
-unlabeled and with known (oracle) association, into ``OUT/<faults|none>_<association>``.
+60 and back at 120 from its checkpoint, a partition for steps 140-159), the same faults
+with robot 2 back from nothing (``faults.restart_from=neighbours``: it starts over and
+takes its map back from its neighbours' caches), or none (``faults.*=null``), each with
+unlabeled and with known (oracle) association, into
+``OUT/<faults|start_over|none>_<association>``.
 Then prints, per grid point, the final step's local and neighborhood landmark RMSE (mean
 over robots x seeds; in brackets the worst) for all robots and for robot 2 alone, and
 draws ``OUT/faults_sweep.png``: left, the mean final neighborhood RMSE of all robots
@@ -28,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DROPS = "0,0.1,0.2,0.3,0.4,0.5"
 CONDITIONS = {
     "faults": [],
+    "start_over": ["--set", "faults.restart_from=neighbours"],
     "none": ["--set", "faults.kill=null", "--set", "faults.restart=null",
              "--set", "faults.partition=null"],
 }
@@ -75,14 +79,14 @@ def main(argv: list[str] | None = None) -> int:
                 [r for r in rows if float(r["comms.drop_probability"]) == d] for d in drops]}
     print("final step, mean over robots x seeds [worst]; robot 2 = the one killed and "
           "restarted, mean over seeds [worst]")
-    print(f"{'faults':7} {'association':11} {'drop':>5} {'local m':>14} {'neighborhood m':>14} "
+    print(f"{'faults':10} {'association':11} {'drop':>5} {'local m':>14} {'neighborhood m':>14} "
           f"{'robot 2 local':>14} {'robot 2 nb':>14}")
     for (cond, assoc), res in results.items():
         for d, rows in zip(res["drops"], res["rows"], strict=True):
             loc, nb = _values(rows, "rmse_local_m"), _values(rows, "rmse_neighborhood_m")
             mine = [r for r in rows if int(r["robot"]) == REJOINED]
             l2, n2 = _values(mine, "rmse_local_m"), _values(mine, "rmse_neighborhood_m")
-            print(f"{cond:7} {assoc:11} {d:5.1f} " + " ".join(
+            print(f"{cond:10} {assoc:11} {d:5.1f} " + " ".join(
                 f"{v.mean():6.3f} [{v.max():5.2f}]" for v in (loc, nb, l2, n2)))
     import matplotlib
 
@@ -90,27 +94,27 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.8))
-    styles = {("faults", "unlabeled"): ("C3", "-"), ("none", "unlabeled"): ("C0", "-"),
-              ("faults", "known"): ("C3", "--"), ("none", "known"): ("C0", "--")}
+    colors = {"faults": "C3", "start_over": "C2", "none": "C0"}
+    names = {"faults": "kill-restart (checkpoint) + partition",
+             "start_over": "kill-restart (start over) + partition", "none": "no faults"}
     for i, (key, res) in enumerate(results.items()):
-        color, ls = styles[key]
-        label = (f"{'kill-restart + partition' if key[0] == 'faults' else 'no faults'}, "
-                 f"{key[1]} association")
+        color, ls = colors[key[0]], "-" if key[1] == "unlabeled" else "--"
+        label = f"{names[key[0]]}, {key[1]} association"
         mean = [_values(rows, "rmse_neighborhood_m").mean() for rows in res["rows"]]
         ax.plot(res["drops"], mean, color=color, ls=ls, marker="o", label=label)
         mine = [_values([r for r in rows if int(r["robot"]) == REJOINED], "rmse_local_m")
                 for rows in res["rows"]]
         ax2.plot(res["drops"], [v.mean() for v in mine], color=color, ls=ls, label=label)
         for d, v in zip(res["drops"], mine, strict=True):
-            ax2.scatter(np.full(v.shape, d + 0.008 * (i - 1.5)), v, color=color, s=12)
+            ax2.scatter(np.full(v.shape, d + 0.006 * (i - 2.5)), v, color=color, s=12)
     ax.set_xlabel("comms.drop_probability")
     ax.set_ylabel("final neighborhood landmark RMSE [m], mean of all robots")
     ax2.set_xlabel("comms.drop_probability")
     ax2.set_ylabel("robot 2's final local landmark RMSE [m] (dots: seeds)")
     ax2.set_yscale("log")
     fig.suptitle("launch_configs/faults.yaml: 8 robots x 200 steps; robot 2 killed at step 60, "
-                 "back at 120 (resumed from its journal), partition 0-3 | 4-7 for steps "
-                 f"140-159; {args.seeds} seeds", fontsize=9)
+                 "back at 120 (from its journal, or starting over), partition 0-3 | 4-7 for "
+                 f"steps 140-159; {args.seeds} seeds", fontsize=9)
     for a in (ax, ax2):
         a.grid(alpha=0.3)
     ax.legend(fontsize=8)

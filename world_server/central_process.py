@@ -86,7 +86,7 @@ class InlineCentral:
         """The final batch solve: truth id -> [x, y] (world frame) of every landmark seen."""
         return self.ref.landmarks(self.ref.solve())
 
-    def close(self) -> None:
+    def close(self, drain: bool = True) -> None:
         pass
 
 
@@ -245,18 +245,22 @@ class ProcessCentral:
     # s; how long close waits for the child to take what is queued and stop.
     CLOSE_S = 5.0
 
-    def close(self) -> None:
+    def close(self, drain: bool = True) -> None:
         """Stop the child (idempotent): it takes what is queued, then "stop"; one that does
         not within ``CLOSE_S`` (hung, stopped, busy) is killed (SIGKILL: SIGTERM would wait
-        for a stopped child to be continued), which also frees a write blocked on it."""
+        for a stopped child to be continued), which also frees a write blocked on it.
+        ``drain`` False (an aborted run, which reads no more answers): killed at once."""
         if self._conn.closed:
             return
         self._closing = True
-        self._send(("stop",))
-        self._outbox.put(None)
-        deadline = time.monotonic() + self.CLOSE_S
-        self._sender.join(max(0.0, deadline - time.monotonic()))
-        self._proc.join(max(0.0, deadline - time.monotonic()))
+        if drain:
+            self._send(("stop",))
+            self._outbox.put(None)
+            deadline = time.monotonic() + self.CLOSE_S
+            self._sender.join(max(0.0, deadline - time.monotonic()))
+            self._proc.join(max(0.0, deadline - time.monotonic()))
+        else:
+            self._outbox.put(None)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(self.CLOSE_S)

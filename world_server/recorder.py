@@ -291,7 +291,9 @@ class Recorder:
             self._write(wait=False, blank=True)
         finally:
             self._csv_file.close()
-            self.central.close()
+            # Nothing more is read from the reference: its queued updates are not waited
+            # for (they held up the exit of a world whose router was gone by about 1 s).
+            self.central.close(drain=False)
         self._rewrite_csv()
 
     def finish(self, counters, dead_since: dict[int, int], wall_s: float, setup_s: float) -> dict:
