@@ -13,14 +13,16 @@ Then prints, per grid point, the final step's local and neighborhood landmark RM
 over robots x seeds; in brackets the worst) for all robots and for robot 2 alone, and
 draws ``OUT/faults_sweep.png``: left, the mean final neighborhood RMSE of all robots
 against the drop probability, a line per (faults, association); right, robot 2's final
-local RMSE, one dot per seed and the mean. ``--reuse`` skips the grids whose folder holds a
-finished sweep.
+local RMSE, one dot per seed and the mean. For the start-over grids it also prints in how
+many runs robot 2 took its map back, and how many steps after coming back. ``--reuse``
+skips the grids whose folder holds a finished sweep.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -56,6 +58,17 @@ def final_rows(folder: Path) -> list[dict]:
     return [r for r in rows if int(r["step"]) == last]
 
 
+def took_back(folder: Path) -> list[int | None]:
+    """Per run of a sweep: the steps from robot ``REJOINED``'s return to the step it took
+    its map back (summary.json ``rejoined``), None when it never did."""
+    out = []
+    for path in sorted((folder / "runs").glob("*/summary.json")):
+        (ev,) = json.loads(path.read_text())["rejoined"][str(REJOINED)]
+        at = ev.get("map_back_at")
+        out.append(None if at is None else at - ev["back_from"])
+    return out
+
+
 def _values(rows: list[dict], col: str) -> np.ndarray:
     return np.array([float(r[col]) for r in rows if r[col] not in ("", "nan")])
 
@@ -88,6 +101,12 @@ def main(argv: list[str] | None = None) -> int:
             l2, n2 = _values(mine, "rmse_local_m"), _values(mine, "rmse_neighborhood_m")
             print(f"{cond:10} {assoc:11} {d:5.1f} " + " ".join(
                 f"{v.mean():6.3f} [{v.max():5.2f}]" for v in (loc, nb, l2, n2)))
+    for assoc in ASSOCIATIONS:
+        back = took_back(args.out / f"start_over_{assoc}")
+        got = [b for b in back if b is not None]
+        print(f"start over, {assoc}: robot {REJOINED} took its map back in {len(got)} of "
+              f"{len(back)} runs" + (f", {min(got)}-{max(got)} steps (median "
+                                     f"{int(np.median(got))}) after coming back" if got else ""))
     import matplotlib
 
     matplotlib.use("Agg")

@@ -819,15 +819,17 @@ class RerunSink:
                                                 media_type=rr.MediaType.MARKDOWN), static=True)
         self.close()
 
-    def close(self) -> None:
+    def close(self, verify: bool = True) -> None:
         """Flush and close the recording (idempotent); OutputError naming recording.rrd
-        when the file cannot be read back whole (:func:`verify_recording`)."""
+        when the file cannot be read back whole (:func:`verify_recording`). ``verify``
+        False: not read back (a run that failed already exits non-zero; the check costs
+        a subprocess)."""
         if self.rec is None:
             return
         self._flush()
         _flush_close(self.rec, self.viewer != "none")
         self.rec = None
-        if self.path.exists():
+        if verify and self.path.exists():
             try:
                 why = verify_recording(self.path)
             except VerifyUnavailable as exc:

@@ -213,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         # be written then is said, not raised over it (nor over telling the agents).
         late_error = None
         for close in ([recorder.abort] if recorder is not None and not completed else []) \
-                + ([sink.close] if sink is not None else []):
+                + ([lambda: sink.close(verify=completed)] if sink is not None else []):
             try:
                 close()  # abort: keep the steps scored so far
             except OutputError as exc:

@@ -237,8 +237,8 @@ class AgentPool:
 
     def forget(self, rid: int) -> None:
         """Robot ``rid`` loses its state (its process died without a checkpoint; the
-        memory mode's emulation of ``faults.restart_from: neighbours``): a fresh agent,
-        which starts over at its next (resume) input."""
+        emulation of ``faults.restart_from: neighbours``): a fresh agent, which starts
+        over at its next (resume) input. Its journal goes too: it is part of the state."""
         self.agents[rid] = Agent(rid, self._agent_cfg, self.maps)
         self.last_step[rid] = -1
         self._answered.pop(rid, None)
@@ -249,6 +249,11 @@ class AgentPool:
                 journal.close()
             except OSError:
                 pass
+        if self.checkpoint_dir is not None:
+            try:
+                checkpoint.journal_path(self.checkpoint_dir, rid).unlink(missing_ok=True)
+            except OSError:
+                pass  # one that cannot go is replayed at the resume: the state outlived it
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1

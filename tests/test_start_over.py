@@ -275,6 +275,25 @@ def test_a_killed_agent_started_again_without_a_checkpoint_gives_the_memory_emul
 
 
 @pytest.mark.slow
+def test_pool_mode_forgets_over_the_mesh_as_the_memory_mode_does(tmp_path):
+    """``ddfsim run --mode pool`` with journals on: the world's ``forget`` control crosses
+    Zenoh (access control on) to the pool holding robot 3, which drops its state and its
+    journal, so it starts over at 60 exactly as in memory mode: final_estimates.json byte
+    for byte the same."""
+    overrides = [*LIGHT, *START_OVER]
+    la = launcher(tmp_path, "pool", overrides, steps=200, checkpoint_every=5)
+    try:
+        summary = la.run()
+    finally:
+        la.stop()
+    assert "robot 3: forgets its state" in la.stream.text()
+    (ev,) = summary["rejoined"]["3"]
+    assert ev["started_over"] is True, ev
+    assert (la.out / "final_estimates.json").read_bytes() == (
+        memory_run(tuple(overrides), steps=200) / "final_estimates.json").read_bytes()
+
+
+@pytest.mark.slow
 def test_a_killed_robot_restarted_by_hand_without_a_checkpoint_rejoins_and_maps_as_well(
         tmp_path):
     """Issue 31's rejoin test without a checkpoint: ``ddfsim run`` (processes, access
