@@ -7,7 +7,7 @@ All keys sit under a per-run prefix so two runs sharing a router never mix::
     ddf/{run}/robot/{id}/report   agent -> world   StepReport (the barrier)
     ddf/{run}/alive/{id}          liveliness token of an agent
     ddf/{run}/world               liveliness token of the world server
-    ddf/{run}/control             world -> all     Control (start / stop)
+    ddf/{run}/control             world -> all     Control (start / stop / forget)
 
 Run ids match ``[A-Za-z0-9_-]{1,64}`` and robot ids are integers in ``[0, 10**6)``,
 rendered in decimal without leading zeros, so every id has exactly one spelling: a key

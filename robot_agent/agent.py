@@ -150,11 +150,12 @@ def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
 
 def started_over_first_id(step: int) -> int:
     """The first landmark id of a robot that started over at ``step``: 2**31 + 4096 step
-    (steps modulo 2**19), above every id of a map begun at step 0 (ids count up from 0
-    and stay below 2**31) and apart from the ids of an incarnation begun at another step
-    while each step adds fewer than 4096 landmarks. An id the map taken back also uses
+    (steps modulo 2**18, leaving 2**30 ids below ``MAX_LANDMARK_ID``), above every id of
+    a map begun at step 0 (ids count up from 0 and stay below 2**31) and apart from the
+    ids of an incarnation begun at another step while each step adds fewer than 4096
+    landmarks. An id the map taken back also uses
     for another landmark is renamed then (:meth:`Agent._take_back`)."""
-    return 2**31 + 4096 * (int(step) % 2**19)
+    return 2**31 + 4096 * (int(step) % 2**18)
 
 
 class Agent:
@@ -202,10 +203,12 @@ class Agent:
         self.last_step = -1
         # Starting over (module docstring): the step it started at (None: it began at step
         # 0), the step whose pose is its frame's origin, and, until it took its old map
-        # back, every step's associations (step, ids), for the relabel rows.
+        # back, every step's associations as they are now (step -> ids), for the relabel
+        # rows; and the returned map, screened and decoded once.
         self.started_over: int | None = None
         self.frame_step = 0
-        self._since: list[tuple[int, np.ndarray]] | None = None
+        self._since: dict[int, np.ndarray] | None = None
+        self._returned: Condensed | None = None
         self._take_backs: dict[tuple[int, int], _MatchEntry] = {}
         self.took_back: tuple[int, int] | None = None  # (version of the map, step)
 
@@ -557,7 +560,7 @@ class Agent:
                 # Back without its state: it starts over here (module docstring).
                 self.started_over = self.frame_step = si.step
                 self.cache.started_over = si.step
-                self._since = []
+                self._since = {}
                 if not self.known_association:  # (known ids are truth ids)
                     first_id = started_over_first_id(si.step)
             self.sam = LocalSAM(
@@ -584,7 +587,10 @@ class Agent:
             relabels = self._reassociate(si, z, ids, frames)
         back = None
         if self._since is not None:
-            self._since.append((si.step, np.asarray(ids, np.int64).copy()))
+            self._since[si.step] = np.asarray(ids, np.int64).copy()
+            for st, j, new in ([] if relabels is None else relabels.tolist()):
+                if st in self._since:  # (a re-association's rows: the ids as they are now)
+                    self._since[st][j] = new
             back = self._take_back(si.step)
             if back is not None:
                 relabels = back if relabels is None else np.vstack((relabels, back))
@@ -686,9 +692,10 @@ class Agent:
         index, id]`` of every measurement since then whose landmark took an old id (or a
         new one), or None while there is nothing to take back or no match yet.
 
-        The returned map is screened like any received map; the match is a full search
-        like a neighbour's (cached by the two versions, backed off when it fails), within
-        no budget; ``association: known`` matches by id, ``agent.known_start`` in the
+        The returned map is screened like any received map (once per version); the match
+        is a full search like a neighbour's (cached by the two versions, searched again at
+        every landmark gained or every ``association.retry_every`` steps), within no
+        budget; ``association: known`` matches by id, ``agent.known_start`` in the
         world frame both maps share. A match takes the map back: the local graph moves
         into its frame with it as a prior (:meth:`LocalSAM.adopt`); the matched landmarks
         take its ids, and any other of the new map's ids that it also uses is renamed
@@ -698,11 +705,14 @@ class Agent:
         now = self.own  # the last condensed map since starting over (this step's is next)
         if cm is None or sam is None or now is None or now.size == 0:
             return None
-        why, old = _implausible(cm, step, self.cfg.robots.count, self._decode)
-        if why is not None or old is None or old.size == 0:
-            self.cache.returned = None
-            self.rejected += why is not None
-            return None
+        old = self._returned
+        if old is None or old.version != cm.version:
+            why, old = _implausible(cm, step, self.cfg.robots.count, self._decode)
+            if why is not None or old is None or old.size == 0:
+                self.cache.returned = None
+                self.rejected += why is not None
+                return None
+            self._returned = old
         self._searches_left = None
         # A small old map (a robot that died early) cannot reach the quality that guards
         # against chance alignments among many maps: for its own map the quality (inliers
@@ -714,16 +724,20 @@ class Agent:
                         params=replace(p, min_quality=need))
         if m is None:
             return None
-        # (A re-association this step may have dropped an id of the last map.)
-        rename = {int(now.ids[j]): int(old.ids[i]) for i, j in m.pairs.tolist()
-                  if sam.has_landmark(int(now.ids[j]))}
         taken = set(old.ids.tolist())
-        fresh = max(max(taken), int(sam.next_landmark_id()) - 1) + 1
-        for lid in sam.landmark_ids.tolist():
-            if lid not in rename and lid in taken:
-                rename[lid], fresh = fresh, fresh + 1
+        if self.known_association:
+            # Truth ids: one id is one landmark in both maps (and ids to come are truth's).
+            rename = {lid: lid for lid in sam.landmark_ids.tolist() if lid in taken}
+        else:
+            # (A re-association this step may have dropped an id of the last map.)
+            rename = {int(now.ids[j]): int(old.ids[i]) for i, j in m.pairs.tolist()
+                      if sam.has_landmark(int(now.ids[j]))}
+            fresh = max(max(taken), int(sam.next_landmark_id()) - 1) + 1
+            for lid in sam.landmark_ids.tolist():
+                if lid not in rename and lid in taken:
+                    rename[lid], fresh = fresh, fresh + 1
         sam.adopt(old, m.transform, rename)
-        rows = [(st, j, rename[a]) for st, ids in self._since
+        rows = [(st, j, rename[a]) for st, ids in sorted(self._since.items())
                 for j, a in enumerate(ids.tolist()) if a in rename and rename[a] != a]
         if self.detections is not None:
             for _, _, ids, _ in self.detections.rows:
@@ -735,6 +749,7 @@ class Agent:
         self.took_back = (int(cm.version), int(step))
         self.frame_step = 0
         self._since = None
+        self._returned = None
         self.cache.returned = None
         self._matches.clear()
         self._direct.clear()

@@ -17,7 +17,8 @@ has nothing: a contact that hears so forgets what it sent it, and owes it the la
 its own it cached from before (the paper's resilience argument: a robot's map outlives
 it in its neighbours' caches). That map goes back first, before any other, and the
 started-over robot keeps it apart (:attr:`MapCache.returned`) to take back into its own
-local map (robot_agent/agent.py).
+local map (robot_agent/agent.py). A cache that gets the robot's new map by relay before it
+hears it started over replaces the old one and has nothing to give back.
 
 Deterministic: iteration and outgoing lists are sorted by origin robot id; a batch of
 delivered messages is applied in (sender, step) order, maps within in (robot, version)
@@ -33,6 +34,10 @@ from collections.abc import Callable, Iterable
 from common.messages import CondensedMap, MapMessage
 
 from .condense import Condensed, from_message
+
+# How many times a contact that started over is sent its own old map back, on as many
+# contacts: a copy the link drops (comms.drop_probability) is not the only one.
+OWED_SENDS = 3
 
 
 class MapCache:
@@ -54,8 +59,9 @@ class MapCache:
         self._known: dict[int, dict[int, int]] = {}
         # contact -> the step it last said it started over at (MapMessage.started_over)
         self._started_over: dict[int, int] = {}
-        # contact -> its own map from before it started over, not yet sent back to it
-        self._owed: dict[int, CondensedMap] = {}
+        # contact -> its own map from before it started over, and how many more times to
+        # send it back (OWED_SENDS in all: a message the link drops must not lose it)
+        self._owed: dict[int, tuple[CondensedMap, int]] = {}
         # This robot started over at ``started_over`` (None: never); ``returned`` is the
         # newest map of its own from before that its contacts sent back.
         self.started_over: int | None = None
@@ -165,7 +171,7 @@ class MapCache:
             self._known.pop(sender, None)
             old = self._maps.get(sender)
             if old is not None and old.version < mm.started_over:
-                self._owed[sender] = old
+                self._owed[sender] = (old, OWED_SENDS)
         n = 0
         for cm in sorted(mm.maps, key=lambda c: (c.robot, c.version)):
             if int(cm.robot) == self.owner:
@@ -185,7 +191,7 @@ class MapCache:
         """Entries (own included) newer than what ``contact`` has, by origin; marks them sent.
 
         The contact's own map is never sent back to it, except the one owed to a contact
-        that started over (first of all). ``limit``: at most this many maps
+        that started over (first of all, on ``OWED_SENDS`` calls). ``limit``: at most this many maps
         (``agent.gossip_max_maps``), the owner's first, then the newest versions (ties by
         origin): the freshest information travels first and the rest on a later call. With
         a limit the work of receiving is bounded by the number of contacts, not the team
@@ -196,7 +202,9 @@ class MapCache:
         out: list[CondensedMap] = []
         owed = self._owed.pop(c, None)
         if owed is not None:
-            out.append(owed)
+            out.append(owed[0])
+            if owed[1] > 1:
+                self._owed[c] = (owed[0], owed[1] - 1)
             if limit is not None and len(out) >= limit:
                 return out
         order = sorted(self._maps)

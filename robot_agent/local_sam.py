@@ -363,17 +363,21 @@ class LocalSAM:
         (m,))``, ids -1 = not used, e.g. associated again against the smoothed trajectory;
         a fourth element, when there, is that step's range std (m; scalar or (m,)) instead
         of ``sigma_range``. ``landmarks``: local id -> initial [x, y] (m, own frame) of
-        every id they use. The prior and the odometry are kept; the map becomes exactly the
-        ids used. The graph is solved by Levenberg-Marquardt (at most ``iterations``) from
+        every id they use. The prior and the odometry are kept, and so is a map taken back
+        (:meth:`adopt`) with its landmarks; the map becomes exactly the ids used and
+        those. The graph is solved by Levenberg-Marquardt (at most ``iterations``) from
         the current poses and handed to a fresh ISAM2, so later updates go on from there.
         Noise as in :meth:`update` (the robust kernel on every bearing-range factor).
         """
         graph = gtsam.NonlinearFactorGraph()
+        held: set[int] = set()  # landmarks a kept factor holds (a map taken back: adopt)
         for i in range(self.graph.size()):
             f = self.graph.at(i)
             if not isinstance(f, gtsam.BearingRangeFactor2D):
                 graph.add(f)
-        used: set[int] = set()
+                held.update(int(gtsam.Symbol(k).index()) for k in f.keys()
+                            if chr(gtsam.Symbol(k).chr()) == "l")
+        used: set[int] = set(held)
         for row in measurements:
             step, z, ids = row[:3]
             z = np.asarray(z, float).reshape(-1, 2)
@@ -395,7 +399,10 @@ class LocalSAM:
         for k in self._steps:
             values.insert(pose_key(k), self.estimate.atPose2(pose_key(k)))
         for lid in sorted(used):
-            x, y = np.asarray(landmarks[lid], float)
+            xy = landmarks.get(lid)
+            if xy is None:  # held by a kept factor only: from the current estimate
+                xy = self.estimate.atPoint2(landmark_key(lid))
+            x, y = np.asarray(xy, float)
             values.insert(landmark_key(lid), gtsam.Point2(x, y))
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(int(iterations))

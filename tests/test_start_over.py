@@ -113,6 +113,25 @@ def test_a_map_taken_back_is_the_batch_solve_of_both_graphs(seed):
     assert new.last_step == 12 and new.next_landmark_id() > base
 
 
+def test_a_rebuild_after_a_take_back_keeps_the_landmarks_only_the_old_map_holds():
+    """A re-association rebuilds the graph from the detections since starting over; the
+    old map's landmarks those never saw stay, held by the taken-back prior (before, the
+    rebuild asked for their values and raised)."""
+    rng = np.random.default_rng(3)
+    land = np.array([[2.0, 1.0], [3.0, -1.0], [5.0, 2.0], [1.0, 3.0], [4.0, 4.0]])
+    old = LocalSAM(0.01, 0.01)
+    old.update(0, None, _bearing_range(np.zeros(3), land, rng, 0.01, 0.05), np.arange(5),
+               0.01, 0.05)
+    new = LocalSAM(0.01, 0.01, first_id=100)
+    z = _bearing_range(np.zeros(3), land[:3], rng, 0.01, 0.05)
+    new.update(4, None, z, [100, 101, 102], 0.01, 0.05)
+    new.adopt(old.condense(robot=0, version=0), gtsam.Pose2(), {100: 0, 101: 1, 102: 2})
+    before = new.landmark_xy()
+    new.rebuild([(4, z, np.array([0, 1, 2]))], {i: before[i] for i in range(3)}, 0.01, 0.05)
+    np.testing.assert_array_equal(new.landmark_ids, np.arange(5))
+    assert np.abs(new.landmark_xy() - before).max() < 1e-6
+
+
 def test_an_id_both_maps_use_for_different_landmarks_must_be_renamed():
     prior = LocalSAM(0.01, 0.01)
     prior.update(0, None, np.array([[0.1, 2.0], [0.5, 3.0]]), np.array([0, 1]), 0.01, 0.05)
@@ -138,7 +157,7 @@ def _cm(robot: int, version: int, n: int = 2) -> CondensedMap:
 def test_a_contact_sends_a_robot_that_started_over_its_own_old_map_first():
     """Robot 0 cached robot 3's map of step 25 and robot 2's; robot 3 starts over at 60
     (its message says so, with its new map of step 60, which replaces the old one in the
-    cache): robot 0 sends it the old map first, then everything again, once; robot 3
+    cache): robot 0 sends it the old map first (three times), then everything again; robot 3
     keeps the newest of its own old maps apart and ignores any of its new life."""
     c0 = MapCache(owner=0)
     c0.set_own(_cm(0, 58))
@@ -149,9 +168,11 @@ def test_a_contact_sends_a_robot_that_started_over_its_own_old_map_first():
     c0.receive(MapMessage(sender=3, to=0, step=60, maps=[_cm(3, 60)], started_over=60))
     assert c0.version(3) == 60
     assert [(m.robot, m.version) for m in c0.outgoing_for(3, limit=2)] == [(3, 25), (0, 58)]
-    assert [(m.robot, m.version) for m in c0.outgoing_for(3, limit=2)] == [(2, 57)]
-    # The same news again changes nothing; the old map is owed once.
+    assert [(m.robot, m.version) for m in c0.outgoing_for(3, limit=2)] == [(3, 25), (2, 57)]
+    # The same news again changes nothing; the old map goes OWED_SENDS = 3 times in all
+    # (a dropped copy is not the only one), then never again.
     c0.receive(MapMessage(sender=3, to=0, step=61, maps=[], started_over=60))
+    assert [(m.robot, m.version) for m in c0.outgoing_for(3)] == [(3, 25)]
     assert c0.outgoing_for(3) == []
 
     c3 = MapCache(owner=3)
@@ -228,10 +249,36 @@ def test_a_robot_that_started_over_takes_its_map_back_and_maps_as_well():
     assert set(got) == set(range(30)) | set(range(60, 400))
     for col in ("rmse_local_m", "rmse_neighborhood_m"):
         assert float(got[399][col]) <= 1.5 * float(ref[399][col]), (col, got[399], ref[399])
+    # Its covariances are of its frame again: after the take-back the scorer reads NEES
+    # in the start frame, as undisturbed (a wrong frame: metres of error, centimetre sigmas).
+    assert float(got[399]["nees_neighborhood"]) < 3 * max(2.0, float(ref[399]["nees_neighborhood"]))
     # Starting over lost nothing the others had: every other robot ends as well mapped.
     for r in (0, 1, 2, 4):
         a, b = _robot_rows(run, r)[399], _robot_rows(base, r)[399]
         assert float(a["rmse_neighborhood_m"]) <= 1.5 * float(b["rmse_neighborhood_m"]), r
+
+
+@pytest.mark.parametrize("variant", [
+    ("agent.reassociate_every=20",),  # a rebuild of the graph after the take-back
+    ("agent.condense_lag=5",),  # the lagged condenser reseeded from the adopted graph
+    ("association.mode=known",),  # truth ids: the take-back renames nothing
+], ids=["reassociate", "condense_lag", "known"])
+def test_taking_a_map_back_holds_under_every_agent_mode(variant):
+    """150 steps, robot 3 killed at 30 and back from nothing at 60, with re-association,
+    with a lagged condenser, and in the oracle mode: it takes its map back, no robot dies
+    or is refused, no relabel is bad, and robot 3 ends within 1.5 x of the undisturbed
+    run's RMSEs with a NEES of the same order."""
+    run = memory_run((*LIGHT, *variant, *START_OVER), steps=150)
+    base = memory_run((*LIGHT, *variant), steps=150)
+    summary = json.loads((run / "summary.json").read_text())
+    (ev,) = summary["rejoined"]["3"]
+    assert ev["started_over"] is True and ev["map_back_at"] is not None, ev
+    assert summary["dead_robots"] == [] and summary["bad_relabels"] == 0
+    assert summary["messages_rejected"] == summary["agent_messages_rejected"] == 0
+    got, ref = _robot_rows(run, 3)[149], _robot_rows(base, 3)[149]
+    for col in ("rmse_local_m", "rmse_neighborhood_m"):
+        assert float(got[col]) <= 1.5 * float(ref[col]), (col, got, ref)
+    assert float(got["nees_neighborhood"]) < 3 * max(2.0, float(ref["nees_neighborhood"]))
 
 
 def test_without_its_old_map_a_robot_that_started_over_maps_on_in_its_new_frame():
