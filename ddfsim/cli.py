@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 
 from common import gc_policy
@@ -199,14 +201,35 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+# The exits of a mesh process that lost its run (world gone 3, every robot dead 4, router
+# gone 6): everything is written and closed by then, and the interpreter's teardown of a
+# world or agent (its graphs, numba, zenoh) takes about a second more, which the other
+# processes and a launcher waiting on them would wait out.
+FAST_EXITS = {"world": (4, 6), "agent": (3, 6)}
+
+
+def _exit_at_once(code: int) -> None:
+    """End the process with ``code`` now: streams flushed, no interpreter teardown."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The ``ddfsim`` command; ``argv`` None: the process's own arguments (then a mesh
+    process that lost its run ends at once, ``FAST_EXITS``)."""
+    as_command = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     only = argv[0] if argv and argv[0] in COMMANDS else None
     parser = build_parser(only)
     args = parser.parse_args(argv)
     gc_policy.tune()  # every command runs long enough for it to matter (common/gc_policy.py)
     try:
-        return int(args._module.run(args) or 0)
+        code = int(args._module.run(args) or 0)
+        if as_command and code in FAST_EXITS.get(args.command, ()):
+            _exit_at_once(code)
+        return code
     except ConfigError as exc:
         print(f"ddfsim {args.command}: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

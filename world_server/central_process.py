@@ -261,6 +261,14 @@ class ProcessCentral:
             self._proc.join(max(0.0, deadline - time.monotonic()))
         else:
             self._outbox.put(None)
+            if self._proc.is_alive():
+                # Not waited for, here nor by multiprocessing at interpreter exit: a child
+                # holding a run's reference takes about 0.6 s to die (its memory freed at
+                # niceness 19), which would hold up the exit of a world that failed.
+                self._proc.kill()
+                mp.process._children.discard(self._proc)
+                self._conn.close()
+                return
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(self.CLOSE_S)
