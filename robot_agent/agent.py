@@ -76,7 +76,7 @@ from robot_agent.condense import (
     to_message,
 )
 from robot_agent.decoded_maps import DecodedMaps
-from robot_agent.local_sam import LocalSAM, default_isam2_params, pose_key
+from robot_agent.local_sam import LocalSAM, default_isam2_params, pose_key, pose_step
 from robot_agent.neighborhood import (
     NeighborhoodResult,
     inconsistent_map,
@@ -133,12 +133,6 @@ class _MatchEntry:
     failures: int = 0  # full searches in a row that found no match
     # The maps' ids and means when ``match`` was verified (association.track_shift).
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-
-
-def _pose_step(key: int) -> int | None:
-    """The step of a local-graph pose key (``local_sam.pose_key``), None for other keys."""
-    sym = gtsam.Symbol(key)
-    return int(sym.index()) if chr(sym.chr()) == "x" else None
 
 
 def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
@@ -598,7 +592,7 @@ class Agent:
             if back is None:
                 self.condenser.observe(sam.graph, si.step)
             else:  # the graph was rebuilt as a whole
-                self.condenser.reseed(sam.graph, _pose_step)
+                self.condenser.reseed(sam.graph, pose_step)
         local_time = time.perf_counter() - t0
 
         condense_time = 0.0

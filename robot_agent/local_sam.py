@@ -45,6 +45,18 @@ def landmark_key(local_id: int) -> int:
     return gtsam.symbol("l", int(local_id))
 
 
+def pose_step(key: int) -> int | None:
+    """The world step of a local-graph pose key (:func:`pose_key`), None for another key."""
+    sym = gtsam.Symbol(key)
+    return int(sym.index()) if sym.chr() == _X else None
+
+
+def landmark_id(key: int) -> int | None:
+    """The local id of a landmark key (:func:`landmark_key`), None for another key."""
+    sym = gtsam.Symbol(key)
+    return int(sym.index()) if sym.chr() == _L else None
+
+
 def odometry_pose(odometry: Odometry) -> gtsam.Pose2:
     """The relative motion of an Odometry message as a Pose2 (previous body frame)."""
     return gtsam.Pose2(float(odometry.dx), float(odometry.dy), float(odometry.dtheta))
@@ -375,8 +387,7 @@ class LocalSAM:
             f = self.graph.at(i)
             if not isinstance(f, gtsam.BearingRangeFactor2D):
                 graph.add(f)
-                held.update(int(gtsam.Symbol(k).index()) for k in f.keys()
-                            if chr(gtsam.Symbol(k).chr()) == "l")
+                held.update(i for i in map(landmark_id, f.keys()) if i is not None)
         used: set[int] = set(held)
         for row in measurements:
             step, z, ids = row[:3]
@@ -404,15 +415,22 @@ class LocalSAM:
                 xy = self.estimate.atPoint2(landmark_key(lid))
             x, y = np.asarray(xy, float)
             values.insert(landmark_key(lid), gtsam.Point2(x, y))
+        self._restart(graph, values, used, iterations)
+
+    def _restart(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                 ids: set[int], iterations: int) -> None:
+        """Make ``graph`` the local graph, with landmarks ``ids``: solved in batch by
+        Levenberg-Marquardt (at most ``iterations``) from ``values``, then handed to a
+        fresh ISAM2 (the :meth:`rebuild` and :meth:`adopt` of a whole graph)."""
         lm = gtsam.LevenbergMarquardtParams()
         lm.setMaxIterations(int(iterations))
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-        self._id_floor = max(self.next_landmark_id(), max(used, default=-1) + 1)
+        self._id_floor = max(self.next_landmark_id(), max(ids, default=-1) + 1)
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(graph, result)
         self.graph = graph
-        self._lm_set = used
-        self._lm_ids = sorted(used)
+        self._lm_set = ids
+        self._lm_ids = sorted(ids)
         self._refresh()
 
     def adopt(
@@ -447,7 +465,7 @@ class LocalSAM:
                 continue
             if isinstance(f, gtsam.BearingRangeFactor2D):
                 xk, lk = f.keys()
-                lid = int(gtsam.Symbol(lk).index())
+                lid = landmark_id(lk)
                 if lid in rename:
                     z = f.measured()
                     f = gtsam.BearingRangeFactor2D(xk, landmark_key(rename[lid]), z.bearing(),
@@ -470,16 +488,7 @@ class LocalSAM:
             p = frame.transformFrom(est.atPoint2(landmark_key(lid)))
             values.insert(landmark_key(target), gtsam.Point2(float(p[0]), float(p[1])))
             ids.add(target)
-        lm = gtsam.LevenbergMarquardtParams()
-        lm.setMaxIterations(int(iterations))
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
-        self._id_floor = max(self.next_landmark_id(), max(ids, default=-1) + 1)
-        self._isam = gtsam.ISAM2(self._params)
-        self._isam.update(graph, result)
-        self.graph = graph
-        self._lm_set = ids
-        self._lm_ids = sorted(ids)
-        self._refresh()
+        self._restart(graph, values, ids, iterations)
 
     def iterate(self, iterations: int) -> None:
         """``iterations`` more ISAM2 updates without new factors (each relinearizes every

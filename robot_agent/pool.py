@@ -206,16 +206,9 @@ class AgentPool:
             # A full or read-only disk costs the checkpoint, not the robot: it maps on, and
             # could not be rebuilt after a crash (its journal is removed, never half-used).
             self._journal_off.add(rid)
-            journal = self._journals.pop(rid, None)
-            if journal is not None:
-                try:
-                    journal.close()
-                except OSError:
-                    pass
-            try:
-                checkpoint.journal_path(self.checkpoint_dir, rid).unlink(missing_ok=True)
-            except OSError:
-                pass  # a stale journal ends before this step: a rebuild refuses to resume
+            # (A stale journal that cannot go ends before this step: a rebuild refuses to
+            # resume from it.)
+            self._drop_journal(rid)
             log.warning("robot %d: journal off from step %d: %s", rid, si.step,
                         exc.strerror or exc)
 
@@ -243,6 +236,12 @@ class AgentPool:
         self.last_step[rid] = -1
         self._answered.pop(rid, None)
         self.restored.pop(rid, None)
+        # (One that cannot go is replayed at the resume: the state outlived the fault.)
+        self._drop_journal(rid)
+
+    def _drop_journal(self, rid: int) -> None:
+        """Close robot ``rid``'s journal and remove its file (best effort: a disk that
+        fails here fails quietly, the caller says what that leaves)."""
         journal = self._journals.pop(rid, None)
         if journal is not None:
             try:
@@ -253,7 +252,7 @@ class AgentPool:
             try:
                 checkpoint.journal_path(self.checkpoint_dir, rid).unlink(missing_ok=True)
             except OSError:
-                pass  # one that cannot go is replayed at the resume: the state outlived it
+                pass
 
     def _reject(self, rid: int, why: str) -> None:
         self.rejected += 1

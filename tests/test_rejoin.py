@@ -114,6 +114,32 @@ def _metrics(run_dir, robot: int, step: int) -> dict:
     raise AssertionError(f"no row for robot {robot} at step {step}")
 
 
+def kill_robot_3_at_30(out, kill: bool, checkpoint_every: int = 0):
+    """``ddfsim run`` (processes, access control on, 400 steps of the light world,
+    journals every ``checkpoint_every`` steps, 0: none); with ``kill`` robot 3's process
+    is SIGKILLed once it reported step 30 and started again with the same command.
+    Returns the launcher and the summary."""
+    from test_robustness import StepWatch
+
+    la = launcher(out, "processes", LIGHT, steps=400, tolerate_agent_exit=True,
+                  checkpoint_every=checkpoint_every)
+    watch = None
+    try:
+        la.start()
+        if kill:
+            watch = StepWatch(la.endpoint, la.run_id, 3, auth(la))
+            watch.wait_step(30, timeout_s=120)
+            os.kill(la.child("agent 3").pid, signal.SIGKILL)
+            time.sleep(1.0)  # the world marks it dead meanwhile
+            la._spawn("agent 3", la.agent_command([3]), tolerated=True)
+        summary = la.wait()
+    finally:
+        la.stop()
+        if watch is not None:
+            watch.close()
+    return la, summary
+
+
 @pytest.mark.slow
 def test_a_killed_robot_started_again_rejoins_and_maps_as_well(tmp_path):
     """``ddfsim run`` (processes, access control on, journals fsynced every 5 steps): robot
@@ -122,35 +148,14 @@ def test_a_killed_robot_started_again_rejoins_and_maps_as_well(tmp_path):
     returns (its odometry composed over the steps it missed), and it maps to the end: no
     robot dead at the end, summary.json ``rejoined`` says when, and robot 3's final local
     and neighborhood RMSE are within 1.5 x of the undisturbed run's."""
-    from test_robustness import StepWatch
-
-    def run(kill: bool, out):
-        la = launcher(out, "processes", LIGHT, steps=400, tolerate_agent_exit=True,
-                      checkpoint_every=5)
-        watch = None
-        try:
-            la.start()
-            if kill:
-                watch = StepWatch(la.endpoint, la.run_id, 3, auth(la))
-                watch.wait_step(30, timeout_s=120)
-                os.kill(la.child("agent 3").pid, signal.SIGKILL)
-                time.sleep(1.0)  # the world marks it dead meanwhile
-                la._spawn("agent 3", la.agent_command([3]), tolerated=True)
-            summary = la.wait()
-        finally:
-            la.stop()
-            if watch is not None:
-                watch.close()
-        return la, summary
-
-    la, summary = run(True, tmp_path / "killed")
+    la, summary = kill_robot_3_at_30(tmp_path / "killed", kill=True, checkpoint_every=5)
     assert summary["dead_robots"] == [] and summary["steps"] == 400
     (back,) = summary["rejoined"]["3"]
     assert 31 <= back["dead_from"] <= 34 and back["back_from"] > back["dead_from"], back
     text = la.stream.text()
     assert "robot 3: rebuilt from its checkpoint" in text
     assert f"robot 3 rejoins at step {back['back_from']}" in text
-    base, _ = run(False, tmp_path / "undisturbed")
+    base, _ = kill_robot_3_at_30(tmp_path / "undisturbed", kill=False, checkpoint_every=5)
     got, ref = _metrics(la.out, 3, 399), _metrics(base.out, 3, 399)
     for col in ("rmse_local_m", "rmse_neighborhood_m"):
         assert float(got[col]) <= 1.5 * float(ref[col]), (col, got[col], ref[col])

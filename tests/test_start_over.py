@@ -8,14 +8,11 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import signal
-import time
 
 import gtsam
 import numpy as np
 import pytest
-from e2e_util import LIGHT, auth, launcher, memory_run
+from e2e_util import LIGHT, launcher, memory_run
 
 from common.messages import (
     EMPTY_NEIGHBORHOOD,
@@ -348,33 +345,14 @@ def test_a_killed_robot_restarted_by_hand_without_a_checkpoint_rejoins_and_maps_
     and started again by hand with the same command: the world re-admits it, it starts
     over, takes its map back from its neighbours' caches, and its final local and
     neighborhood RMSE are within 1.5 x of the undisturbed run's."""
-    from test_rejoin import _metrics
-    from test_robustness import StepWatch
+    from test_rejoin import _metrics, kill_robot_3_at_30
 
-    def run(kill: bool, out):
-        la = launcher(out, "processes", LIGHT, steps=400, tolerate_agent_exit=True)
-        watch = None
-        try:
-            la.start()
-            if kill:
-                watch = StepWatch(la.endpoint, la.run_id, 3, auth(la))
-                watch.wait_step(30, timeout_s=120)
-                os.kill(la.child("agent 3").pid, signal.SIGKILL)
-                time.sleep(1.0)  # the world marks it dead meanwhile
-                la._spawn("agent 3", la.agent_command([3]), tolerated=True)
-            summary = la.wait()
-        finally:
-            la.stop()
-            if watch is not None:
-                watch.close()
-        return la, summary
-
-    la, summary = run(True, tmp_path / "killed")
+    la, summary = kill_robot_3_at_30(tmp_path / "killed", kill=True)
     assert summary["dead_robots"] == [] and summary["steps"] == 400
     (back,) = summary["rejoined"]["3"]
     assert back["started_over"] is True and back["map_back_at"] is not None, back
     assert "robot 3: starts over at step" in la.stream.text()
-    base, _ = run(False, tmp_path / "undisturbed")
+    base, _ = kill_robot_3_at_30(tmp_path / "undisturbed", kill=False)
     got, ref = _metrics(la.out, 3, 399), _metrics(base.out, 3, 399)
     for col in ("rmse_local_m", "rmse_neighborhood_m"):
         assert float(got[col]) <= 1.5 * float(ref[col]), (col, got[col], ref[col])
