@@ -313,6 +313,25 @@ class AgentConfig:
     reassociate_radius: float = _k(
         0.6, "m; re-association clusters the landmarks by single linkage at this distance"
     )
+    reassociate_discarded: bool = _k(
+        False,
+        "bool; re-association considers the discarded detections too (those within "
+        "new_landmark_gate of a landmark's point join its cluster), not only the committed "
+        "ones: an ambiguous detection can be given a member later, and the most seen at once "
+        "counts every detection",
+    )
+    reassociate_more_members: int = _k(
+        0,
+        "count; re-association chooses a cluster's member count from the most seen at once "
+        "up to that plus this, by the Bayesian information criterion (0 = the most seen at "
+        "once)",
+    )
+    reassociate_confidence: float | None = _k(
+        None,
+        "probability or null; at re-association a detection whose member's posterior "
+        "(mixture responsibility) is under this is discarded, ambiguous between members "
+        "(null = every detection goes to its most likely member)",
+    )
     joint_compatibility: bool = _k(
         False,
         "bool; unlabeled association pairs a step's detections by joint compatibility "
@@ -1065,6 +1084,15 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(
         a.reassociate_min_detections >= 1, source, "agent.reassociate_min_detections",
         f"must be >= 1, got {a.reassociate_min_detections}",
+    )
+    _check(
+        a.reassociate_more_members >= 0, source, "agent.reassociate_more_members",
+        f"must be >= 0, got {a.reassociate_more_members}",
+    )
+    _check(
+        a.reassociate_confidence is None or 0.5 <= a.reassociate_confidence < 1,
+        source, "agent.reassociate_confidence",
+        f"must be null or in [0.5, 1), got {a.reassociate_confidence}",
     )
     _check(
         a.reassociate_radius > 0,

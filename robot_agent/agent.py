@@ -770,7 +770,11 @@ class Agent:
         a = self.cfg.agent
         done = reassociate(sam, self.detections, si.sigma_bearing, a.reassociate_radius,
                            min_detections=a.reassociate_min_detections,
-                           grace=self.reassociate_every, now=si.step)
+                           grace=self.reassociate_every, now=si.step,
+                           join_gate=a.new_landmark_gate if a.reassociate_discarded else None,
+                           more=a.reassociate_more_members,
+                           confidence=a.reassociate_confidence,
+                           max_range=a.association_max_range)
         self.reassociations += 1
         return done.relabels
 

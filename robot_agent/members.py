@@ -127,19 +127,33 @@ def members_seen_at_once(steps: np.ndarray) -> int:
 
 
 def split_cluster(
-    pts: np.ndarray, cov: np.ndarray, steps: np.ndarray, k: int | None = None
+    pts: np.ndarray, cov: np.ndarray, steps: np.ndarray, k: int | None = None,
+    more: int = 0, confidence: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(member (n,), means (k, 2))``: a cluster's detections (points ``pts`` (n, 2) with
     covariances ``cov`` (n, 2, 2), taken in sightings ``steps`` (n,): a step's sensor
     frame) split into ``k`` members (default :func:`members_seen_at_once`, at most n // 3
-    so each member has points) by :func:`mixture`. Each detection goes to its most
-    responsible member, except that the detections of one sighting take distinct members
-    (greedy by responsibility)."""
+    so each member has points) by :func:`mixture`. ``more`` > 0: the member count is chosen
+    from k .. k + more by the Bayesian information criterion (``-2 ln L + (3k - 1) ln n``:
+    two coordinates and a weight per member), since the most seen at once is only a lower
+    bound. Each detection goes to its most responsible member, except that the detections
+    of one sighting take distinct members (greedy by responsibility); ``confidence``: a
+    detection whose member's responsibility is under it is left out (member -1), ambiguous
+    between members."""
     steps = np.asarray(steps).reshape(-1)
+    n = pts.shape[0]
     if k is None:
         k = members_seen_at_once(steps)
-    k = max(1, min(int(k), max(1, pts.shape[0] // 3)))
-    mu, resp, _ = mixture(pts, cov, k)
+    cap = max(1, n // 3)
+    k = max(1, min(int(k), cap))
+    best = None
+    for kk in range(k, min(k + max(0, int(more)), cap) + 1):
+        mu_k, resp_k, ll = mixture(pts, cov, kk)
+        bic = -2.0 * ll + (3 * kk - 1) * np.log(max(n, 1))
+        if best is None or bic < best[0]:
+            best = (bic, mu_k, resp_k)
+    _, mu, resp = best
+    k = mu.shape[0]
     member = resp.argmax(1)
     for s in np.unique(steps).tolist():
         idx = np.nonzero(steps == s)[0]
@@ -154,6 +168,8 @@ def split_cluster(
             member[i] = j
             done_i.add(i)
             done_j.add(j)
+    if confidence is not None:
+        member = np.where(resp[np.arange(n), member] >= confidence, member, -1)
     return member, mu
 
 

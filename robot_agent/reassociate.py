@@ -56,7 +56,7 @@ class DetectionLog:
     def record(self, step: int, z: np.ndarray, ids: np.ndarray,
                sigma_range: float | np.ndarray, frames: np.ndarray | None = None) -> None:
         ids = np.asarray(ids, np.int64).reshape(-1)
-        if np.any(ids >= 0):
+        if ids.size:
             self.rows.append((int(step), np.asarray(z, float).reshape(-1, 2).copy(), ids.copy(),
                               sigma_range))
             self.frames.append(frame_groups(frames, ids.shape[0]))
@@ -81,7 +81,7 @@ def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]
     out: dict[int, int] = {}
     taken: set[int] = set()
     for (j, o), _ in sorted(pairs.items(), key=lambda kv: (-kv[1], kv[0])):
-        if j not in out and o not in taken and len(out) < k:
+        if j >= 0 and o >= 0 and j not in out and o not in taken and len(out) < k:
             out[j] = o
             taken.add(o)
     return out
@@ -90,6 +90,8 @@ def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]
 def reassociate(
     sam: LocalSAM, log: DetectionLog, sigma_bearing: float, radius: float,
     iterations: int = 10, min_detections: int = 1, grace: int = 0, now: int | None = None,
+    join_gate: float | None = None, more: int = 0, confidence: float | None = None,
+    max_range: float | None = None,
 ) -> Reassociation:
     """Associate every detection of ``log`` again and rebuild ``sam`` (module docstring).
 
@@ -114,12 +116,24 @@ def reassociate(
     for ri, (k, z, ids, sr) in enumerate(log.rows):
         fr = log.frames[ri] if ri < len(log.frames) else np.zeros(ids.shape[0], np.int64)
         pose = sam.pose_at(k)
-        sel = np.nonzero(ids >= 0)[0]
+        if join_gate is None:
+            sel = np.nonzero(ids >= 0)[0]
+        else:  # discarded detections too, but not those beyond the association's range
+            sel = np.nonzero((ids >= 0) | (z[:, 1] <= (np.inf if max_range is None
+                                                         else max_range)))[0]
+        if sel.size == 0:
+            continue
         srs = np.broadcast_to(np.asarray(sr, float), ids.shape)[sel]
         p, c = project(np.array([pose.x(), pose.y(), pose.theta()]), z[sel], sigma_bearing, srs)
         for n, i in enumerate(sel.tolist()):
             lid = int(ids[i])
-            if lid in group:
+            if lid < 0:  # a discarded detection joins the cluster of the landmark it is near
+                d = xy - p[n]
+                near = int(np.argmin((d * d).sum(1)))
+                if float(d[near] @ np.linalg.solve(c[n], d[near])) < join_gate:
+                    by_group[group[int(lids[near])]].append(
+                        (ri, i, p[n], c[n], k, -1, int(fr[i])))
+            elif lid in group:
                 by_group[group[lid]].append((ri, i, p[n], c[n], k, lid, int(fr[i])))
     newest = max((k for k, *_ in log.rows), default=0) if now is None else int(now)
     fresh = sam.next_landmark_id()
@@ -127,24 +141,32 @@ def reassociate(
     relabels: list[tuple[int, int, int]] = []
     for g in sorted(by_group):
         rs = by_group[g]
-        pts = xy[[row_of[lid] for lid in sorted({r[5] for r in rs})]]
+        pts = xy[[row_of[lid] for lid in sorted({r[5] for r in rs} - {-1})]]
+        if pts.shape[0] == 0:
+            continue  # (only discarded detections near it: none of its landmarks' own)
         if np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1)).max() > MAX_EXTENT * radius:
             for r in rs:
-                init[r[5]] = xy[row_of[r[5]]]
+                if r[5] >= 0:
+                    init[r[5]] = xy[row_of[r[5]]]
             continue
         steps = np.array([r[4] for r in rs], np.int64)
         # One sighting group per (step, frame): each reports a landmark at most once.
         sighting = np.unique(np.array([(r[4], r[6]) for r in rs], np.int64), axis=0,
                              return_inverse=True)[1].reshape(-1)
         member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
-                                   sighting)
+                                   sighting, more=more, confidence=confidence)
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
         new_id = {}
-        support = np.bincount(member, minlength=mu.shape[0])
+        got = member >= 0
+        support = np.bincount(member[got], minlength=mu.shape[0])
         first = np.full(mu.shape[0], np.iinfo(np.int64).max)
-        np.minimum.at(first, member, steps)
+        np.minimum.at(first, member[got], steps[got])
+        new_id[-1] = -1
         for j in range(mu.shape[0]):
             if support[j] < min_detections and first[j] <= newest - grace:
+                new_id[j] = -1
+                continue
+            if support[j] == 0:
                 new_id[j] = -1
                 continue
             if j in keep:

@@ -262,16 +262,16 @@ class Scorer:
     def _relabel(self, robot: int, rows: np.ndarray) -> set[int]:
         """Apply ``[step, measurement index, new local id]`` rows to the logged
         associations and the label counts; returns the local ids whose counts changed. A
-        row naming no reported measurement, or one already discarded (-1: the agent never
-        gives a discarded measurement an id again), or an id below -1, is dropped and
-        counted in :attr:`bad_relabels`. New id -1: the measurement is now discarded."""
+        row naming no reported measurement, or an id below -1, is dropped and counted in
+        :attr:`bad_relabels`. New id -1: the measurement is now discarded; a discarded one
+        may be given an id later (a re-association that considers it again)."""
         counts = self._counts[robot]
         where = self._log_row.get(robot, {})
         log = self._pairs_log[robot]
         changed: set[int] = set()
         for step, i, new in rows.tolist():
             row = where.get(int(step))
-            if row is None or not 0 <= i < log[row].shape[0] or new < -1 or log[row][i, 1] < 0:
+            if row is None or not 0 <= i < log[row].shape[0] or new < -1:
                 self.bad_relabels += 1
                 continue
             t, old = (int(v) for v in log[row][i])
@@ -281,13 +281,14 @@ class Scorer:
             self.relabels += 1
             if t < 0:
                 continue  # truth -1 labels nothing (observe)
-            c = counts[old]
-            c[t] -= 1
-            if c[t] == 0:
-                del c[t]
-            if not c:
-                del counts[old]
-            changed.add(old)
+            if old >= 0:
+                c = counts[old]
+                c[t] -= 1
+                if c[t] == 0:
+                    del c[t]
+                if not c:
+                    del counts[old]
+                changed.add(old)
             if new >= 0:
                 counts[new][t] += 1
                 changed.add(new)
