@@ -320,6 +320,11 @@ class AgentConfig:
         "ones: an ambiguous detection can be given a member later, and the most seen at once "
         "counts every detection",
     )
+    reassociate_rounds: int = _k(
+        1,
+        "count; re-associations in a row at each reassociate_every, each from the trajectory "
+        "the previous one's rebuild solved (associations and trajectory improve together)",
+    )
     reassociate_more_members: int = _k(
         0,
         "count; re-association chooses a cluster's member count from the most seen at once "
@@ -1084,6 +1089,10 @@ def validate(cfg: Config, source: str = "<config>") -> None:
     _check(
         a.reassociate_min_detections >= 1, source, "agent.reassociate_min_detections",
         f"must be >= 1, got {a.reassociate_min_detections}",
+    )
+    _check(
+        a.reassociate_rounds >= 1, source, "agent.reassociate_rounds",
+        f"must be >= 1, got {a.reassociate_rounds}",
     )
     _check(
         a.reassociate_more_members >= 0, source, "agent.reassociate_more_members",

@@ -135,6 +135,15 @@ class _MatchEntry:
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
+def _last_relabels(rows: np.ndarray) -> np.ndarray:
+    """Relabel rows ``[step, index, new id]`` with only the last row of each (step, index),
+    in their first order: what several re-associations in a row did, as one."""
+    last: dict[tuple[int, int], int] = {}
+    for st, i, new in rows.tolist():
+        last[(st, i)] = new
+    return np.array([(st, i, new) for (st, i), new in last.items()], np.int64).reshape(-1, 3)
+
+
 def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
     """How many landmark ids are in only one of ``before`` and ``now`` (gained or lost)."""
     if before.shape == now.shape and np.array_equal(before, now):
@@ -768,15 +777,18 @@ class Agent:
         if si.step == 0 or si.step % self.reassociate_every or not sam.landmark_ids.size:
             return None
         a = self.cfg.agent
-        done = reassociate(sam, self.detections, si.sigma_bearing, a.reassociate_radius,
-                           min_detections=a.reassociate_min_detections,
-                           grace=self.reassociate_every, now=si.step,
-                           join_gate=a.new_landmark_gate if a.reassociate_discarded else None,
-                           more=a.reassociate_more_members,
-                           confidence=a.reassociate_confidence,
-                           max_range=a.association_max_range)
+        rows = []
+        for _ in range(a.reassociate_rounds):
+            done = reassociate(
+                sam, self.detections, si.sigma_bearing, a.reassociate_radius,
+                min_detections=a.reassociate_min_detections,
+                grace=self.reassociate_every, now=si.step,
+                join_gate=a.new_landmark_gate if a.reassociate_discarded else None,
+                more=a.reassociate_more_members, confidence=a.reassociate_confidence,
+                max_range=a.association_max_range)
+            rows.append(done.relabels)
         self.reassociations += 1
-        return done.relabels
+        return _last_relabels(np.vstack(rows))
 
     def _screen(
         self, delivered: list[MapMessage], step: int
