@@ -779,13 +779,16 @@ class Agent:
         a = self.cfg.agent
         rows = []
         for _ in range(a.reassociate_rounds):
+            if rows and not sam.landmark_ids.size:
+                break  # (the last round kept no landmark)
             done = reassociate(
                 sam, self.detections, si.sigma_bearing, a.reassociate_radius,
                 min_detections=a.reassociate_min_detections,
                 grace=self.reassociate_every, now=si.step,
                 join_gate=a.new_landmark_gate if a.reassociate_discarded else None,
                 more=a.reassociate_more_members, confidence=a.reassociate_confidence,
-                max_range=a.association_max_range)
+                max_range=a.association_max_range,
+                soft=__import__("os").environ.get("DDF_SOFT") == "1")
             rows.append(done.relabels)
         self.reassociations += 1
         return _last_relabels(np.vstack(rows))
