@@ -787,8 +787,7 @@ class Agent:
                 grace=self.reassociate_every, now=si.step,
                 join_gate=a.new_landmark_gate if a.reassociate_discarded else None,
                 more=a.reassociate_more_members, confidence=a.reassociate_confidence,
-                max_range=a.association_max_range,
-                soft=__import__("os").environ.get("DDF_SOFT") == "1")
+                max_range=a.association_max_range)
             rows.append(done.relabels)
         self.reassociations += 1
         return _last_relabels(np.vstack(rows))

@@ -399,14 +399,10 @@ class LocalSAM:
             # One range std per measurement is not cached (continuous), as in update.
             make = self._noise if sr.ndim == 0 else self._make_noise
             xk = pose_key(int(step))
-            w = np.ones(ids.shape) if len(row) < 5 else np.asarray(row[4], float)
-            if len(row) > 4:
-                make = self._make_noise
-            for (b, r), lid, s, wi in zip(z, ids.tolist(), np.broadcast_to(sr, ids.shape).tolist(),
-                                          w.tolist(), strict=True):
+            for (b, r), lid, s in zip(z, ids.tolist(), np.broadcast_to(sr, ids.shape).tolist(),
+                                      strict=True):
                 if lid >= 0:
-                    sd = 1.0 / np.sqrt(wi)
-                    noise = make((float(sigma_bearing) * sd, float(s) * sd), robust=True)
+                    noise = make((float(sigma_bearing), float(s)), robust=True)
                     graph.add(gtsam.BearingRangeFactor2D(xk, landmark_key(lid), gtsam.Rot2(b),
                                                          r, noise))
                     used.add(lid)

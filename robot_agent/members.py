@@ -128,8 +128,8 @@ def members_seen_at_once(steps: np.ndarray) -> int:
 
 def split_cluster(
     pts: np.ndarray, cov: np.ndarray, steps: np.ndarray, k: int | None = None,
-    more: int = 0, confidence: float | None = None, responsibilities: bool = False,
-) -> tuple[np.ndarray, ...]:
+    more: int = 0, confidence: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """``(member (n,), means (k, 2))``: a cluster's detections (points ``pts`` (n, 2) with
     covariances ``cov`` (n, 2, 2), taken in sightings ``steps`` (n,): a step's sensor
     frame) split into ``k`` members (default :func:`members_seen_at_once`, at most n // 3
@@ -139,8 +139,7 @@ def split_cluster(
     bound. Each detection goes to its most responsible member, except that the detections
     of one sighting take distinct members (greedy by responsibility); ``confidence``: a
     detection whose member's responsibility is under it is left out (member -1), ambiguous
-    between members. ``responsibilities``: the mixture's (n, k) responsibilities are
-    returned third."""
+    between members."""
     steps = np.asarray(steps).reshape(-1)
     n = pts.shape[0]
     if k is None:
@@ -171,7 +170,7 @@ def split_cluster(
             done_j.add(j)
     if confidence is not None:
         member = np.where(resp[np.arange(n), member] >= confidence, member, -1)
-    return (member, mu, resp) if responsibilities else (member, mu)
+    return member, mu
 
 
 def clusters(xy: np.ndarray, radius: float) -> np.ndarray:

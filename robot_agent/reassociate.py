@@ -91,7 +91,7 @@ def reassociate(
     sam: LocalSAM, log: DetectionLog, sigma_bearing: float, radius: float,
     iterations: int = 10, min_detections: int = 1, grace: int = 0, now: int | None = None,
     join_gate: float | None = None, more: int = 0, confidence: float | None = None,
-    max_range: float | None = None, soft: bool = False,
+    max_range: float | None = None,
 ) -> Reassociation:
     """Associate every detection of ``log`` again and rebuild ``sam`` (module docstring).
 
@@ -139,7 +139,6 @@ def reassociate(
     fresh = sam.next_landmark_id()
     init: dict[int, np.ndarray] = {}
     relabels: list[tuple[int, int, int]] = []
-    extra: list[tuple] = []  # weighted factors of the ambiguous detections (soft)
     for g in sorted(by_group):
         rs = by_group[g]
         pts = xy[[row_of[lid] for lid in sorted({r[5] for r in rs} - {-1})]]
@@ -154,9 +153,8 @@ def reassociate(
         # One sighting group per (step, frame): each reports a landmark at most once.
         sighting = np.unique(np.array([(r[4], r[6]) for r in rs], np.int64), axis=0,
                              return_inverse=True)[1].reshape(-1)
-        member, mu, resp = split_cluster(
-            np.array([r[2] for r in rs]), np.array([r[3] for r in rs]), sighting, more=more,
-            confidence=confidence, responsibilities=True)
+        member, mu = split_cluster(np.array([r[2] for r in rs]), np.array([r[3] for r in rs]),
+                                   sighting, more=more, confidence=confidence)
         keep = _keep_old_ids(member, np.array([r[5] for r in rs]), mu.shape[0])
         new_id = {}
         got = member >= 0
@@ -177,20 +175,11 @@ def reassociate(
                 new_id[j] = fresh
                 fresh += 1
             init[new_id[j]] = mu[j]
-        for n_, ((ri, i, *_), j) in enumerate(zip(rs, member.tolist(), strict=True)):
-            step, z, ids, sr = log.rows[ri]
+        for (ri, i, *_), j in zip(rs, member.tolist(), strict=True):
+            step, _, ids, _ = log.rows[ri]
             if int(ids[i]) != new_id[j]:
                 ids[i] = new_id[j]
                 relabels.append((step, i, new_id[j]))
-            if soft and j < 0:
-                # Ambiguous between members: one factor to each, weighted by the member's
-                # responsibility (probabilistic data association, Bowman et al. 2017).
-                jj = [q for q in range(mu.shape[0]) if new_id[q] >= 0 and resp[n_, q] > 1e-3]
-                if jj:
-                    srs = np.broadcast_to(np.asarray(sr, float), ids.shape)[i]
-                    extra.append((step, np.repeat(z[i:i + 1], len(jj), axis=0),
-                                  np.array([new_id[q] for q in jj], np.int64),
-                                  np.full(len(jj), srs), resp[n_, jj]))
-    sam.rebuild(log.rows + extra, init, sigma_bearing, iterations=iterations)
+    sam.rebuild(log.rows, init, sigma_bearing, iterations=iterations)
     rl = np.array(relabels, np.int64).reshape(-1, 3)
     return Reassociation(rl, before, int(sam.landmark_ids.shape[0]))

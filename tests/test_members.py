@@ -14,15 +14,18 @@ from robot_agent.members import members_seen_at_once, mixture, project, split_cl
 SB, SR = 0.01, 0.05
 
 
-def _cluster(rng, k: int, n_steps: int, sep: float = 0.5):
+def _cluster(rng, k: int, n_steps: int, sep: float = 0.5, most: int | None = None):
     """k members ``sep`` m apart seen from random poses 2-4 m away, each step seeing a
-    random subset of them (at least one): points, covariances, steps, member truth."""
+    random subset of them (at least one, at most ``most``): points, covariances, steps,
+    member truth."""
     centers = np.array([[sep * j, 0.3 * sep * (j % 2)] for j in range(k)])
     pts, covs, steps, truth = [], [], [], []
     for s in range(n_steps):
         ang = rng.uniform(-np.pi, np.pi)
         pose = np.array([3 * np.cos(ang), 3 * np.sin(ang), ang + np.pi + rng.normal(0, 0.2)])
         seen = [j for j in range(k) if rng.random() < 0.7] or [int(rng.integers(k))]
+        if most is not None and len(seen) > most:
+            seen = sorted(rng.choice(seen, most, replace=False).tolist())
         d = centers[seen] - pose[:2]
         z = np.column_stack([np.arctan2(d[:, 1], d[:, 0]) - pose[2], np.hypot(*d.T)])
         z += rng.normal(0, [SB, SR], z.shape)
@@ -87,6 +90,48 @@ def test_split_cluster_gives_one_step_distinct_members(seed):
     for s in np.unique(steps):
         m = member[steps == s]
         assert len(set(m.tolist())) == m.size
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_members_beyond_the_most_seen_at_once_are_found_by_the_information_criterion(seed):
+    """Three members 0.5 m apart, never more than two seen in one step: the most seen at
+    once says 2 and so does the split without ``more``; with ``more`` the Bayesian
+    information criterion finds the third, every detection on its own member."""
+    rng = np.random.default_rng(200 + seed)
+    pts, cov, steps, truth, centers = _cluster(rng, 3, 60, most=2)
+    assert members_seen_at_once(steps) == 2
+    assert split_cluster(pts, cov, steps)[1].shape[0] == 2
+    member, mu = split_cluster(pts, cov, steps, more=2)
+    assert mu.shape[0] == 3
+    near = np.argmin(((mu[:, None] - centers[None]) ** 2).sum(-1), axis=1)
+    assert sorted(near.tolist()) == [0, 1, 2] and (near[member] == truth).all()
+
+
+def test_the_information_criterion_seldom_splits_one_landmark():
+    """One landmark seen 40 times from all around, 100 seeds, up to 3 more members
+    allowed: it stays one member in at least 95 (the criterion's penalty, 3 ln n per
+    member, is beaten by chance alone now and then: 2 of these 100)."""
+    split = 0
+    for seed in range(100):
+        pts, cov, steps, _, _ = _cluster(np.random.default_rng(300 + seed), 1, 40)
+        member, mu = split_cluster(pts, cov, steps, more=3)
+        split += mu.shape[0] > 1
+        assert mu.shape[0] > 1 or (member == 0).all()
+    assert split <= 5, split
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_confidence_leaves_out_exactly_the_ambiguous_detections(seed):
+    """Overlapping members (0.1 m apart): with ``confidence`` a detection keeps the member
+    it would have had exactly when that member's responsibility reaches it, else -1."""
+    rng = np.random.default_rng(400 + seed)
+    pts, cov, steps, _, _ = _cluster(rng, 2, 40, sep=0.1)
+    member, _ = split_cluster(pts, cov, steps)
+    _, resp, _ = mixture(pts, cov, members_seen_at_once(steps))  # the split's own mixture
+    sure, _ = split_cluster(pts, cov, steps, confidence=0.9)
+    ok = resp[np.arange(len(member)), member] >= 0.9
+    np.testing.assert_array_equal(sure, np.where(ok, member, -1))
+    assert 0 < (sure < 0).sum() < len(sure)
 
 
 def test_mixture_is_deterministic_and_no_worse_than_its_seeds():

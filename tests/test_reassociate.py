@@ -24,7 +24,7 @@ from common.messages import (
 from robot_agent.local_sam import LocalSAM, landmark_key
 from robot_agent.members import clusters
 from robot_agent.reassociate import DetectionLog, reassociate
-from world_server.scoring import Scorer
+from world_server.scoring import Scorer, association_pair_counts
 
 SB, SR = 0.01, 0.05
 
@@ -57,7 +57,7 @@ def test_clusters_are_single_linkage(seed):
 LMS = np.array([[2.0, 0.0], [2.3, 0.1], [-2.0, 0.5], [-2.0, 0.2], [0.0, -2.5]])
 
 
-def _scene(rng, steps: int = 60, blend: float = 0.0):
+def _scene(rng, steps: int = 60, blend: float = 0.0, sb: float = SB, sr: float = SR):
     """A robot circling ``LMS``, every landmark seen every step; detections committed to
     their true id except that a fraction ``blend`` of each pair's are swapped to the
     other member (nearest neighbour's mistakes). Returns the SAM, the log, the truth of
@@ -74,14 +74,14 @@ def _scene(rng, steps: int = 60, blend: float = 0.0):
                            dtheta=0.1 + rng.normal(0, 0.002), sigma_xy=0.005, sigma_theta=0.002)
         d = np.array([pose.transformTo(gtsam.Point2(*m)) for m in LMS])
         z = np.column_stack([np.arctan2(d[:, 1], d[:, 0]), np.hypot(*d.T)])
-        z += rng.normal(0, [SB, SR], z.shape)
+        z += rng.normal(0, [sb, sr], z.shape)
         ids = np.arange(len(LMS))
         if blend and k:
             for a, b in ((0, 1), (2, 3)):
                 if rng.random() < blend:
                     ids[[a, b]] = ids[[b, a]]
-        sam.update(k, odo, z, ids, SB, SR)
-        log.record(k, z, ids, SR)
+        sam.update(k, odo, z, ids, sb, sr)
+        log.record(k, z, ids, sr)
         truth.append(np.arange(len(LMS)))
     return sam, log, truth
 
@@ -176,6 +176,37 @@ def test_duplicates_merge_and_ids_are_never_reused():
     assert sam.landmark_ids.tolist()[-1] == 6
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_discarded_detections_give_back_a_member_the_map_missed(seed):
+    """Range noise half the spacing of a pair (0.15 m for 0.32 m): every detection of
+    landmark 1 was discarded (ambiguous), so the map lacks it. Re-association that takes
+    the discarded detections near a landmark's cluster (``join_gate``) counts two members
+    seen at once, gives landmark 1 its own id (at least 80 % of its detections on one id
+    that at most 20 % of landmark 0's share; the rest lie beyond the gate of landmark 0) and
+    puts it within 8 cm of the truth (half a range sigma); without
+    them the map still lacks it and its detections stay discarded."""
+    sb, sr = 0.03, 0.15
+    for join in (None, 25.0):
+        sam, log, _ = _scene(np.random.default_rng(60 + seed), sb=sb, sr=sr)
+        for _, _, ids, _ in log.rows:
+            ids[1] = -1
+        sam.rebuild(log.rows, {i: sam.landmark_xy()[j] for j, i in
+                               enumerate(sam.landmark_ids.tolist()) if i != 1}, sb)
+        assert 1 not in sam.landmark_ids.tolist()
+        reassociate(sam, log, sb, radius=0.6, join_gate=join)
+        got = np.array([ids[[0, 1]] for _, _, ids, _ in log.rows])
+        if join is None:
+            assert (got[:, 1] == -1).all() and sam.landmark_ids.shape[0] == 4
+            continue
+        assert sam.landmark_ids.shape[0] == 5
+        ones = got[got[:, 1] >= 0, 1]
+        assert ones.size >= 0.6 * len(got)
+        top = np.bincount(ones).argmax()
+        assert (ones == top).mean() >= 0.8 and (got[:, 0] == top).mean() <= 0.2
+        row = sam.landmark_ids.tolist().index(top)
+        assert np.hypot(*(sam.landmark_xy()[row] - LMS[1])) < 0.08
+
+
 def test_rarely_seen_copies_are_dropped_unless_new():
     """A copy of landmark 4 1.5 m off (a wrong association's leftover: three detections
     whose range reads 1.5 m long, given their own id) is dropped with min_detections 5:
@@ -243,15 +274,18 @@ def test_scorer_after_relabels_equals_a_recount_from_scratch(seed):
 def test_scorer_drops_and_counts_relabels_naming_nothing():
     s = Scorer(landmarks=np.zeros((3, 2)), known_start=False)
     s.observe(0, np.array([0, 1]), _report(0, [0, -1]))
-    # Unknown step, index past the step's measurements, a discarded measurement, id -2.
-    s.observe(0, np.array([2]), _report(1, [1], [(5, 0, 1), (0, 2, 1), (0, 1, 3), (0, 0, -2)]))
+    # Unknown step, index past the step's measurements, id -2 (twice).
+    s.observe(0, np.array([2]), _report(1, [1], [(5, 0, 1), (0, 2, 1), (0, 1, -3), (0, 0, -2)]))
     assert s.bad_relabels == 4 and s.relabels == 0
     assert s._labels[0] == {0: 0, 1: 2}
     # -1 discards a measurement (id 0 loses its only one, so its label), and a discarded
-    # measurement is never relabelled again.
+    # measurement may be given an id again (a re-association that considers it).
     s.observe(0, np.zeros(0, np.int64), _report(2, [], [(0, 0, -1)]))
-    s.observe(0, np.zeros(0, np.int64), _report(3, [], [(0, 0, 2)]))
-    assert s._labels[0] == {1: 2} and s.relabels == 1 and s.bad_relabels == 5
+    assert s._labels[0] == {1: 2} and s.relabels == 1 and s.bad_relabels == 4
+    s.observe(0, np.zeros(0, np.int64), _report(3, [], [(0, 0, 2), (0, 1, 1)]))
+    # id 1 now holds truths 1 and 2 once each: the label is the lower
+    assert s._labels[0] == {1: 1, 2: 0} and s.relabels == 3 and s.bad_relabels == 4
+    assert association_pair_counts(np.concatenate(s._pairs_log[0])) == (0, 1, 0)
 
 
 @pytest.mark.parametrize("bad, why", [
@@ -307,18 +341,29 @@ def _agents_alone(sets: list[str], steps: int):
     return cfg, world, agents, run()
 
 
-def test_agents_and_scorer_agree_on_every_association_after_relabels():
-    """Five agents, 80 steps, re-associating every 20: the world's scorer, following the
-    reports' relabels, holds exactly the associations each agent's graph now uses, the
-    local maps are exactly the ids those use, and something was relabelled."""
-    _, world, agents, steps = _agents_alone(DENSE, 80)
+@pytest.mark.parametrize("more", [[], ["agent.reassociate_discarded=true",
+                                     "agent.reassociate_rounds=2",
+                                     "agent.reassociate_more_members=1"]],
+                         ids=["committed", "discarded-too"])
+def test_agents_and_scorer_agree_on_every_association_after_relabels(more):
+    """Five agents, 80 steps, re-associating every 20 (also taking the discarded
+    detections again, twice in a row, choosing member counts): the world's scorer,
+    following the reports' relabels, holds exactly the associations each agent's graph
+    now uses, the local maps are exactly the ids those use, and something was
+    relabelled."""
+    _, world, agents, steps = _agents_alone(DENSE + more, 80)
     scorer = Scorer(landmarks=np.asarray(world.scenario.landmarks), known_start=False)
-    relabelled = 0
+    relabelled = revived = 0
     for ws, r, rep in steps:
+        for st, i, new in ([] if rep.relabels is None else rep.relabels.numpy().tolist()):
+            row = scorer._log_row.get(r, {}).get(st)
+            if row is not None and new >= 0 and scorer._pairs_log[r][row][i, 1] < 0:
+                revived += 1  # a discarded detection given an id
         scorer.observe(r, ws.truth_ids[r], decode(encode(rep), StepReport))
         relabelled += 0 if rep.relabels is None else rep.relabels.shape[0]
         assert (rep.relabels is not None) == (ws.step > 0 and ws.step % 20 == 0)
     assert relabelled > 0 and scorer.bad_relabels == 0
+    assert (revived > 0) == bool(more), revived
     for r, a in agents.items():
         assert a.reassociations == 3
         logged = {k: ids for k, _, ids, _ in a.detections.rows}
@@ -341,3 +386,14 @@ def test_the_neighborhood_is_solved_again_after_a_rebuild():
             assert own == set(rep.local_ids.numpy().tolist()), (r, ws.step)
             checked += 1
     assert checked == 3 * cfg.robots.count
+
+
+def test_relabels_of_rounds_in_a_row_are_the_last_of_each_detection():
+    """Several re-associations in a row report one row per detection, its last id, in the
+    order detections first changed (a scorer applying them ends where applying every
+    round's rows in turn does)."""
+    from robot_agent.agent import _last_relabels
+
+    rows = np.array([[3, 0, 5], [4, 1, -1], [3, 0, 6], [2, 2, 1], [4, 1, 7]], np.int64)
+    np.testing.assert_array_equal(_last_relabels(rows), [[3, 0, 6], [4, 1, 7], [2, 2, 1]])
+    assert _last_relabels(np.zeros((0, 3), np.int64)).shape == (0, 3)
