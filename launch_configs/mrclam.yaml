@@ -25,6 +25,7 @@ agent:
   reassociate_every: 100      # steps between in-run re-associations, cluster by cluster
   reassociate_min_detections: 10  # count; fewer detections: dropped at re-association
   reassociate_discarded: true # re-association takes the ambiguous (discarded) detections again
+  reassociate_rounds: 3       # associate, rebuild, associate again: three times at each
   split_same_step: true       # a detection whose candidates others of its step took: new landmark
   relocalize_after: 10        # steps without a committed detection before a robot is lost
   relocalize_margin: 30.0     # chi2; the accepted pose correction's lead over any other

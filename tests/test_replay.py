@@ -168,7 +168,7 @@ def test_unlabeled_association_accuracy(unlabeled):
     """With mrclam.yaml's agents (relocalization, re-association every 100 steps dropping
     rarely seen members, cluster-by-cluster member pairs, outvoted copies kept as their
     centroids, chained neighbours) the neighborhood is within 2 x the centralized RMSE: it
-    reaches 0.043 m against 0.033 m, 1.29 x (docs/experiments.md; what each of those
+    reaches 0.035 m against 0.033 m, 1.05 x (docs/experiments.md; what each of those
     settings contributes is in docs/decisions.md, "Fusion")."""
     summary, _, _ = unlabeled
     rm = summary["landmark_rmse_m"]
