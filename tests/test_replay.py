@@ -180,10 +180,9 @@ def test_unlabeled_association_accuracy(unlabeled):
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", [pytest.param("known", marks=on_known), pytest.param(
     "unlabeled", marks=[on_unlabeled, pytest.mark.xfail(strict=True,
-    reason="unlabeled: 0 of 94 (checkpoint, robot, landmark it never measured) held within "
-    "0.3 m; no unlabeled map matched another before step 500 (every neighborhood is the own "
-    "map alone until then), robot 0's not before step 1130: at step 700 its local map holds "
-    "6 landmarks 0.57 m off and matches no map even with every match gate loosened")])])
+    reason="unlabeled: 1 of 94 (checkpoint, robot, landmark it never measured) held within "
+    "0.3 m (robot 3); no unlabeled map matches another before step 640 (every neighborhood is "
+    "the own map alone until then), robot 0's not before step 970, robot 3's not before 1330")])])
 def test_landmarks_a_robot_never_saw_reach_its_map(mode, request):
     """Robots 0 and 3 first measure landmarks 0-7 140 to 540 s into the run: before that,
     the robots that did map them must have put them in their neighborhood maps."""
