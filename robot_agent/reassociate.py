@@ -1,4 +1,4 @@
-"""In-run re-association of a robot's committed detections (``agent.reassociate_every``).
+"""In-run re-association of a robot's detections (``agent.reassociate_every``).
 
 Nearest neighbour commits each detection to a landmark at the step it arrives, from the
 pose estimate of that moment. Where landmarks stand closer together than the range noise
@@ -8,19 +8,26 @@ module associates every committed detection again, cluster by cluster, from the 
 smoothed trajectory, and rebuilds the local graph with the new associations:
 
 1. the landmarks are grouped into clusters: single linkage at ``radius`` m (own frame);
+   with ``join_gate`` (``agent.reassociate_discarded``) each detection the online
+   association discarded joins the cluster of the landmark whose point it lies within
+   that chi2 of: a member first seen near a blend is discarded at every step, so without
+   them the blend is never seen as two;
 2. each cluster's detections are projected from the smoothed poses and split by the
    Gaussian mixture of :func:`robot_agent.members.split_cluster`, with k = the most
    detections of the cluster in one sensor frame (a frame reports each landmark at most
-   once: a lower bound on the members that needs no truth);
+   once: a lower bound on the members that needs no truth; ``more``: up to that many
+   more, chosen by BIC; ``confidence``: an ambiguous detection is left out);
 3. each member keeps the old id most of its detections had (greedy by count), so a map
    that did not change keeps its ids; the other members get fresh ids;
 4. :meth:`robot_agent.local_sam.LocalSAM.rebuild` solves the new graph in batch and hands
    it to a fresh ISAM2.
 
 The changed associations come back as ``[step, index, new id]`` rows (``StepReport.
-relabels``), so the world's scorer counts the labels of the map the robot now has.
-``bench/mrclam_reassociate.py`` measured this on run 6, local maps only: every 100 steps
-mean local RMSE 0.272 -> 0.205 m. Pure module (numpy, gtsam).
+relabels``), so the world's scorer counts the labels of the map the robot now has; a
+discarded detection may get an id this way. The agent may run it several times in a row
+(``agent.reassociate_rounds``), each from the trajectory the last rebuild solved. What each
+option did on run 6 and the simulated MRCLAM: docs/decisions.md. Pure module (numpy,
+gtsam).
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ MAX_EXTENT = 2.0
 
 @dataclass
 class DetectionLog:
-    """Every step's detections with committed associations, as the local graph holds them.
+    """Every step's detections and their associations, as the local graph holds them.
 
     Rows ``(step, z (m, 2) [bearing rad, range m], ids (m,) local ids, -1 = not used,
     range std m: scalar or (m,))``; ``ids`` are updated in place by :func:`reassociate`.
@@ -103,7 +110,12 @@ def reassociate(
     of ``now`` (the current step; default the newest logged one): it has had no time to
     be seen again. A cluster wider than ``MAX_EXTENT`` x ``radius`` (single linkage
     chains landmarks that are never seen together, so the most seen at once would merge
-    distinct ones) keeps its associations. ``log``'s ids are updated in place.
+    distinct ones) keeps its associations. ``join_gate`` (chi2, 2 dof; None = committed
+    detections only): discarded detections (id -1) within it of the nearest landmark,
+    under their own point covariance, join that landmark's cluster (``max_range`` m: none
+    farther, as the online association); ``more`` / ``confidence``: the member count and
+    the leaving out of ambiguous detections of :func:`robot_agent.members.split_cluster`.
+    ``log``'s ids are updated in place.
     """
     lids = sam.landmark_ids
     before = int(lids.shape[0])
