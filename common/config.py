@@ -315,10 +315,10 @@ class AgentConfig:
     )
     reassociate_discarded: bool = _k(
         False,
-        "bool; re-association considers the discarded detections too (those within "
-        "new_landmark_gate of a landmark's point join its cluster), not only the committed "
-        "ones: an ambiguous detection can be given a member later, and the most seen at once "
-        "counts every detection",
+        "bool; re-association considers the discarded detections too (each joins the "
+        "cluster of the landmark nearest its point when inside new_landmark_gate of it under "
+        "the point's covariance), not only the committed ones: an ambiguous detection can be "
+        "given a member later, and the most seen at once counts every detection",
     )
     reassociate_rounds: int = _k(
         1,

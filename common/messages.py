@@ -339,10 +339,10 @@ class StepReport(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag="r
     pose of j's frame in this robot's frame. ``relabels``: (r, 3) int64 rows ``[step,
     measurement index, new local id]``, measurements of this or earlier steps whose local
     id changed at this step (``agent.reassociate_every``; -1: now discarded; a discarded
-    measurement is never given an id again), or None. ``frame_step``: the step whose pose
-    is the origin of the robot's own frame (0; a robot that started over without a
-    checkpoint: the step it started over at, until it took its old map back and mapped on
-    in that map's frame).
+    measurement may be given an id again, ``agent.reassociate_discarded``), or None.
+    ``frame_step``: the step whose pose is the origin of the robot's own frame (0; a robot
+    that started over without a checkpoint: the step it started over at, until it took its
+    old map back and mapped on in that map's frame).
     """
 
     v: int

@@ -139,10 +139,14 @@ def reassociate(
         p, c = project(np.array([pose.x(), pose.y(), pose.theta()]), z[sel], sigma_bearing, srs)
         for n, i in enumerate(sel.tolist()):
             lid = int(ids[i])
-            if lid < 0:  # a discarded detection joins the cluster of the landmark it is near
+            if lid < 0:
+                # A discarded detection joins the cluster of the landmark nearest to its
+                # point (Euclidean) when that one is inside the gate under the point's
+                # covariance; one whose covariance is singular (range 0) joins none.
                 d = xy - p[n]
                 near = int(np.argmin((d * d).sum(1)))
-                if float(d[near] @ np.linalg.solve(c[n], d[near])) < join_gate:
+                if np.linalg.det(c[n]) > 0 and float(
+                        d[near] @ np.linalg.solve(c[n], d[near])) < join_gate:
                     by_group[group[int(lids[near])]].append(
                         (ri, i, p[n], c[n], k, -1, int(fr[i])))
             elif lid in group:

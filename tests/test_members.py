@@ -116,7 +116,7 @@ def test_the_information_criterion_seldom_splits_one_landmark():
         pts, cov, steps, _, _ = _cluster(np.random.default_rng(300 + seed), 1, 40)
         member, mu = split_cluster(pts, cov, steps, more=3)
         split += mu.shape[0] > 1
-        assert mu.shape[0] > 1 or (member == 0).all()
+        assert set(member.tolist()) <= set(range(mu.shape[0]))
     assert split <= 5, split
 
 

@@ -181,10 +181,10 @@ def test_discarded_detections_give_back_a_member_the_map_missed(seed):
     """Range noise half the spacing of a pair (0.15 m for 0.32 m): every detection of
     landmark 1 was discarded (ambiguous), so the map lacks it. Re-association that takes
     the discarded detections near a landmark's cluster (``join_gate``) counts two members
-    seen at once, gives landmark 1 its own id (at least 80 % of its detections on one id
-    that at most 20 % of landmark 0's share; the rest lie beyond the gate of landmark 0) and
-    puts it within 8 cm of the truth (half a range sigma); without
-    them the map still lacks it and its detections stay discarded."""
+    seen at once, gives landmark 1 its own id (at least 60 % of its detections get an id,
+    the rest lying beyond the gate of landmark 0; at least 80 % of those one id that at
+    most 20 % of landmark 0's share) and puts it within 8 cm of the truth (half a range
+    sigma); without them the map still lacks it and its detections stay discarded."""
     sb, sr = 0.03, 0.15
     for join in (None, 25.0):
         sam, log, _ = _scene(np.random.default_rng(60 + seed), sb=sb, sr=sr)
@@ -205,6 +205,19 @@ def test_discarded_detections_give_back_a_member_the_map_missed(seed):
         assert (ones == top).mean() >= 0.8 and (got[:, 0] == top).mean() <= 0.2
         row = sam.landmark_ids.tolist().index(top)
         assert np.hypot(*(sam.landmark_xy()[row] - LMS[1])) < 0.08
+
+
+def test_a_discarded_detection_at_range_zero_joins_nothing():
+    """A discarded detection of range 0 (a singular point covariance: no bearing spread)
+    neither joins a cluster nor stops the re-association; the one beyond ``max_range``
+    neither."""
+    sam, log, _ = _scene(np.random.default_rng(5), steps=20)
+    log.record(20, np.array([[0.3, 0.0], [0.0, 9.0]]), np.array([-1, -1]), SR)
+    odo = Odometry(dx=0.2, dy=0.0, dtheta=0.1, sigma_xy=0.005, sigma_theta=0.002)
+    sam.update(20, odo, log.rows[-1][1], log.rows[-1][2], SB, SR)
+    done = reassociate(sam, log, SB, radius=0.6, join_gate=1e9, max_range=5.0)
+    assert log.rows[-1][2].tolist() == [-1, -1]
+    assert not (done.relabels[:, 0] == 20).any()
 
 
 def test_rarely_seen_copies_are_dropped_unless_new():
