@@ -764,10 +764,10 @@ class Agent:
 
     def _reassociate(self, si: StepInput, z: np.ndarray, ids: np.ndarray,
                      frames: np.ndarray | None) -> np.ndarray | None:
-        """Log this step's committed detections and, every ``agent.reassociate_every``
-        steps, associate all of them again and rebuild the local graph
-        (:func:`robot_agent.reassociate.reassociate`); returns the relabel rows, or None
-        when nothing was rebuilt."""
+        """Log this step's detections and their ids and, every ``agent.reassociate_every``
+        steps, associate them again and rebuild the local graph, ``agent.reassociate_rounds``
+        times in a row (:func:`robot_agent.reassociate.reassociate`); returns the relabel
+        rows (the last per detection), or None when nothing was rebuilt."""
         if self.detections is None:
             return None
         sam = self.sam
