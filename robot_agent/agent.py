@@ -84,7 +84,7 @@ from robot_agent.neighborhood import (
     select_neighbors,
     solve_neighborhood,
 )
-from robot_agent.reassociate import DetectionLog, reassociate
+from robot_agent.reassociate import DetectionLog, last_relabels, reassociate
 from robot_agent.relocalize import LocalAssociator
 
 
@@ -133,15 +133,6 @@ class _MatchEntry:
     failures: int = 0  # full searches in a row that found no match
     # The maps' ids and means when ``match`` was verified (association.track_shift).
     verified: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-
-
-def _last_relabels(rows: np.ndarray) -> np.ndarray:
-    """Relabel rows ``[step, index, new id]`` with only the last row of each (step, index),
-    in their first order: what several re-associations in a row did, as one."""
-    last: dict[tuple[int, int], int] = {}
-    for st, i, new in rows.tolist():
-        last[(st, i)] = new
-    return np.array([(st, i, new) for (st, i), new in last.items()], np.int64).reshape(-1, 3)
 
 
 def _changed_landmarks(before: np.ndarray, now: np.ndarray) -> int:
@@ -790,7 +781,7 @@ class Agent:
                 max_range=a.association_max_range)
             rows.append(done.relabels)
         self.reassociations += 1
-        return _last_relabels(np.vstack(rows))
+        return last_relabels(np.vstack(rows))
 
     def _screen(
         self, delivered: list[MapMessage], step: int

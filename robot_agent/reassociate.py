@@ -79,6 +79,15 @@ class Reassociation:
     landmarks_after: int
 
 
+def last_relabels(rows: np.ndarray) -> np.ndarray:
+    """Relabel rows ``[step, index, new id]`` with only the last row of each (step, index),
+    in their first order: what several re-associations in a row did, as one."""
+    last: dict[tuple[int, int], int] = {}
+    for st, i, new in rows.tolist():
+        last[(st, i)] = new
+    return np.array([(st, i, new) for (st, i), new in last.items()], np.int64).reshape(-1, 3)
+
+
 def _keep_old_ids(member: np.ndarray, old: np.ndarray, k: int) -> dict[int, int]:
     """Member -> old id, greedy by how many of the member's detections had that id (ties
     to the lower member, then the lower id); members left over are absent."""
@@ -122,17 +131,15 @@ def reassociate(
     xy = sam.landmark_xy()
     row_of = {lid: i for i, lid in enumerate(lids.tolist())}
     group = dict(zip(lids.tolist(), clusters(xy, radius).tolist(), strict=True))
-    # Every committed detection: (row, index, point, covariance, step, old id, frame), by
-    # cluster.
+    # Every committed detection (and with join_gate the discarded ones that join): (row,
+    # index, point, covariance, step, old id or -1, frame), by cluster.
     by_group: dict[int, list[tuple]] = defaultdict(list)
+    joining = join_gate is not None and lids.size > 0
+    reach = np.inf if max_range is None else max_range  # m; none farther joins
     for ri, (k, z, ids, sr) in enumerate(log.rows):
         fr = log.frames[ri] if ri < len(log.frames) else np.zeros(ids.shape[0], np.int64)
         pose = sam.pose_at(k)
-        if join_gate is None or not lids.size:
-            sel = np.nonzero(ids >= 0)[0]
-        else:  # discarded detections too, but not those beyond the association's range
-            sel = np.nonzero((ids >= 0) | (z[:, 1] <= (np.inf if max_range is None
-                                                         else max_range)))[0]
+        sel = np.nonzero((ids >= 0) | (joining & (z[:, 1] <= reach)))[0]
         if sel.size == 0:
             continue
         srs = np.broadcast_to(np.asarray(sr, float), ids.shape)[sel]
@@ -179,10 +186,8 @@ def reassociate(
         np.minimum.at(first, member[got], steps[got])
         new_id[-1] = -1
         for j in range(mu.shape[0]):
-            if support[j] < min_detections and first[j] <= newest - grace:
-                new_id[j] = -1
-                continue
-            if support[j] == 0:
+            # No detection left (all ambiguous), or too few and not new: dropped.
+            if support[j] == 0 or (support[j] < min_detections and first[j] <= newest - grace):
                 new_id[j] = -1
                 continue
             if j in keep:

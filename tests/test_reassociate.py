@@ -23,7 +23,7 @@ from common.messages import (
 )
 from robot_agent.local_sam import LocalSAM, landmark_key
 from robot_agent.members import clusters
-from robot_agent.reassociate import DetectionLog, reassociate
+from robot_agent.reassociate import DetectionLog, last_relabels, reassociate
 from world_server.scoring import Scorer, association_pair_counts
 
 SB, SR = 0.01, 0.05
@@ -405,8 +405,6 @@ def test_relabels_of_rounds_in_a_row_are_the_last_of_each_detection():
     """Several re-associations in a row report one row per detection, its last id, in the
     order detections first changed (a scorer applying them ends where applying every
     round's rows in turn does)."""
-    from robot_agent.agent import _last_relabels
-
     rows = np.array([[3, 0, 5], [4, 1, -1], [3, 0, 6], [2, 2, 1], [4, 1, 7]], np.int64)
-    np.testing.assert_array_equal(_last_relabels(rows), [[3, 0, 6], [4, 1, 7], [2, 2, 1]])
-    assert _last_relabels(np.zeros((0, 3), np.int64)).shape == (0, 3)
+    np.testing.assert_array_equal(last_relabels(rows), [[3, 0, 6], [4, 1, 7], [2, 2, 1]])
+    assert last_relabels(np.zeros((0, 3), np.int64)).shape == (0, 3)
